@@ -1,0 +1,446 @@
+"""The one owner of the Zenoh bus: sessions, key expressions, publish/subscribe, stats.
+
+Zenoh callbacks only append the raw sample to a per-topic inbox (a deque: O(1), never
+blocks); decoding, validation and the core's work happen in the service loop thread. Bad
+payloads are dropped and counted, and logged at most once per topic every few seconds.
+"""
+
+from __future__ import annotations
+
+import collections
+import contextlib
+import json
+import logging
+import os
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from shared.config import BusConfig
+from shared.messages import Info, Message, MessageError, Stats, decode, encode
+from shared.service import Core, Stamper, Subscription
+
+log = logging.getLogger("aifpong.bus")
+
+COMMAND_TOPICS = ("physics/cmd/paddle", "camera/cmd/eye")
+BAD_LOG_PERIOD_S = 5.0
+LATENCY_WINDOW = 2000
+
+
+def zenoh_config(
+    cfg: BusConfig,
+    *,
+    mode: str | None = None,
+    connect: list[str] | None = None,
+    listen: list[str] | None = None,
+    extra: dict[str, Any] | None = None,
+) -> zenoh.Config:
+    """A zenoh.Config from our bus section: mode, endpoints, scouting, timestamps."""
+    conf: dict[str, Any] = {
+        "mode": mode or cfg.mode,
+        "scouting": {"multicast": {"enabled": cfg.multicast_scouting}},
+        # Publisher-side timestamps let every subscriber measure one-way latency.
+        "timestamping": {"enabled": {"router": True, "peer": True, "client": True}},
+    }
+    if (mode or cfg.mode) == "router":
+        conf["listen"] = {"endpoints": list(listen if listen is not None else cfg.router_listen)}
+    else:
+        conf["connect"] = {"endpoints": list(connect if connect is not None else cfg.connect)}
+        if listen:
+            conf["listen"] = {"endpoints": list(listen)}
+    for key, value in (extra or {}).items():
+        conf[key] = value
+    return zenoh.Config.from_json5(json.dumps(conf))
+
+
+def open_router(cfg: BusConfig, listen: list[str] | None = None) -> zenoh.Session:
+    """A Zenoh router inside this process (mode: router), listening on ``listen``."""
+    return zenoh.open(zenoh_config(cfg, mode="router", listen=listen))
+
+
+def open_session(
+    cfg: BusConfig, connect: list[str] | None = None, mode: str | None = None
+) -> zenoh.Session:
+    """A client (or peer) session; open it after any fork, close it explicitly."""
+    return zenoh.open(zenoh_config(cfg, mode=mode, connect=connect))
+
+
+# --- per-topic statistics --------------------------------------------------------------
+
+
+@dataclass
+class TopicStats:
+    """Counters of one topic: messages, bad payloads, drops, rate, latency (ms)."""
+
+    count: int = 0
+    bad: int = 0
+    drops: int = 0
+    window_count: int = 0
+    window_start: float = field(default_factory=time.monotonic)
+    rate_hz: float = 0.0
+    latencies_ms: collections.deque = field(
+        default_factory=lambda: collections.deque(maxlen=LATENCY_WINDOW)
+    )
+    last_bad_log: float = -1e9
+
+    def roll(self, now: float) -> None:
+        """Close the rate window: rate = messages in window / window length."""
+        span = now - self.window_start
+        if span > 0:
+            self.rate_hz = self.window_count / span
+        self.window_count, self.window_start = 0, now
+
+    def summary(self) -> dict[str, Any]:
+        lat = np.asarray(self.latencies_ms) if self.latencies_ms else None
+        return {
+            "count": self.count,
+            "rate_hz": round(self.rate_hz, 3),
+            "drops": self.drops,
+            "bad": self.bad,
+            "latency_ms_p50": None if lat is None else round(float(np.percentile(lat, 50)), 4),
+            "latency_ms_p99": None if lat is None else round(float(np.percentile(lat, 99)), 4),
+        }
+
+
+def percentiles_ms(values: collections.deque) -> dict[str, float | None]:
+    """p50 and p99 of a window of latencies in ms (None when empty)."""
+    if not values:
+        return {"p50": None, "p99": None}
+    arr = np.asarray(values)
+    return {"p50": float(np.percentile(arr, 50)), "p99": float(np.percentile(arr, 99))}
+
+
+# --- inboxes -------------------------------------------------------------------------
+
+
+class Inbox:
+    """Raw samples of one subscription, filled by the Zenoh callback thread.
+
+    latest=True keeps one sample (a ring of one: only the newest matters); overwritten
+    samples count as drops. latest=False keeps up to queue_size in order.
+    """
+
+    def __init__(self, topic: str, sub: Subscription, stats: TopicStats) -> None:
+        self.topic, self.sub, self.stats = topic, sub, stats
+        self._items: collections.deque = collections.deque(
+            maxlen=1 if sub.latest else sub.queue_size
+        )
+
+    def on_sample(self, sample: zenoh.Sample) -> None:
+        """Zenoh callback: store (payload, receive wall time, publisher timestamp)."""
+        if len(self._items) == self._items.maxlen:
+            self.stats.drops += 1
+        self._items.append((sample.payload.to_bytes(), time.time(), sample.timestamp))
+
+    def drain(self) -> list[tuple[bytes, float, Any]]:
+        out = []
+        while True:
+            try:
+                out.append(self._items.popleft())
+            except IndexError:
+                return out
+
+
+# --- the bus --------------------------------------------------------------------------
+
+
+class Bus:
+    """A service's view of the bus: prefixed keys, typed publish/subscribe, stats."""
+
+    def __init__(self, session: zenoh.Session, prefix: str, service: str) -> None:
+        self.session, self.prefix, self.service = session, prefix, service
+        self.stamper = Stamper(service)
+        self.stats: dict[str, TopicStats] = collections.defaultdict(TopicStats)
+        self.out_stats: dict[str, TopicStats] = collections.defaultdict(TopicStats)
+        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._inboxes: list[Inbox] = []
+        self._declared: list[Any] = []
+
+    def key(self, topic: str) -> str:
+        return f"{self.prefix}/{topic}"
+
+    def publish(self, topic: str, msg: Message) -> bytes:
+        """Stamp, encode and put a message on <prefix>/<topic>; returns the payload."""
+        pub = self._publishers.get(topic)
+        if pub is None:
+            express = topic in COMMAND_TOPICS
+            pub = self.session.declare_publisher(
+                self.key(topic),
+                congestion_control=zenoh.CongestionControl.DROP,
+                express=express,
+                priority=zenoh.Priority.INTERACTIVE_HIGH if express else zenoh.Priority.DATA,
+            )
+            self._publishers[topic] = pub
+        payload = encode(self.stamper.stamp(topic, msg))
+        pub.put(payload)
+        stats = self.out_stats[topic]
+        stats.count += 1
+        stats.window_count += 1
+        return payload
+
+    def put_raw(self, topic: str, payload: bytes) -> None:
+        """Put raw bytes (tools: replay, fuzzing)."""
+        self.session.put(self.key(topic), payload)
+
+    def subscribe(self, topic: str, sub: Subscription) -> Inbox:
+        inbox = Inbox(topic, sub, self.stats[topic])
+        self._declared.append(self.session.declare_subscriber(self.key(topic), inbox.on_sample))
+        self._inboxes.append(inbox)
+        return inbox
+
+    def receive(self, inbox: Inbox) -> list[tuple[Message, float]]:
+        """Decode what arrived on an inbox: (message, receive wall time), bad ones counted."""
+        stats = inbox.stats
+        good = []
+        for payload, recv_wall, stamp in inbox.drain():
+            stats.count += 1
+            stats.window_count += 1
+            try:
+                msg = decode(payload, inbox.sub.schema)
+            except MessageError as exc:
+                stats.bad += 1
+                now = time.monotonic()
+                if now - stats.last_bad_log > BAD_LOG_PERIOD_S:
+                    stats.last_bad_log = now
+                    log.warning("%s: dropped bad message on %s: %s", self.service, inbox.topic, exc)
+                continue
+            if stamp is not None:
+                stats.latencies_ms.append((recv_wall - stamp.get_time().timestamp()) * 1e3)
+            good.append((msg, recv_wall))
+        return good
+
+    def declare_token(self, name: str | None = None) -> zenoh.LivelinessToken:
+        token = self.session.liveliness().declare_token(self.key(f"alive/{name or self.service}"))
+        self._declared.append(token)
+        return token
+
+    def declare_queryable(self, topic: str, answer: Callable[[], Message]) -> None:
+        """Answer queries on <prefix>/<topic> with a fresh message from ``answer``."""
+
+        def on_query(query: zenoh.Query) -> None:
+            try:
+                query.reply(query.key_expr, encode(self.stamper.stamp(topic, answer())))
+            except Exception as exc:  # a failing answer must not kill the zenoh thread
+                log.warning("%s: query on %s failed: %s", self.service, topic, exc)
+
+        self._declared.append(self.session.declare_queryable(self.key(topic), on_query))
+
+    def query(self, topic: str, schema: type[Message], timeout_s: float = 2.0) -> list[Message]:
+        """Ask <prefix>/<topic>; return the valid replies."""
+        replies = []
+        for reply in self.session.get(self.key(topic), timeout=timeout_s):
+            if reply.ok is None:
+                continue
+            try:
+                replies.append(decode(reply.ok.payload.to_bytes(), schema))
+            except MessageError as exc:
+                log.warning("bad reply on %s: %s", topic, exc)
+        return replies
+
+    def alive(self) -> list[str]:
+        """Names of services whose liveliness tokens are present under this prefix."""
+        names = []
+        for reply in self.session.liveliness().get(self.key("alive/**"), timeout=1.0):
+            if reply.ok is not None:
+                names.append(str(reply.ok.key_expr).rsplit("/", 1)[-1])
+        return sorted(names)
+
+    def close(self) -> None:
+        for entity in reversed(self._declared):
+            try:
+                entity.undeclare()
+            except Exception:  # already gone with the session: nothing left to release
+                pass
+        self._declared.clear()
+        for pub in self._publishers.values():
+            with contextlib.suppress(Exception):
+                pub.undeclare()
+        self._publishers.clear()
+
+
+# --- the rate loop ---------------------------------------------------------------------
+
+
+class RateLoop:
+    """Calls a function at a fixed period on the monotonic clock; counts overruns.
+
+    A late iteration is not repeated to catch up: the next deadline moves on, so a slow
+    step never snowballs into a burst.
+    """
+
+    def __init__(self, rate_hz: float) -> None:
+        self.period = 1.0 / rate_hz
+        self.overruns = 0
+        self.iterations = 0
+        self._next = time.monotonic()
+
+    def wait(self) -> None:
+        self._next += self.period
+        delay = self._next - time.monotonic()
+        if delay > 0:
+            time.sleep(delay)
+        else:
+            self.overruns += 1
+            if delay < -self.period:
+                self._next = time.monotonic()
+        self.iterations += 1
+
+
+class SimClock:
+    """Sim time now, from the newest stamped input: t_last + (wall now - wall at receipt)."""
+
+    def __init__(self) -> None:
+        self._t: float | None = None
+        self._wall = 0.0
+
+    def observe(self, t: float, wall: float) -> None:
+        if self._t is None or t >= self._t:
+            self._t, self._wall = t, wall
+
+    def now(self, wall: float | None = None) -> float:
+        if self._t is None:
+            return 0.0
+        return self._t + ((time.time() if wall is None else wall) - self._wall)
+
+
+# --- running a core as a node ----------------------------------------------------------
+
+
+class Node:
+    """Runs one core on the bus: its subscriptions, its rate loop, its stats and token.
+
+    ``own_clock`` is for the world core, whose tick(t) is driven by wall time elapsed since
+    start (so the simulation keeps real time); every other core follows the sim time of its
+    newest input.
+    """
+
+    def __init__(
+        self, core: Core, bus: Bus, stats_period_s: float = 1.0, own_clock: bool = False
+    ) -> None:
+        self.core, self.bus = core, bus
+        self.stats_period_s = stats_period_s
+        self.own_clock = own_clock
+        self.clock = SimClock()
+        self.loop = RateLoop(core.rate_hz)
+        self.stop_event = threading.Event()
+        self.started = time.time()
+        self._inboxes = [bus.subscribe(topic, sub) for topic, sub in core.subscriptions.items()]
+        self._sent_at: collections.OrderedDict[float, float] = collections.OrderedDict()
+        self.loop_latencies_ms: collections.deque = collections.deque(maxlen=LATENCY_WINDOW)
+        self._last_stats = time.monotonic()
+        bus.declare_token()
+        bus.declare_queryable(f"{core.name}/stats/now", self.stats_message)
+
+    def step(self) -> None:
+        """One loop iteration: deliver inputs, tick, publish outputs, maybe stats."""
+        for inbox in self._inboxes:
+            for msg, recv_wall in self.bus.receive(inbox):
+                self._note_loop_latency(msg.t, recv_wall)
+                self.clock.observe(msg.t, recv_wall)
+                self.core.handle(inbox.topic, msg)
+        t = time.time() - self.started if self.own_clock else self.clock.now()
+        for topic, msg in self.core.tick(t):
+            self.bus.publish(topic, msg)
+            self._remember_sent(msg.t)
+        now = time.monotonic()
+        if now - self._last_stats >= self.stats_period_s:
+            self._last_stats = now
+            self.bus.publish(f"{self.core.name}/stats", self.stats_message())
+
+    def _remember_sent(self, t: float) -> None:
+        if t not in self._sent_at:
+            self._sent_at[t] = time.time()
+            while len(self._sent_at) > 512:
+                self._sent_at.popitem(last=False)
+
+    def _note_loop_latency(self, t: float, recv_wall: float) -> None:
+        """An input stamped with the t of one of our outputs closes a loop: time it."""
+        sent = self._sent_at.get(t)
+        if sent is not None:
+            self.loop_latencies_ms.append((recv_wall - sent) * 1e3)
+
+    def stats_message(self) -> Stats:
+        now = time.monotonic()
+        topics = {}
+        for name, st in list(self.bus.stats.items()):
+            st.roll(now)
+            topics[name] = {"dir": "in", **st.summary()}
+        for name, st in list(self.bus.out_stats.items()):
+            st.roll(now)
+            topics[name] = {"dir": "out", **st.summary()}
+        loop = percentiles_ms(self.loop_latencies_ms)
+        extra = {
+            "loop_latency_ms_p50": loop["p50"],
+            "loop_latency_ms_p99": loop["p99"],
+            "overruns": self.loop.overruns,
+            "pid": os.getpid(),
+            **self.core.extra_stats(),
+        }
+        elapsed = max(time.time() - self.started, 1e-9)
+        return Stats(
+            t=self.clock.now() if not self.own_clock else elapsed,
+            service=self.core.name,
+            rate_hz=self.loop.iterations / elapsed,
+            uptime_s=elapsed,
+            topics=topics,
+            extra=extra,
+        )
+
+    def run(self, duration_s: float | None = None) -> None:
+        """Loop until stop() (or duration_s); the caller closes the bus and session."""
+        end = None if duration_s is None else time.monotonic() + duration_s
+        while not self.stop_event.is_set():
+            self.step()
+            if end is not None and time.monotonic() >= end:
+                break
+            self.loop.wait()
+
+    def stop(self) -> None:
+        self.stop_event.set()
+
+
+def config_answer(cfg_dict: dict[str, Any]) -> Callable[[], Info]:
+    """A queryable answer returning a service's configuration."""
+    return lambda: Info(body=cfg_dict)
+
+
+def run_service(
+    core: Core,
+    cfg: Any,
+    *,
+    connect: list[str] | None = None,
+    own_clock: bool = False,
+    queryables: dict[str, Callable[[], Message]] | None = None,
+    duration_s: float | None = None,
+    stop_event: threading.Event | None = None,
+) -> None:
+    """The imperative shell of every service: session, node, queryables, run, close.
+
+    SIGINT/SIGTERM stop the loop cleanly (tokens undeclared, session closed). ``cfg`` is the
+    whole validated Config: its bus section sets the session, and the full config answers
+    queries on <prefix>/<service>/config.
+    """
+    import signal
+
+    session = open_session(cfg.bus, connect=connect)
+    bus = Bus(session, cfg.bus.prefix, core.name)
+    try:
+        node = Node(core, bus, stats_period_s=cfg.bus.stats_period_s, own_clock=own_clock)
+        if stop_event is not None:
+            node.stop_event = stop_event
+        bus.declare_queryable(f"{core.name}/config", config_answer(cfg.to_dict()))
+        for topic, answer in (queryables or {}).items():
+            bus.declare_queryable(topic, answer)
+        if threading.current_thread() is threading.main_thread():
+            for signum in (signal.SIGINT, signal.SIGTERM):
+                signal.signal(signum, lambda *_: node.stop())
+        log.info("%s running at %.1f Hz on %s", core.name, core.rate_hz, cfg.bus.prefix)
+        node.run(duration_s)
+    finally:
+        bus.close()
+        session.close()

@@ -1,0 +1,405 @@
+"""The one owner of message schemas and their msgpack codec.
+
+Every payload is a msgpack map holding the envelope ``schema`` (name), ``v`` (version),
+``sender``, ``seq`` and ``t`` (physics sim time of the newest input used), plus the fields of
+its schema. numpy arrays travel as a msgpack extension (code 1) wrapping
+``[dtype, shape, bytes]``. Decoding is strict: an unknown schema or version, a missing or
+extra field, a wrong type, a wrong shape, a non-finite number or an oversized payload raises
+:class:`MessageError` with a message naming the field; nothing else escapes the decoder.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
+
+import msgpack
+import numpy as np
+
+MAX_PAYLOAD_BYTES = 4 * 1024 * 1024  # a full float32 pyramid of 256x128 is 128 kB
+MAX_ARRAY_ELEMENTS = 1 << 20
+MAX_STRING = 256
+MAX_JSON_ITEMS = 4096
+ARRAY_EXT = 1
+_ALLOWED_DTYPES = {"<f4", "<f8", "|u1", "<i2", "<i4", "<i8", "|i1", "|b1"}
+
+
+class MessageError(ValueError):
+    """A payload that does not decode to a valid message of the expected schema."""
+
+
+# --- field specifications -----------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Num:
+    """A finite float within [lo, hi]."""
+
+    lo: float = -math.inf
+    hi: float = math.inf
+
+
+@dataclass(frozen=True)
+class Int:
+    """An integer within [lo, hi]."""
+
+    lo: int = -(2**62)
+    hi: int = 2**62
+
+
+@dataclass(frozen=True)
+class Str:
+    """A short string, optionally one of a fixed set."""
+
+    choices: tuple[str, ...] | None = None
+    max_len: int = MAX_STRING
+
+
+@dataclass(frozen=True)
+class Bool:
+    """A boolean."""
+
+
+@dataclass(frozen=True)
+class Array:
+    """A numpy array: dtype kind, shape pattern (None = any length), element bounds."""
+
+    dtype: str
+    shape: tuple[int | None, ...]
+    finite: bool = True
+    max_elements: int = MAX_ARRAY_ELEMENTS
+
+
+@dataclass(frozen=True)
+class Json:
+    """A nested map/list of str, int, finite float, bool, None (stats, config, summaries)."""
+
+    max_items: int = MAX_JSON_ITEMS
+
+
+def spec(kind: Any, **kwargs) -> Any:
+    """A dataclass field carrying its wire specification in metadata."""
+    return field(metadata={"spec": kind}, **kwargs)
+
+
+# --- the message base ------------------------------------------------------------------
+
+
+@dataclass(kw_only=True)
+class Message:
+    """Envelope shared by every schema: sender, sequence number, sim time t (s)."""
+
+    SCHEMA: ClassVar[str] = ""
+    VERSION: ClassVar[int] = 1
+
+    sender: str = spec(Str(), default="")
+    seq: int = spec(Int(0), default=0)
+    t: float = spec(Num(), default=0.0)
+
+    def fields(self) -> dict[str, Any]:
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+
+
+REGISTRY: dict[str, type[Message]] = {}
+
+
+def schema(cls: type[Message]) -> type[Message]:
+    """Class decorator: register a message schema under its SCHEMA name."""
+    if not cls.SCHEMA or cls.SCHEMA in REGISTRY:
+        raise TypeError(f"schema name missing or duplicated: {cls.SCHEMA!r}")
+    REGISTRY[cls.SCHEMA] = cls
+    return cls
+
+
+# --- schemas -------------------------------------------------------------------------
+
+
+@schema
+@dataclass(kw_only=True)
+class PhysicsState(Message):
+    """Level 0 world state at sim time t (world metres, m/s)."""
+
+    SCHEMA: ClassVar[str] = "physics.state"
+    ball: np.ndarray = spec(Array("f8", (4,)))  # x, y, vx, vy
+    player: np.ndarray = spec(Array("f8", (4,)))  # x, y, vx, vy
+    opponent: np.ndarray = spec(Array("f8", (4,)))  # x, y, vx, vy
+    score_player: int = spec(Int(0))
+    score_opponent: int = spec(Int(0))
+    serve: int = spec(Int(0))  # serve (rally) number, from 1
+    rally_hits: int = spec(Int(0))  # player hits in the current rally
+    in_play: bool = spec(Bool())
+    cmd_t: float = spec(Num())  # t stamp of the paddle command in force (-1: none)
+    cmd_fresh: bool = spec(Bool())  # False when the command timed out (treated as zero)
+
+
+EVENT_KINDS = ("serve", "hit", "wall", "point", "timeout")
+SIDES = ("player", "opponent", "none")
+
+
+@schema
+@dataclass(kw_only=True)
+class PhysicsEvent(Message):
+    """A discrete game event: serve, hit (by side), wall, point (won by side), timeout."""
+
+    SCHEMA: ClassVar[str] = "physics.event"
+    kind: str = spec(Str(EVENT_KINDS))
+    side: str = spec(Str(SIDES))
+    serve: int = spec(Int(0))
+    score_player: int = spec(Int(0))
+    score_opponent: int = spec(Int(0))
+    ball: np.ndarray = spec(Array("f8", (4,)))
+
+
+@schema
+@dataclass(kw_only=True)
+class PaddleCmd(Message):
+    """Player paddle velocity command (m/s); physics clips it to the speed limit."""
+
+    SCHEMA: ClassVar[str] = "physics.cmd.paddle"
+    vy: float = spec(Num(-100.0, 100.0))
+    vx: float = spec(Num(-100.0, 100.0), default=0.0)
+
+
+@schema
+@dataclass(kw_only=True)
+class EyeCmd(Message):
+    """Eye velocity command (normalised units / s) and acuity h in 1..5."""
+
+    SCHEMA: ClassVar[str] = "camera.cmd.eye"
+    vx: float = spec(Num(-1000.0, 1000.0))
+    vy: float = spec(Num(-1000.0, 1000.0))
+    acuity: int = spec(Int(1, 5))
+
+
+@schema
+@dataclass(kw_only=True)
+class Fovea(Message):
+    """Foveal sample: triplets (H, V, D) of levels k = acuity..5 under the eye e.
+
+    ``cells`` rows are (k, row, col); ``coeffs`` rows the matching triplets. ``frame_t`` is
+    the sim time of the frame the sample was taken from.
+    """
+
+    SCHEMA: ClassVar[str] = "camera.fovea"
+    eye: np.ndarray = spec(Array("f8", (2,)))
+    eye_velocity: np.ndarray = spec(Array("f8", (2,)))
+    acuity: int = spec(Int(1, 5))
+    cells: np.ndarray = spec(Array("i2", (None, 3), max_elements=15))
+    coeffs: np.ndarray = spec(Array("f4", (None, 3), max_elements=15))
+    frame_t: float = spec(Num())
+
+
+@schema
+@dataclass(kw_only=True)
+class Frame(Message):
+    """A grey camera frame (uint8, 128 x 256) for monitoring and recording."""
+
+    SCHEMA: ClassVar[str] = "camera.frame"
+    image: np.ndarray = spec(Array("u1", (128, 256)))
+    eye: np.ndarray = spec(Array("f8", (2,)))
+    acuity: int = spec(Int(1, 5))
+
+
+@schema
+@dataclass(kw_only=True)
+class Pyramid(Message):
+    """The Haar pyramid of one frame: approximation cA5 and details (3, rows_k, cols_k)."""
+
+    SCHEMA: ClassVar[str] = "camera.pyramid"
+    approx: np.ndarray = spec(Array("f4", (4, 8)))
+    detail1: np.ndarray = spec(Array("f4", (3, 64, 128)))
+    detail2: np.ndarray = spec(Array("f4", (3, 32, 64)))
+    detail3: np.ndarray = spec(Array("f4", (3, 16, 32)))
+    detail4: np.ndarray = spec(Array("f4", (3, 8, 16)))
+    detail5: np.ndarray = spec(Array("f4", (3, 4, 8)))
+
+
+@schema
+@dataclass(kw_only=True)
+class Stats(Message):
+    """A service's health: loop rate, per-topic counters and latencies, extra figures."""
+
+    SCHEMA: ClassVar[str] = "service.stats"
+    service: str = spec(Str())
+    rate_hz: float = spec(Num(0.0))
+    uptime_s: float = spec(Num(0.0))
+    topics: dict = spec(Json())
+    extra: dict = spec(Json())
+
+
+@schema
+@dataclass(kw_only=True)
+class Info(Message):
+    """A free-form reply (a service's config, a summary) as a JSON-like map."""
+
+    SCHEMA: ClassVar[str] = "service.info"
+    body: dict = spec(Json())
+
+
+# --- codec -----------------------------------------------------------------------------
+
+
+def _pack_default(obj: Any) -> Any:
+    if isinstance(obj, np.ndarray):
+        arr = np.ascontiguousarray(obj)
+        body = msgpack.packb([arr.dtype.str, list(arr.shape), arr.tobytes()])
+        return msgpack.ExtType(ARRAY_EXT, body)
+    if isinstance(obj, np.generic):
+        return obj.item()
+    raise TypeError(f"cannot encode {type(obj).__name__}")
+
+
+def encode(msg: Message) -> bytes:
+    """msgpack bytes of a message: envelope + fields, arrays as extension 1."""
+    validate(msg)
+    body = {"schema": msg.SCHEMA, "v": msg.VERSION, **msg.fields()}
+    return msgpack.packb(body, default=_pack_default, use_bin_type=True)
+
+
+def _unpack_array(code: int, data: bytes) -> np.ndarray:
+    if code != ARRAY_EXT:
+        raise MessageError(f"unknown msgpack extension type {code}")
+    try:
+        dtype, shape, raw = msgpack.unpackb(data, raw=False)
+    except (ValueError, TypeError, msgpack.UnpackException) as exc:
+        raise MessageError(f"malformed array: {exc}") from None
+    if dtype not in _ALLOWED_DTYPES:
+        raise MessageError(f"array dtype {dtype!r} not allowed")
+    if not isinstance(shape, list) or not all(isinstance(n, int) and n >= 0 for n in shape):
+        raise MessageError("array shape must be a list of non-negative ints")
+    if len(shape) > 4 or math.prod(shape) > MAX_ARRAY_ELEMENTS:
+        raise MessageError(f"array shape {shape} too large")
+    if not isinstance(raw, bytes) or len(raw) != math.prod(shape) * np.dtype(dtype).itemsize:
+        raise MessageError("array byte count does not match dtype and shape")
+    return np.frombuffer(raw, dtype=dtype).reshape(shape)
+
+
+def decode(payload: bytes, expected: type[Message] | None = None) -> Message:
+    """Decode and validate a payload; raise MessageError on anything wrong.
+
+    With ``expected`` the schema name must match it; otherwise any registered schema.
+    """
+    if not isinstance(payload, bytes | bytearray | memoryview):
+        raise MessageError("payload must be bytes")
+    if len(payload) > MAX_PAYLOAD_BYTES:
+        raise MessageError(f"payload of {len(payload)} bytes exceeds {MAX_PAYLOAD_BYTES}")
+    try:
+        body = msgpack.unpackb(
+            payload, raw=False, ext_hook=_unpack_array, strict_map_key=True, max_buffer_size=0
+        )
+    except MessageError:
+        raise
+    except Exception as exc:  # msgpack raises many types on garbage; all mean "bad bytes"
+        raise MessageError(f"not msgpack: {type(exc).__name__}: {exc}") from None
+    if not isinstance(body, dict):
+        raise MessageError("payload is not a map")
+    name, version = body.pop("schema", None), body.pop("v", None)
+    cls = REGISTRY.get(name) if isinstance(name, str) else None
+    if cls is None:
+        raise MessageError(f"unknown schema {name!r}")
+    if expected is not None and cls is not expected:
+        raise MessageError(f"expected schema {expected.SCHEMA!r}, got {name!r}")
+    if version != cls.VERSION:
+        raise MessageError(f"{name}: version {version!r} not supported (want {cls.VERSION})")
+    names = {f.name for f in dataclasses.fields(cls)}
+    extra = set(body) - names
+    if extra:
+        raise MessageError(f"{name}: unknown fields {sorted(map(str, extra))}")
+    missing = {f.name for f in dataclasses.fields(cls) if f.name not in body}
+    defaults = {
+        f.name
+        for f in dataclasses.fields(cls)
+        if f.default is not dataclasses.MISSING or f.default_factory is not dataclasses.MISSING
+    }
+    if missing - defaults:
+        raise MessageError(f"{name}: missing fields {sorted(missing - defaults)}")
+    msg = cls(**body)
+    validate(msg)
+    return msg
+
+
+# --- validation ------------------------------------------------------------------------
+
+
+def validate(msg: Message) -> None:
+    """Check every field of msg against its spec; raise MessageError naming the field."""
+    for f in dataclasses.fields(msg):
+        _check(f"{msg.SCHEMA}.{f.name}", f.metadata["spec"], getattr(msg, f.name))
+
+
+def _check(where: str, kind: Any, value: Any) -> None:
+    if isinstance(kind, Num):
+        if isinstance(value, bool) or not isinstance(value, int | float | np.floating):
+            raise MessageError(f"{where}: expected a number, got {type(value).__name__}")
+        if not math.isfinite(value) or not kind.lo <= value <= kind.hi:
+            raise MessageError(f"{where}: {value!r} not finite in [{kind.lo}, {kind.hi}]")
+    elif isinstance(kind, Int):
+        if isinstance(value, bool) or not isinstance(value, int | np.integer):
+            raise MessageError(f"{where}: expected an integer, got {type(value).__name__}")
+        if not kind.lo <= value <= kind.hi:
+            raise MessageError(f"{where}: {value} outside [{kind.lo}, {kind.hi}]")
+    elif isinstance(kind, Bool):
+        if not isinstance(value, bool | np.bool_):
+            raise MessageError(f"{where}: expected a boolean, got {type(value).__name__}")
+    elif isinstance(kind, Str):
+        if not isinstance(value, str) or len(value) > kind.max_len:
+            raise MessageError(f"{where}: expected a string of at most {kind.max_len} chars")
+        if kind.choices is not None and value not in kind.choices:
+            raise MessageError(f"{where}: {value!r} not one of {kind.choices}")
+    elif isinstance(kind, Array):
+        _check_array(where, kind, value)
+    elif isinstance(kind, Json):
+        _check_json(where, value, [kind.max_items], depth=0)
+    else:  # pragma: no cover - a programming error in a schema
+        raise TypeError(f"{where}: unknown spec {kind!r}")
+
+
+def _check_array(where: str, kind: Array, value: Any) -> None:
+    if not isinstance(value, np.ndarray):
+        raise MessageError(f"{where}: expected an array, got {type(value).__name__}")
+    want = np.dtype(kind.dtype)
+    if (value.dtype.kind, value.dtype.itemsize) != (want.kind, want.itemsize):
+        raise MessageError(f"{where}: dtype {value.dtype} != {want}")
+    if value.ndim != len(kind.shape) or any(
+        want is not None and got != want for got, want in zip(value.shape, kind.shape, strict=True)
+    ):
+        raise MessageError(f"{where}: shape {value.shape} does not match {kind.shape}")
+    if value.size > kind.max_elements:
+        raise MessageError(f"{where}: {value.size} elements exceed {kind.max_elements}")
+    if kind.finite and value.dtype.kind == "f" and not np.isfinite(value).all():
+        raise MessageError(f"{where}: contains NaN or infinity")
+
+
+def _check_json(where: str, value: Any, budget: list[int], depth: int) -> None:
+    budget[0] -= 1
+    if budget[0] < 0 or depth > 8:
+        raise MessageError(f"{where}: nested value too large or too deep")
+    if value is None or isinstance(value, bool | int | str):
+        if isinstance(value, str) and len(value) > 4 * MAX_STRING:
+            raise MessageError(f"{where}: string too long")
+        return
+    if isinstance(value, float):
+        if not math.isfinite(value):
+            raise MessageError(f"{where}: contains NaN or infinity")
+        return
+    if isinstance(value, list | tuple):
+        for i, item in enumerate(value):
+            _check_json(f"{where}[{i}]", item, budget, depth + 1)
+        return
+    if isinstance(value, dict):
+        for key, item in value.items():
+            if not isinstance(key, str):
+                raise MessageError(f"{where}: map keys must be strings")
+            _check_json(f"{where}.{key}", item, budget, depth + 1)
+        return
+    raise MessageError(f"{where}: {type(value).__name__} not allowed")
+
+
+def to_jsonable(msg: Message) -> dict[str, Any]:
+    """A JSON-ready dict of a message (arrays as nested lists), for `aifpong echo --json`."""
+    out: dict[str, Any] = {"schema": msg.SCHEMA, "v": msg.VERSION}
+    for name, value in msg.fields().items():
+        out[name] = value.tolist() if isinstance(value, np.ndarray) else value
+    return out
