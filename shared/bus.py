@@ -252,10 +252,9 @@ class Bus:
 
     def close(self) -> None:
         for entity in reversed(self._declared):
-            try:
+            # Already gone with the session means nothing is left to release.
+            with contextlib.suppress(Exception):
                 entity.undeclare()
-            except Exception:  # already gone with the session: nothing left to release
-                pass
         self._declared.clear()
         for pub in self._publishers.values():
             with contextlib.suppress(Exception):
