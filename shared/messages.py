@@ -286,9 +286,7 @@ def decode(payload: bytes, expected: type[Message] | None = None) -> Message:
     if len(payload) > MAX_PAYLOAD_BYTES:
         raise MessageError(f"payload of {len(payload)} bytes exceeds {MAX_PAYLOAD_BYTES}")
     try:
-        body = msgpack.unpackb(
-            payload, raw=False, ext_hook=_unpack_array, strict_map_key=True, max_buffer_size=0
-        )
+        body = msgpack.unpackb(payload, raw=False, ext_hook=_unpack_array, strict_map_key=True)
     except MessageError:
         raise
     except Exception as exc:  # msgpack raises many types on garbage; all mean "bad bytes"

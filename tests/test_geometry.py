@@ -1,0 +1,100 @@
+"""The coordinate module: every conversion pinned, round trips exact."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from shared import geometry as geo
+
+xs = st.floats(-geo.FIELD_HALF_X, geo.FIELD_HALF_X, allow_nan=False)
+ys = st.floats(-geo.FIELD_HALF_Y, geo.FIELD_HALF_Y, allow_nan=False)
+
+
+def test_pyramid_has_10912_cells_and_level_shapes() -> None:
+    assert geo.n_cells() == 10912
+    assert geo.level_shape(1) == (64, 128)
+    assert geo.level_shape(3) == (16, 32)
+    assert geo.level_shape(5) == (4, 8)
+    with pytest.raises(ValueError, match="level"):
+        geo.level_shape(0)
+    with pytest.raises(ValueError, match="level"):
+        geo.level_shape(6)
+
+
+@given(xs, ys)
+def test_world_norm_round_trip(x: float, y: float) -> None:
+    nx, ny = geo.world_to_norm(x, y)
+    assert -1 <= nx <= 1 and -1 <= ny <= 1
+    bx, by = geo.norm_to_world(nx, ny)
+    assert bx == pytest.approx(x, abs=1e-12) and by == pytest.approx(y, abs=1e-12)
+
+
+@given(xs, ys)
+def test_world_pixel_round_trip(x: float, y: float) -> None:
+    row, col = geo.world_to_pixel(x, y)
+    bx, by = geo.pixel_to_world(row, col)
+    assert bx == pytest.approx(x, abs=1e-9) and by == pytest.approx(y, abs=1e-9)
+
+
+def test_pixel_axes_and_signs() -> None:
+    # Column grows with x (player on the left); row 0 is the far wall y = +FIELD_HALF_Y.
+    assert geo.world_to_pixel(-geo.FIELD_HALF_X, geo.FIELD_HALF_Y) == (0.0, 0.0)
+    row, col = geo.world_to_pixel(geo.FIELD_HALF_X, -geo.FIELD_HALF_Y)
+    assert (row, col) == (geo.IMAGE_HEIGHT, geo.IMAGE_WIDTH)
+    row, col = geo.world_to_pixel(0.0, 0.0)
+    assert (row, col) == (geo.IMAGE_HEIGHT / 2, geo.IMAGE_WIDTH / 2)
+    # The bottom-right corner point clips into the last pixel.
+    r, c = geo.world_to_pixel_index(geo.FIELD_HALF_X, -geo.FIELD_HALF_Y)
+    assert (int(r), int(c)) == (geo.IMAGE_HEIGHT - 1, geo.IMAGE_WIDTH - 1)
+
+
+@given(st.integers(0, geo.IMAGE_HEIGHT - 1), st.integers(0, geo.IMAGE_WIDTH - 1))
+def test_pixel_centre_lies_in_its_pixel(r: int, c: int) -> None:
+    x, y = geo.pixel_centre_world(r, c)
+    rr, cc = geo.world_to_pixel_index(x, y)
+    assert (int(rr), int(cc)) == (r, c)
+
+
+@given(
+    st.integers(0, geo.IMAGE_HEIGHT - 1),
+    st.integers(0, geo.IMAGE_WIDTH - 1),
+    st.integers(1, geo.N_LEVELS),
+)
+def test_pixel_lies_inside_its_cell_block(r: int, c: int, k: int) -> None:
+    row, col = geo.pixel_to_cell(r, c, k)
+    rows, cols = geo.cell_pixel_block(geo.Cell(k, int(row), int(col)))
+    assert rows.start <= r < rows.stop and cols.start <= c < cols.stop
+    assert rows.stop - rows.start == 2**k
+
+
+@given(st.integers(1, geo.N_LEVELS), st.data())
+def test_cell_centre_maps_back_to_the_cell(k: int, data: st.DataObject) -> None:
+    rows, cols = geo.level_shape(k)
+    cell = geo.Cell(k, data.draw(st.integers(0, rows - 1)), data.draw(st.integers(0, cols - 1)))
+    nx, ny = geo.cell_centre_norm(cell)
+    assert tuple(int(v) for v in geo.norm_to_cell(nx, ny, k)) == (cell.row, cell.col)
+    index = geo.cell_index(cell.row, cell.col, k)
+    assert tuple(int(v) for v in geo.index_to_cell(index, k)) == (cell.row, cell.col)
+    assert np.allclose(geo.grid_centres_norm(k)[index], [nx, ny])
+
+
+def test_foveal_cells_nest_across_levels() -> None:
+    cells = geo.foveal_cells(0.3, -0.6, 1)
+    assert [cell.k for cell in cells] == [1, 2, 3, 4, 5]
+    for finer, coarser in zip(cells, cells[1:], strict=False):
+        assert (finer.row >> 1, finer.col >> 1) == (coarser.row, coarser.col)
+    assert len(geo.foveal_cells(0.3, -0.6, 5)) == 1
+    with pytest.raises(ValueError, match="acuity"):
+        geo.foveal_cells(0.0, 0.0, 6)
+
+
+def test_corners_of_normalised_space_hit_corner_cells() -> None:
+    for k in range(1, geo.N_LEVELS + 1):
+        rows, cols = geo.level_shape(k)
+        assert tuple(map(int, geo.norm_to_cell(-1.0, 1.0, k))) == (0, 0)
+        assert tuple(map(int, geo.norm_to_cell(1.0, -1.0, k))) == (rows - 1, cols - 1)
+        assert tuple(map(int, geo.norm_to_cell(1.0, 1.0, k))) == (0, cols - 1)
+        assert tuple(map(int, geo.norm_to_cell(-1.0, -1.0, k))) == (rows - 1, 0)
