@@ -1,0 +1,169 @@
+"""The bus over a real in-process Zenoh router: delivery, validation, stats, liveliness."""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Iterator
+
+import pytest
+
+from shared.bus import Bus, Node, RateLoop, SimClock, open_session
+from shared.config import Config
+from shared.messages import Info, PaddleCmd, PhysicsEvent, Stats
+from shared.service import Subscription
+
+
+@pytest.fixture
+def buses(cfg: Config, router: str) -> Iterator[tuple[Bus, Bus]]:
+    sessions = [open_session(cfg.bus, connect=[router]) for _ in range(2)]
+    pair = (Bus(sessions[0], "bustest", "alpha"), Bus(sessions[1], "bustest", "beta"))
+    time.sleep(0.3)  # let both clients attach to the router
+    try:
+        yield pair
+    finally:
+        for bus, session in zip(pair, sessions, strict=True):
+            bus.close()
+            session.close()
+
+
+def wait_for(predicate, timeout: float = 3.0) -> bool:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if predicate():
+            return True
+        time.sleep(0.01)
+    return predicate()
+
+
+def test_publish_subscribe_validates_and_counts(buses: tuple[Bus, Bus]) -> None:
+    alpha, beta = buses
+    inbox = beta.subscribe("physics/cmd/paddle", Subscription(PaddleCmd, latest=False))
+    time.sleep(0.2)
+    for i in range(5):
+        alpha.publish("physics/cmd/paddle", PaddleCmd(t=0.01 * i, vy=0.1 * i))
+    alpha.put_raw("physics/cmd/paddle", b"\xc1 not msgpack")
+    alpha.put_raw("physics/cmd/paddle", Info(body={}).__class__.__name__.encode())
+    got: list = []
+    assert wait_for(lambda: got.extend(beta.receive(inbox)) or len(got) >= 5)
+    time.sleep(0.1)
+    got.extend(beta.receive(inbox))
+    assert [msg.seq for msg, _ in got] == [1, 2, 3, 4, 5]
+    assert all(msg.sender == "alpha" for msg, _ in got)
+    stats = beta.stats["physics/cmd/paddle"]
+    assert stats.bad == 2 and stats.count == 7
+    assert stats.latencies_ms and all(0 <= lat < 1000 for lat in stats.latencies_ms)
+
+
+def test_latest_delivery_keeps_only_the_newest_and_counts_drops(buses: tuple[Bus, Bus]) -> None:
+    alpha, beta = buses
+    inbox = beta.subscribe("physics/cmd/paddle", Subscription(PaddleCmd, latest=True))
+    time.sleep(0.2)
+    for i in range(20):
+        alpha.publish("physics/cmd/paddle", PaddleCmd(t=float(i), vy=0.0))
+    assert wait_for(lambda: beta.stats["physics/cmd/paddle"].drops >= 1)
+    time.sleep(0.2)
+    got = beta.receive(inbox)
+    assert len(got) == 1 and got[0][0].t == 19.0
+    assert beta.stats["physics/cmd/paddle"].drops == 19
+
+
+def test_wrong_schema_on_a_topic_is_dropped(buses: tuple[Bus, Bus]) -> None:
+    alpha, beta = buses
+    inbox = beta.subscribe("physics/event", Subscription(PhysicsEvent, latest=False))
+    time.sleep(0.2)
+    alpha.publish("physics/event", PaddleCmd(t=0.0, vy=0.0))
+    assert wait_for(lambda: beta.receive(inbox) == [] and beta.stats["physics/event"].bad == 1)
+
+
+def test_liveliness_and_queryable(buses: tuple[Bus, Bus]) -> None:
+    alpha, beta = buses
+    token = alpha.declare_token()
+    alpha.declare_queryable("alpha/config", lambda: Info(body={"answer": 42}))
+    assert wait_for(lambda: "alpha" in beta.alive())
+    replies = beta.query("alpha/config", Info)
+    assert [reply.body for reply in replies] == [{"answer": 42}]
+    token.undeclare()
+    assert wait_for(lambda: "alpha" not in beta.alive())
+
+
+class EchoCore:
+    """A minimal core: answers every paddle command with one stamped with its t."""
+
+    name = "echo"
+    rate_hz = 200.0
+    subscriptions = {"physics/cmd/paddle": Subscription(PaddleCmd, latest=True)}
+
+    def __init__(self) -> None:
+        self.pending: list[PaddleCmd] = []
+
+    def handle(self, topic: str, msg: PaddleCmd) -> None:
+        self.pending.append(msg)
+
+    def tick(self, t: float) -> list:
+        out = [("echo/out", PaddleCmd(t=msg.t, vy=msg.vy)) for msg in self.pending]
+        self.pending.clear()
+        return out
+
+    def extra_stats(self) -> dict:
+        return {"kind": "echo"}
+
+
+def test_node_runs_a_core_and_publishes_stats(cfg: Config, router: str) -> None:
+    session = open_session(cfg.bus, connect=[router])
+    driver_session = open_session(cfg.bus, connect=[router])
+    bus, driver = Bus(session, "nodetest", "echo"), Bus(driver_session, "nodetest", "driver")
+    node = Node(EchoCore(), bus, stats_period_s=0.2)
+    thread = threading.Thread(target=node.run, daemon=True)
+    try:
+        echoes = driver.subscribe("echo/out", Subscription(PaddleCmd, latest=False))
+        stats = driver.subscribe("echo/stats", Subscription(Stats, latest=True))
+        thread.start()
+        time.sleep(0.3)
+        for i in range(10):
+            driver.publish("physics/cmd/paddle", PaddleCmd(t=float(i), vy=0.5))
+            time.sleep(0.02)
+        got: list = []
+        assert wait_for(lambda: got.extend(driver.receive(echoes)) or len(got) >= 10)
+        assert [msg.t for msg, _ in got] == [float(i) for i in range(10)]
+        latest: list = []
+
+        def counted_all() -> bool:
+            latest.extend(driver.receive(stats))
+            return bool(latest) and latest[-1][0].topics["physics/cmd/paddle"]["count"] >= 10
+
+        assert wait_for(counted_all)
+        report = latest[-1][0]
+        assert report.service == "echo" and report.extra["kind"] == "echo"
+        assert report.topics["echo/out"]["dir"] == "out"
+        assert "echo" in driver.alive()
+    finally:
+        node.stop()
+        thread.join(timeout=2)
+        bus.close()
+        driver.close()
+        session.close()
+        driver_session.close()
+    assert not thread.is_alive()
+
+
+def test_rate_loop_keeps_its_period_without_bursts() -> None:
+    loop = RateLoop(200.0)
+    start = time.monotonic()
+    for _ in range(40):
+        loop.wait()
+    elapsed = time.monotonic() - start
+    assert elapsed >= 40 * loop.period * 0.95
+    time.sleep(0.1)  # a stall of 20 periods must not cause 20 instant iterations
+    before = time.monotonic()
+    loop.wait()
+    loop.wait()
+    assert time.monotonic() - before >= loop.period * 0.9
+
+
+def test_sim_clock_follows_the_newest_input() -> None:
+    clock = SimClock()
+    assert clock.now(10.0) == 0.0
+    clock.observe(5.0, wall=100.0)
+    clock.observe(4.0, wall=101.0)  # an older stamp arriving late does not move time back
+    assert clock.now(100.5) == pytest.approx(5.5)
