@@ -125,8 +125,15 @@ class Inbox:
     samples count as drops. latest=False keeps up to queue_size in order.
     """
 
-    def __init__(self, topic: str, sub: Subscription, stats: TopicStats) -> None:
+    def __init__(
+        self,
+        topic: str,
+        sub: Subscription,
+        stats: TopicStats,
+        wake: threading.Event | None = None,
+    ) -> None:
         self.topic, self.sub, self.stats = topic, sub, stats
+        self._wake = wake if sub.wake else None
         self._items: collections.deque = collections.deque(
             maxlen=1 if sub.latest else sub.queue_size
         )
@@ -136,6 +143,8 @@ class Inbox:
         if len(self._items) == self._items.maxlen:
             self.stats.drops += 1
         self._items.append((sample.payload.to_bytes(), time.time(), sample.timestamp))
+        if self._wake is not None:
+            self._wake.set()
 
     def drain(self) -> list[tuple[bytes, float, Any]]:
         out = []
@@ -144,6 +153,25 @@ class Inbox:
                 out.append(self._items.popleft())
             except IndexError:
                 return out
+
+
+class Tap(Inbox):
+    """An inbox for tools on any key expression (wildcards too): echo, hz, monitors.
+
+    It keeps each sample's key relative to the prefix with the raw payload and decodes
+    nothing, so the tool sees every schema, and garbage too, and decides what to do with it.
+    Items are (key, payload, receive wall time, publisher timestamp).
+    """
+
+    def __init__(self, topic: str, prefix: str, stats: TopicStats, queue_size: int) -> None:
+        super().__init__(topic, Subscription(Message, latest=False, queue_size=queue_size), stats)
+        self._strip = len(prefix) + 1
+
+    def on_sample(self, sample: zenoh.Sample) -> None:
+        if len(self._items) == self._items.maxlen:
+            self.stats.drops += 1
+        key = str(sample.key_expr)[self._strip :]
+        self._items.append((key, sample.payload.to_bytes(), time.time(), sample.timestamp))
 
 
 # --- the bus --------------------------------------------------------------------------
@@ -187,11 +215,21 @@ class Bus:
         """Put raw bytes (tools: replay, fuzzing)."""
         self.session.put(self.key(topic), payload)
 
-    def subscribe(self, topic: str, sub: Subscription) -> Inbox:
-        inbox = Inbox(topic, sub, self.stats[topic])
+    def subscribe(
+        self, topic: str, sub: Subscription, wake: threading.Event | None = None
+    ) -> Inbox:
+        """Declare a subscriber on <prefix>/<topic>; ``wake`` is set on each arrival
+        when the subscription asks for it."""
+        inbox = Inbox(topic, sub, self.stats[topic], wake)
         self._declared.append(self.session.declare_subscriber(self.key(topic), inbox.on_sample))
         self._inboxes.append(inbox)
         return inbox
+
+    def tap(self, topic: str, queue_size: int = 65536) -> Tap:
+        """Raw keyed samples of <prefix>/<topic> (wildcards allowed), for tools."""
+        tap = Tap(topic, self.prefix, self.stats[topic], queue_size)
+        self._declared.append(self.session.declare_subscriber(self.key(topic), tap.on_sample))
+        return tap
 
     def receive(self, inbox: Inbox) -> list[tuple[Message, float]]:
         """Decode what arrived on an inbox: (message, receive wall time), bad ones counted."""
@@ -248,7 +286,8 @@ class Bus:
         for reply in self.session.liveliness().get(self.key("alive/**"), timeout=1.0):
             if reply.ok is not None:
                 names.append(str(reply.ok.key_expr).rsplit("/", 1)[-1])
-        return sorted(names)
+        # A client sees its own token twice (locally and through the router).
+        return sorted(set(names))
 
     def close(self) -> None:
         for entity in reversed(self._declared):
@@ -266,28 +305,32 @@ class Bus:
 
 
 class RateLoop:
-    """Calls a function at a fixed period on the monotonic clock; counts overruns.
+    """Paces a loop at a fixed period on the monotonic clock; counts overruns.
 
     A late iteration is not repeated to catch up: the next deadline moves on, so a slow
-    step never snowballs into a burst.
+    step never snowballs into a burst. With a wake event, an arrival ends the wait early
+    (a reactive tick) without moving the periodic deadline.
     """
 
     def __init__(self, rate_hz: float) -> None:
         self.period = 1.0 / rate_hz
         self.overruns = 0
         self.iterations = 0
-        self._next = time.monotonic()
+        self._next = time.monotonic() + self.period
 
-    def wait(self) -> None:
-        self._next += self.period
+    def wait(self, wake: threading.Event | None = None) -> None:
+        self.iterations += 1
         delay = self._next - time.monotonic()
         if delay > 0:
-            time.sleep(delay)
-        else:
+            if wake is None:
+                time.sleep(delay)
+            elif wake.wait(delay):
+                wake.clear()
+                return
+        elif delay < -self.period:
             self.overruns += 1
-            if delay < -self.period:
-                self._next = time.monotonic()
-        self.iterations += 1
+            self._next = time.monotonic()
+        self._next += self.period
 
 
 class SimClock:
@@ -328,7 +371,10 @@ class Node:
         self.loop = RateLoop(core.rate_hz)
         self.stop_event = threading.Event()
         self.started = time.time()
-        self._inboxes = [bus.subscribe(topic, sub) for topic, sub in core.subscriptions.items()]
+        self.wake = threading.Event()
+        self._inboxes = [
+            bus.subscribe(topic, sub, self.wake) for topic, sub in core.subscriptions.items()
+        ]
         self._sent_at: collections.OrderedDict[float, float] = collections.OrderedDict()
         self.loop_latencies_ms: collections.deque = collections.deque(maxlen=LATENCY_WINDOW)
         self._last_stats = time.monotonic()
@@ -344,8 +390,8 @@ class Node:
                 self.core.handle(inbox.topic, msg)
         t = time.time() - self.started if self.own_clock else self.clock.now()
         for topic, msg in self.core.tick(t):
+            self._remember_sent(msg.t)  # before the put: the loop time includes it
             self.bus.publish(topic, msg)
-            self._remember_sent(msg.t)
         now = time.monotonic()
         if now - self._last_stats >= self.stats_period_s:
             self._last_stats = now
@@ -397,7 +443,7 @@ class Node:
             self.step()
             if end is not None and time.monotonic() >= end:
                 break
-            self.loop.wait()
+            self.loop.wait(self.wake)
 
     def stop(self) -> None:
         self.stop_event.set()

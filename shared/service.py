@@ -29,6 +29,7 @@ class Subscription:
     schema: type[Message]
     latest: bool = True  # True: only the newest since the last tick; False: every message
     queue_size: int = 1024  # bound for latest=False; overflow is dropped and counted
+    wake: bool = False  # True: an arrival wakes the loop to tick at once (reactive cores)
 
 
 Output = tuple[str, Message]
