@@ -1,0 +1,330 @@
+"""`aifpong up`: a router in this process, every service as a supervised child, a monitor.
+
+Each service runs as ``python -m aifpong.cli run NAME --connect <router>`` with this run's
+--config/--set, in its own session (process group), so the whole group can be signalled
+and nothing is left behind; children also ask the kernel to SIGTERM them if this
+supervisor dies. A child that exits is restarted after a delay that doubles from
+up.restart_backoff_s to up.restart_backoff_max_s (reset once a child has run longer than
+the maximum). Stopping sends SIGTERM to every group, then SIGKILL after a grace period.
+
+The run ends on SIGINT/SIGTERM or after --duration seconds counted from the moment every
+service is alive; a JSON summary (score, hit rate, per-service rate/restarts/liveliness,
+CPU use in cores) then goes to stdout, which carries nothing else without the monitor.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import logging
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Any
+
+import psutil
+from rich.console import Console
+from rich.live import Live
+
+from aifpong.cli import SUPERVISOR_ENV, UsageError, known_services
+from aifpong.monitor import Watcher, console_width, render
+from shared.bus import Bus, open_router
+from shared.config import Config
+
+log = logging.getLogger("aifpong.up")
+
+TICK_S = 0.1  # supervision period: how soon a dead child is noticed
+STOP_GRACE_S = 5.0  # SIGTERM to SIGKILL
+ALIVE_PERIOD_S = 0.5  # liveliness queries while waiting and without a monitor
+
+
+@dataclass
+class Child:
+    """One supervised service: its command, its current process and its history."""
+
+    name: str
+    argv: list[str]
+    backoff_s: float
+    proc: subprocess.Popen | None = None
+    started: float = 0.0
+    restarts: int = 0
+    restart_at: float | None = None
+    exit_codes: list[int] = field(default_factory=list)
+    log_file: IO[bytes] | None = None
+
+    @property
+    def running(self) -> bool:
+        return self.proc is not None and self.proc.poll() is None
+
+    def note(self, now: float) -> str:
+        if self.running:
+            return f"pid {self.proc.pid}, {self.restarts} restarts"
+        if self.restart_at is not None:
+            last = self.exit_codes[-1] if self.exit_codes else "?"
+            return f"exit {last}; restart in {max(self.restart_at - now, 0):.1f}s"
+        return "stopped"
+
+
+def _signal_group(proc: subprocess.Popen, signum: int) -> None:
+    """Signal a child's whole process group (its leader is the child itself)."""
+    with contextlib.suppress(ProcessLookupError, PermissionError):
+        os.killpg(proc.pid, signum)
+
+
+class Supervisor:
+    """Starts, restarts and stops the service processes."""
+
+    def __init__(self, cfg: Config, children: list[Child], log_dir: Path | None) -> None:
+        self.cfg, self.children, self.log_dir = cfg, children, log_dir
+        self.grace_s = STOP_GRACE_S
+        self.force = threading.Event()  # a second ^C: no grace period
+
+    def spawn(self, child: Child) -> None:
+        out: Any = sys.stderr  # children must never write to our stdout (the JSON summary)
+        if self.log_dir is not None:
+            if child.log_file is None:
+                child.log_file = open(self.log_dir / f"{child.name}.log", "ab")  # noqa: SIM115
+            out = child.log_file
+        env = {**os.environ, SUPERVISOR_ENV: str(os.getpid()), "PYTHONUNBUFFERED": "1"}
+        child.proc = subprocess.Popen(
+            child.argv, stdin=subprocess.DEVNULL, stdout=out, stderr=out, env=env,
+            start_new_session=True,
+        )  # fmt: skip
+        child.started, child.restart_at = time.monotonic(), None
+        log.info("started %s (pid %d)", child.name, child.proc.pid)
+
+    def supervise(self, now: float) -> None:
+        """Notice exits, schedule restarts with backoff, and carry out the due ones."""
+        up = self.cfg.up
+        for child in self.children:
+            if child.running:
+                continue
+            if child.restart_at is None:
+                code = child.proc.returncode if child.proc is not None else -1
+                _signal_group(child.proc, signal.SIGKILL)  # whatever it left in its group
+                child.exit_codes.append(code)
+                if now - child.started > up.restart_backoff_max_s:
+                    child.backoff_s = up.restart_backoff_s  # it had been healthy: start over
+                child.restart_at = now + child.backoff_s
+                log.warning(
+                    "%s exited with %s; restarting in %.2f s", child.name, code, child.backoff_s
+                )
+                child.backoff_s = min(2 * child.backoff_s, up.restart_backoff_max_s)
+            elif now >= child.restart_at:
+                child.restarts += 1
+                self.spawn(child)
+
+    def stop_all(self) -> None:
+        """SIGTERM every group, wait for the grace period, SIGKILL what is left; reap all."""
+        procs = [c.proc for c in self.children if c.proc is not None]
+        for proc in procs:
+            if proc.poll() is None:
+                _signal_group(proc, signal.SIGTERM)
+        deadline = time.monotonic() + self.grace_s
+        while any(p.poll() is None for p in procs) and time.monotonic() < deadline:
+            if self.force.wait(0.05):
+                break
+        for proc in procs:
+            # Also the groups of leaders that did exit: a grandchild may linger there.
+            _signal_group(proc, signal.SIGKILL)
+            proc.wait()
+        for child in self.children:
+            if child.log_file is not None:
+                child.log_file.close()
+
+    def notes(self) -> dict[str, str]:
+        now = time.monotonic()
+        return {c.name: c.note(now) for c in self.children}
+
+
+# --- the command -----------------------------------------------------------------------
+
+
+def _connectable(endpoint: str) -> str:
+    """Where a child connects for a listen endpoint (a wildcard host means loopback)."""
+    for wildcard in ("0.0.0.0", "[::]"):
+        endpoint = endpoint.replace(f"/{wildcard}:", "/127.0.0.1:")
+    return endpoint
+
+
+def _service_names(args: argparse.Namespace, cfg: Config) -> list[str]:
+    names = [n.strip() for n in args.services.split(",")] if args.services else cfg.up.services
+    names = [n for n in names if n]
+    known = known_services()
+    unknown = [n for n in names if n not in known]
+    if unknown or not names:
+        raise UsageError(
+            f"unknown service(s) {', '.join(unknown) or '(none given)'}; "
+            f"known services: {', '.join(known) or '(none yet)'}"
+        )
+    return list(dict.fromkeys(names))
+
+
+def _child_argv(args: argparse.Namespace, name: str, connect: list[str]) -> list[str]:
+    argv = [sys.executable, "-m", "aifpong.cli"]
+    if args.config:
+        argv += ["--config", str(Path(args.config).resolve())]
+    for text in args.overrides:
+        argv += ["--set", text]
+    if args.log_level:
+        argv += ["--log-level", args.log_level]
+    argv += ["run", name]
+    for endpoint in connect:
+        argv += ["--connect", endpoint]
+    return argv
+
+
+def _cpu_seconds() -> float:
+    """CPU seconds of this process plus all its reaped children (dead or restarted ones too)."""
+    t = psutil.Process().cpu_times()
+    return t.user + t.system + t.children_user + t.children_system
+
+
+class Run:
+    """One `up` run: the router, the supervisor, the watcher and the optional display."""
+
+    def __init__(self, args: argparse.Namespace, cfg: Config) -> None:
+        self.args, self.cfg = args, cfg
+        self.names = _service_names(args, cfg)
+        self.listen = args.listen or list(cfg.bus.router_listen)
+        connect = [_connectable(ep) for ep in self.listen]
+        self.log_dir = self._log_dir()
+        children = [
+            Child(name, _child_argv(args, name, connect), cfg.up.restart_backoff_s)
+            for name in self.names
+        ]
+        self.supervisor = Supervisor(cfg, children, self.log_dir)
+        self.stop = threading.Event()
+        self.live: Live | None = None
+        self._next_refresh = 0.0
+
+    def _log_dir(self) -> Path | None:
+        if self.args.log_dir:
+            path = Path(self.args.log_dir)
+            path.mkdir(parents=True, exist_ok=True)
+            return path
+        if not self.args.no_monitor:  # logs would tear the live table apart
+            return Path(tempfile.mkdtemp(prefix="aifpong-up-"))
+        return None
+
+    def _on_signal(self, *_: object) -> None:
+        if self.stop.is_set():
+            self.supervisor.force.set()
+        self.stop.set()
+
+    def tick(self, watcher: Watcher) -> None:
+        """Supervise; refresh liveliness, stats and the display when due."""
+        now = time.monotonic()
+        self.supervisor.supervise(now)
+        if now < self._next_refresh:
+            return
+        period = ALIVE_PERIOD_S if self.live is None else 1.0 / self.cfg.up.monitor_rate_hz
+        self._next_refresh = now + period
+        state = watcher.poll()
+        if self.live is not None:
+            self.live.update(render(state.snapshot(), self.supervisor.notes()), refresh=True)
+
+    def wait_alive(self, watcher: Watcher) -> list[str]:
+        """Supervise until every token is present; the names still missing at the timeout."""
+        deadline = time.monotonic() + self.cfg.up.start_timeout_s
+        missing = list(self.names)
+        while not self.stop.is_set() and time.monotonic() < deadline:
+            self.tick(watcher)
+            alive = {n for n, v in watcher.state.services.items() if v.alive}
+            missing = [n for n in self.names if n not in alive]
+            if not missing:
+                return []
+            self.stop.wait(TICK_S)
+        return [] if self.stop.is_set() else missing
+
+    def execute(self) -> dict[str, Any]:
+        started, cpu0 = time.monotonic(), _cpu_seconds()
+        for signum in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(signum, self._on_signal)
+        router = open_router(self.cfg.bus, listen=self.listen)
+        bus = Bus(router, self.cfg.bus.prefix, "up")
+        summary: dict[str, Any] = {}
+        try:
+            watcher = Watcher(bus, self.cfg.bus.stats_period_s, tuple(self.names))
+            log.info("router on %s; starting %s", ", ".join(self.listen), ", ".join(self.names))
+            if self.log_dir is not None:
+                log.info("service logs in %s", self.log_dir)
+            for child in self.supervisor.children:
+                self.supervisor.spawn(child)
+            with self._display():
+                summary = self._supervise(watcher)
+            watcher.poll()
+            summary.update(self._services(watcher))
+        finally:
+            self.supervisor.stop_all()
+            bus.close()
+            router.close()
+        wall = time.monotonic() - started
+        cpu = _cpu_seconds() - cpu0
+        summary.update(wall_s=wall, cpu_seconds=cpu, cpu_cores=cpu / wall if wall > 0 else 0.0)
+        return summary
+
+    def _supervise(self, watcher: Watcher) -> dict[str, Any]:
+        missing = self.wait_alive(watcher)
+        if missing:
+            error = f"not alive after {self.cfg.up.start_timeout_s:g} s: {', '.join(missing)}"
+            log.error(error)
+            return {"ok": False, "error": error, "duration_s": 0.0}
+        log.info("all services alive")
+        run_start = time.monotonic()
+        end = None if self.args.duration is None else run_start + self.args.duration
+        while not self.stop.is_set() and (end is None or time.monotonic() < end):
+            self.tick(watcher)
+            self.stop.wait(TICK_S)
+        return {"ok": True, "duration_s": time.monotonic() - run_start}
+
+    @contextlib.contextmanager
+    def _display(self):
+        if self.args.no_monitor:
+            yield
+            return
+        console = Console(file=sys.stdout, width=console_width())
+        with Live(console=console, auto_refresh=False) as live:
+            self.live = live
+            try:
+                yield
+            finally:
+                self.live = None
+
+    def _services(self, watcher: Watcher) -> dict[str, Any]:
+        snapshot = watcher.state.snapshot()
+        game = snapshot["game"]
+        services = {}
+        for child in self.supervisor.children:
+            view = snapshot["services"].get(child.name, {})
+            services[child.name] = {
+                "alive": bool(view.get("alive")) and child.running,
+                "rate_hz": view.get("rate_hz"),
+                "restarts": child.restarts,
+                "exit_codes": list(child.exit_codes),
+                "pid": child.proc.pid if child.proc is not None else None,
+            }
+        return {
+            "score": game.get("score"),
+            "hit_rate": game.get("hit_rate"),
+            "hits": game.get("hits"),
+            "misses": game.get("misses"),
+            "services": services,
+            "prefix": self.cfg.bus.prefix,
+            "router": self.listen,
+            "log_dir": None if self.log_dir is None else str(self.log_dir),
+        }
+
+
+def run(args: argparse.Namespace, cfg: Config) -> int:
+    """`aifpong up`: run, then print the JSON summary; exit 1 if the start failed."""
+    summary = Run(args, cfg).execute()
+    print(json.dumps(summary), flush=True)
+    return 0 if summary.get("ok") else 1

@@ -1,0 +1,40 @@
+# aif-pong in containers: a zenohd router and one container per service.
+#   docker compose -f docker/compose.yaml up --build
+# Watch from the host:  aifpong monitor --connect tcp/127.0.0.1:7447
+name: aifpong
+
+x-service: &service
+  image: aifpong:latest
+  build:
+    context: ..
+    dockerfile: docker/Dockerfile
+  environment:
+    MUJOCO_GL: egl
+  depends_on:
+    - router
+  restart: unless-stopped
+  init: true
+
+services:
+  router:
+    # Keep the tag in step with eclipse-zenoh in pyproject.toml (same protocol version).
+    image: eclipse/zenoh:1.10.2
+    command: ["--config", "/etc/zenoh/router.json5"]
+    volumes:
+      - ../configs/zenoh/router.json5:/etc/zenoh/router.json5:ro
+    ports:
+      - "7447:7447/tcp"
+    restart: unless-stopped
+    init: true
+
+  physics:
+    <<: *service
+    command: ["run", "physics", "--connect", "tcp/router:7447"]
+
+  camera:
+    <<: *service
+    command: ["run", "camera", "--connect", "tcp/router:7447"]
+
+  baseline:
+    <<: *service
+    command: ["run", "baseline", "--connect", "tcp/router:7447"]
