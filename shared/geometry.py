@@ -21,6 +21,7 @@ Nothing else in the project converts between these frames.
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import numpy as np
@@ -165,6 +166,22 @@ def foveal_cells(nx: float, ny: float, acuity: int) -> list[Cell]:
         row, col = norm_to_cell(nx, ny, k)
         cells.append(Cell(k, int(row), int(col)))
     return cells
+
+
+def foveal_cell_array(nx: float, ny: float, acuity: int) -> np.ndarray:
+    """foveal_cells(nx, ny, acuity) as an int16 array of rows (k, row, col), finest first.
+
+    The same cells by the same floating-point operations (norm_to_world, world_to_pixel,
+    floor, clip, >> k), done on Python scalars: a few microseconds instead of ~90, since the
+    camera takes a foveal sample at every eye tick (250 Hz).
+    """
+    if not 1 <= int(acuity) <= N_LEVELS:
+        raise ValueError(f"acuity h must lie in 1..{N_LEVELS}, got {acuity}")
+    x, y = float(nx) * FIELD_HALF_X, float(ny) * FIELD_HALF_Y
+    r = min(max(math.floor((FIELD_HALF_Y - y) / METRES_PER_PIXEL), 0), IMAGE_HEIGHT - 1)
+    c = min(max(math.floor((x + FIELD_HALF_X) / METRES_PER_PIXEL), 0), IMAGE_WIDTH - 1)
+    rows = [(k, r >> k, c >> k) for k in range(int(acuity), N_LEVELS + 1)]
+    return np.array(rows, dtype=np.int16)
 
 
 # --- flattened grid index of one level -------------------------------------------------
