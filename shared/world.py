@@ -31,9 +31,12 @@ Z = 0.05  # height of the ball's and paddles' centres above the table
 # Segmentation classes (the vision models' z): index = class id.
 CLASSES = ("background", "ball", "player", "opponent")
 
-# Contact: direct stiffness, zero damping (solref < 0) keeps collisions near-elastic at a
-# 2 ms step; positive time constants dissipate almost all of the ball's energy.
-CONTACT = 'solref="-20000 0" solimp="0.99 0.99 0.001" condim="1" margin="0"'
+# Contact: direct stiffness and damping (solref < 0) keep collisions near-elastic at a 2 ms
+# step; positive time constants dissipate almost all of the ball's energy. Zero damping gains
+# about 0.3 % per bounce from the discrete integration; a damping of 2 1/s brings the normal
+# restitution to about 0.98 (wall and paddle, still or moving; tests/test_physics.py measures
+# it). Steps much above 2 ms make this stiffness erratic (about +-5 % at 4 ms).
+CONTACT = 'solref="-20000 -2" solimp="0.99 0.99 0.001" condim="1" margin="0"'
 
 
 @dataclass(frozen=True)

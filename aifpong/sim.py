@@ -1,0 +1,361 @@
+"""The lockstep runner: every core in one process under a deterministic scheduler.
+
+The same cores that run as Zenoh nodes run here in sim time, which makes evaluation fast
+and reproducible (DESIGN.md section 5). The scheduler mirrors the bus:
+
+- each core ticks at its own rate, at sim times k / rate_hz (k = 0, 1, ...); at each
+  scheduler time the cores that are due tick in the order they were given, so whatever an
+  earlier core publishes reaches a later one in the same instant, and an earlier one at its
+  next tick (physics first makes it the time source: every other core sees the state of
+  "now");
+- a core with a ``wake`` subscription also ticks at the first scheduler time after a message
+  arrives on it (the node's reactive tick), without moving its periodic schedule;
+- outputs are stamped (sender, sequence) and encoded with the wire codec; each subscriber
+  decodes its own copy when it is delivered, just before its tick. ``latest`` inboxes keep
+  only the newest payload (older ones count as drops), queues keep every payload in order up
+  to their bound.
+
+``aifpong sim`` plays a baseline agent against the world for a number of serves and reports
+hits, misses and the score; the same seed gives the same result.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import dataclasses
+import json
+import sys
+import time
+from collections.abc import Callable, Sequence
+from typing import Any
+
+from shared.config import Config, ConfigError, load_config
+from shared.messages import Message, MessageError, decode, encode
+from shared.service import Core, Stamper, Subscription
+
+# Relative tolerance for "this core is due now": due times are k / rate, computed exactly
+# once each, but two cores' grids may meet at times that differ in the last bits.
+DUE_TOLERANCE = 1e-9
+# Slack added to the longest possible rally when bounding a run's sim time.
+RALLY_SLACK_S = 5.0
+SEED_MAX = 2**31 - 1
+
+
+# --- the scheduler --------------------------------------------------------------------------
+
+
+class Inbox:
+    """Payloads waiting for one core on one topic, kept as the subscription says."""
+
+    def __init__(self, topic: str, sub: Subscription) -> None:
+        self.topic, self.sub = topic, sub
+        self.items: collections.deque[bytes] = collections.deque(
+            maxlen=1 if sub.latest else sub.queue_size
+        )
+        self.drops = 0
+
+    def put(self, payload: bytes) -> None:
+        if len(self.items) == self.items.maxlen:
+            self.drops += 1  # latest: superseded; queue: overflow, the oldest is lost
+        self.items.append(payload)
+
+
+@dataclasses.dataclass
+class TopicCounts:
+    """What the scheduler moved on one topic."""
+
+    published: int = 0
+    delivered: int = 0
+    bad: int = 0
+
+
+class Lockstep:
+    """Deterministic scheduler of cores in sim time (see the module docstring)."""
+
+    def __init__(
+        self, cores: Sequence[Core], taps: Sequence[Callable[[str, Message], None]] = ()
+    ) -> None:
+        self.cores = list(cores)
+        if len({c.name for c in self.cores}) != len(self.cores):
+            raise ValueError("core names must be unique")
+        self.taps = list(taps)
+        self.t = 0.0
+        self.ticks = [0] * len(self.cores)  # periodic ticks done: next due = ticks / rate
+        self.stampers = [Stamper(c.name) for c in self.cores]
+        self.inboxes: list[list[Inbox]] = []
+        self.routes: dict[str, list[Inbox]] = collections.defaultdict(list)
+        self.counts: dict[str, TopicCounts] = collections.defaultdict(TopicCounts)
+        for core in self.cores:
+            mine = [Inbox(topic, sub) for topic, sub in core.subscriptions.items()]
+            self.inboxes.append(mine)
+            for inbox in mine:
+                self.routes[inbox.topic].append(inbox)
+
+    def due(self, index: int) -> float:
+        """Sim time of core ``index``'s next periodic tick: k / rate_hz."""
+        return self.ticks[index] / self.cores[index].rate_hz
+
+    def next_time(self) -> float:
+        return min(self.due(i) for i in range(len(self.cores)))
+
+    def step(self) -> float:
+        """Run one scheduler instant: every due (or woken) core delivers, ticks, publishes."""
+        t = self.next_time()
+        limit = t + DUE_TOLERANCE * max(1.0, abs(t))
+        for i, core in enumerate(self.cores):
+            due = self.due(i) <= limit
+            if not (due or self._woken(i)):
+                continue
+            self._deliver(i)
+            outputs = core.tick(t)
+            if due:
+                self.ticks[i] += 1
+            for topic, msg in outputs:
+                self.publish(i, topic, msg)
+        self.t = t
+        return t
+
+    def run(self, until: Callable[[], bool], t_max: float) -> float:
+        """Step until ``until()`` holds (checked after every instant) or t passes t_max."""
+        while not until() and self.t < t_max:
+            self.step()
+        return self.t
+
+    def publish(self, index: int, topic: str, msg: Message) -> None:
+        """Stamp and encode an output; queue the payload for every subscriber of topic."""
+        msg = self.stampers[index].stamp(topic, msg)
+        payload = encode(msg)
+        self.counts[topic].published += 1
+        for tap in self.taps:
+            tap(topic, msg)
+        for inbox in self.routes.get(topic, ()):
+            inbox.put(payload)
+
+    def _woken(self, index: int) -> bool:
+        return any(inbox.sub.wake and inbox.items for inbox in self.inboxes[index])
+
+    def _deliver(self, index: int) -> None:
+        """Decode and hand over what waits for core ``index``, subscription by subscription."""
+        core = self.cores[index]
+        for inbox in self.inboxes[index]:
+            counts = self.counts[inbox.topic]
+            while inbox.items:
+                payload = inbox.items.popleft()
+                try:
+                    msg = decode(payload, inbox.sub.schema)
+                except MessageError:
+                    counts.bad += 1
+                    continue
+                counts.delivered += 1
+                core.handle(inbox.topic, msg)
+
+    def drops(self) -> dict[str, int]:
+        """Payloads superseded or overflowed, per (core, topic)."""
+        return {
+            f"{core.name}:{inbox.topic}": inbox.drops
+            for core, mine in zip(self.cores, self.inboxes, strict=True)
+            for inbox in mine
+        }
+
+
+# --- a match between the world and a baseline --------------------------------------------
+
+
+def with_seed(cfg: Config, seed: int) -> Config:
+    """cfg with physics.seed = seed and baseline.seed = seed + 1 (mod 2^31)."""
+    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed <= SEED_MAX:
+        raise ConfigError(f"seed {seed!r} must be an integer in [0, {SEED_MAX}]")
+    return dataclasses.replace(
+        cfg,
+        physics=dataclasses.replace(cfg.physics, seed=seed),
+        baseline=dataclasses.replace(cfg.baseline, seed=(seed + 1) % (SEED_MAX + 1)),
+    )
+
+
+def simulate(
+    cfg: Config, agent: str, serves: int, seed: int, progress: bool = False
+) -> dict[str, Any]:
+    """Play ``serves`` complete rallies of a baseline agent against the world.
+
+    Returns hits (player returns), misses (balls past the player's goal line), hit_rate =
+    hits / (hits + misses) (None without either), the score, mean player hits per rally,
+    timeouts, sim and wall seconds. Same seed, same result (wall_seconds apart).
+    """
+    from services.baseline.core import BaselineCore
+    from services.physics.core import PhysicsCore
+
+    if serves < 1:
+        raise ValueError("serves must be at least 1")
+    cfg = with_seed(cfg, seed)
+    physics = PhysicsCore(cfg)
+    baseline = BaselineCore(cfg, agent)
+    sched = Lockstep([physics, baseline])
+    p = cfg.physics
+    t_max = serves * (p.rally_timeout_s + p.serve_delay_s + RALLY_SLACK_S)
+    start = time.perf_counter()
+    with _Progress(progress, serves) as advance:
+        while physics.rallies_done < serves and sched.t < t_max:
+            sched.step()
+            advance(physics.rallies_done)
+    wall = time.perf_counter() - start
+    return _summary(physics, agent, seed, serves, wall, sched)
+
+
+def _summary(
+    physics: Any, agent: str, seed: int, serves: int, wall: float, sched: Lockstep
+) -> dict[str, Any]:
+    stats = physics.extra_stats()
+    done = physics.rallies_done
+    return {
+        "agent": agent,
+        "seed": seed,
+        "serves": done,
+        "serves_asked": serves,
+        "hits": stats["hits"],
+        "misses": stats["misses"],
+        "hit_rate": stats["hit_rate"],
+        "score": {"player": stats["score"][0], "opponent": stats["score"][1]},
+        "mean_hits_per_rally": stats["hits"] / done if done else None,
+        "timeouts": stats["timeouts"],
+        "opponent_hits": stats["opponent_hits"],
+        "opponent_misses": stats["opponent_misses"],
+        "sim_seconds": physics.time,
+        "steps": physics.step_count,
+        "messages": sum(c.published for c in sched.counts.values()),
+        "wall_seconds": wall,
+    }
+
+
+class _Progress:
+    """A rich progress bar of completed serves on stderr (or nothing)."""
+
+    def __init__(self, enabled: bool, total: int) -> None:
+        self.enabled, self.total = enabled, total
+        self._bar: Any = None
+        self._task: Any = None
+        self._shown = -1
+
+    def __enter__(self) -> Callable[[int], None]:
+        if self.enabled:
+            from rich.console import Console
+            from rich.progress import Progress
+
+            self._bar = Progress(console=Console(stderr=True), transient=True)
+            self._bar.start()
+            self._task = self._bar.add_task("serves", total=self.total)
+        return self.advance
+
+    def advance(self, done: int) -> None:
+        if self._bar is not None and done != self._shown:
+            self._shown = done
+            self._bar.update(self._task, completed=done)
+
+    def __exit__(self, *exc: object) -> None:
+        if self._bar is not None:
+            self._bar.stop()
+
+
+# --- command line ----------------------------------------------------------------------------
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of `aifpong sim` (--config/--set only if the caller has not added its own)."""
+    from services.baseline.core import AGENTS
+
+    parser.add_argument(
+        "--agent", choices=AGENTS, default=None, help="baseline player (default: baseline.agent)"
+    )
+    parser.add_argument("--serves", type=_positive_int, default=200, help="rallies to play")
+    parser.add_argument("--seed", type=int, default=0, help="physics seed (baseline: seed + 1)")
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+    present = parser._option_string_actions  # argparse has no public "has option" query
+    if "--config" not in present:
+        parser.add_argument("--config", metavar="FILE", help="TOML laid over the defaults")
+    if "--set" not in present:
+        parser.add_argument(
+            "--set",
+            dest="overrides",
+            action="append",
+            default=[],
+            metavar="KEY=VALUE",
+            help="override one config key, e.g. physics.paddle_speed=1.2; repeatable",
+        )
+    parser.add_argument(
+        "--progress",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="progress bar on stderr (default: when stderr is a terminal)",
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    """`aifpong sim`: play, then print the summary (JSON or a table); 2 on config errors."""
+    try:
+        cfg = _config_of(args)
+        seed = args.seed
+        with_seed(cfg, seed)  # refuse a bad seed before anything runs
+    except ConfigError as exc:
+        print(f"aifpong sim: {exc}", file=sys.stderr)
+        return 2
+    agent = args.agent or cfg.baseline.agent
+    progress = sys.stderr.isatty() if args.progress is None else args.progress
+    result = simulate(cfg, agent, args.serves, seed, progress=progress)
+    if args.json:
+        print(json.dumps(result))
+    else:
+        _print_table(result)
+    return 0
+
+
+def _config_of(args: argparse.Namespace) -> Config:
+    """The CLI's validated config when it made one, else from --config/--set."""
+    cfg = getattr(args, "cfg", None)
+    if isinstance(cfg, Config):
+        return cfg
+    return load_config(getattr(args, "config", None), getattr(args, "overrides", None) or [])
+
+
+def _print_table(result: dict[str, Any]) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title=f"aifpong sim: {result['agent']}, seed {result['seed']}")
+    table.add_column("figure")
+    table.add_column("value", justify="right")
+    rate = result["hit_rate"]
+    rows = [
+        ("serves", str(result["serves"])),
+        ("hits", str(result["hits"])),
+        ("misses", str(result["misses"])),
+        ("hit rate", "-" if rate is None else f"{rate:.1%}"),
+        (
+            "score (player : opponent)",
+            f"{result['score']['player']} : {result['score']['opponent']}",
+        ),
+        ("mean hits per rally", f"{result['mean_hits_per_rally'] or 0.0:.2f}"),
+        ("timeouts", str(result["timeouts"])),
+        ("sim seconds", f"{result['sim_seconds']:.1f}"),
+        ("wall seconds", f"{result['wall_seconds']:.2f}"),
+    ]
+    for name, value in rows:
+        table.add_row(name, value)
+    Console().print(table)
+
+
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{text} is not a positive integer")
+    return value
+
+
+def main(argv: list[str] | None = None) -> int:
+    """`python -m aifpong.sim ...`: the same as `aifpong sim ...`."""
+    parser = argparse.ArgumentParser(prog="aifpong sim", description=__doc__.splitlines()[0])
+    add_arguments(parser)
+    return run(parser.parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

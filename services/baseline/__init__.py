@@ -1,0 +1,1 @@
+"""Baseline players (random, tracker, intercept): a pure core and its Zenoh node."""

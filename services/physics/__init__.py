@@ -1,0 +1,1 @@
+"""Level 0, the world: MuJoCo Pong (core) and its Zenoh node."""

@@ -1,0 +1,202 @@
+"""The lockstep runner: scheduler semantics, determinism, real matches and the calibration."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from typing import Any
+
+import pytest
+
+from aifpong import sim
+from aifpong.sim import Lockstep, simulate
+from shared.messages import Message, PaddleCmd
+from shared.service import Subscription
+
+# --- scheduler semantics, on small fake cores (cores are a protocol) --------------------------
+
+
+class Talker:
+    """Publishes PaddleCmd(vy = k / 1000) on 'chat' at its k-th tick."""
+
+    subscriptions: dict[str, Subscription] = {}
+
+    def __init__(self, name: str = "talker", rate_hz: float = 100.0) -> None:
+        self.name, self.rate_hz = name, rate_hz
+        self.k = 0
+        self.ticks: list[float] = []
+
+    def handle(self, topic: str, msg: Message) -> None:  # pragma: no cover - no inputs
+        raise AssertionError("the talker subscribes to nothing")
+
+    def tick(self, t: float) -> list[tuple[str, Message]]:
+        self.ticks.append(t)
+        self.k += 1
+        return [("chat", PaddleCmd(t=t, vy=self.k / 1000))]
+
+    def extra_stats(self) -> dict[str, Any]:
+        return {}
+
+
+class Listener:
+    """Records what it was handed before each tick: [(tick t, [(vy, seq, sender, t), ...])]."""
+
+    def __init__(self, name: str, rate_hz: float, latest: bool, wake: bool = False) -> None:
+        self.name, self.rate_hz = name, rate_hz
+        self.subscriptions = {"chat": Subscription(PaddleCmd, latest=latest, wake=wake)}
+        self.pending: list[tuple[float, int, str, float]] = []
+        self.log: list[tuple[float, list]] = []
+
+    def handle(self, topic: str, msg: Message) -> None:
+        assert topic == "chat" and isinstance(msg, PaddleCmd)
+        self.pending.append((msg.vy, msg.seq, msg.sender, msg.t))
+
+    def tick(self, t: float) -> list[tuple[str, Message]]:
+        self.log.append((t, self.pending))
+        self.pending = []
+        return []
+
+    def extra_stats(self) -> dict[str, Any]:
+        return {}
+
+
+def test_latest_gets_the_newest_and_queue_gets_all_in_order():
+    talker = Talker()
+    newest = Listener("newest", 25.0, latest=True)
+    every = Listener("every", 25.0, latest=False)
+    sched = Lockstep([talker, newest, every])
+    sched.run(lambda: False, t_max=0.2)
+    assert len(talker.ticks) == 21  # t = 0, 0.01, ..., 0.2
+    # At t = 0.04 the talker ticked 5 times (k = 1..5); the listeners last ticked at t = 0.
+    t, got = newest.log[1]
+    assert t == pytest.approx(0.04)
+    assert got == [(0.005, 5, "talker", pytest.approx(0.04))]  # the newest, from this instant
+    t, got = every.log[1]
+    assert [m[0] for m in got] == [0.002, 0.003, 0.004, 0.005]  # every one since, in order
+    assert [m[1] for m in got] == [2, 3, 4, 5]  # stamped sequence numbers
+    assert sched.drops()["newest:chat"] == 21 - 6  # 6 ticks took one each; the rest superseded
+    assert sched.drops()["every:chat"] == 0
+    assert sched.counts["chat"].published == 21
+
+
+def test_a_core_before_the_publisher_sees_the_previous_instant():
+    early = Listener("early", 100.0, latest=True)
+    talker = Talker()
+    sched = Lockstep([early, talker])
+    for _ in range(3):
+        sched.step()
+    assert [got for _, got in early.log] == [
+        [],
+        [(0.001, 1, "talker", 0.0)],
+        [(0.002, 2, "talker", pytest.approx(0.01))],
+    ]
+
+
+def test_cores_tick_at_their_own_rates_and_wake_on_arrival():
+    talker = Talker(rate_hz=10.0)
+    slow = Listener("slow", 2.0, latest=True)
+    woken = Listener("woken", 1.0, latest=True, wake=True)
+    sched = Lockstep([talker, slow, woken])
+    sched.run(lambda: sched.t >= 1.0 - 1e-12, t_max=10.0)
+    assert [t for t, _ in slow.log] == pytest.approx([0.0, 0.5, 1.0])
+    # woken ticks at t = 0 (due) and at each talker instant (a message arrived).
+    assert len(woken.log) == 11 and all(len(got) == 1 for _, got in woken.log)
+    assert sched.ticks[2] == 2  # its own schedule (t = 0, 1) was not moved by the wakes
+
+
+def test_core_names_must_be_unique():
+    with pytest.raises(ValueError):
+        Lockstep([Talker(), Talker()])
+
+
+# --- real matches ----------------------------------------------------------------------------
+
+KEYS = {
+    "hits",
+    "misses",
+    "hit_rate",
+    "score",
+    "mean_hits_per_rally",
+    "serves",
+    "sim_seconds",
+    "wall_seconds",
+    "timeouts",
+}
+
+
+def without_wall(result: dict) -> dict:
+    return {k: v for k, v in result.items() if k != "wall_seconds"}
+
+
+def test_same_seed_same_result(cfg):
+    a = simulate(cfg, "random", serves=6, seed=3)
+    b = simulate(cfg, "random", serves=6, seed=3)
+    assert without_wall(a) == without_wall(b)
+    c = simulate(cfg, "random", serves=6, seed=4)
+    assert without_wall(c) != without_wall(a)
+
+
+@pytest.mark.parametrize("agent", ["random", "tracker", "intercept"])
+def test_short_run_reports_sane_figures(cfg, agent):
+    result = simulate(cfg, agent, serves=10, seed=0)
+    assert set(result) >= KEYS
+    assert result["serves"] == 10
+    score = result["score"]
+    assert score["player"] + score["opponent"] + result["timeouts"] == 10
+    assert result["misses"] == score["opponent"]
+    attempts = result["hits"] + result["misses"]
+    assert attempts >= 1 and result["hit_rate"] == pytest.approx(result["hits"] / attempts)
+    assert result["mean_hits_per_rally"] == pytest.approx(result["hits"] / 10)
+    assert 10 * cfg.physics.serve_delay_s < result["sim_seconds"] < 10 * 20.0
+    assert result["wall_seconds"] > 0
+
+
+def test_calibration_on_200_serves(cfg):
+    """The defaults' yardsticks on the same 200 serves (seed 0); about 50 s on one core."""
+    rates = {agent: simulate(cfg, agent, 200, seed=0)["hit_rate"] for agent in sim_agents()}
+    assert rates["random"] < 0.30, rates
+    assert 0.75 <= rates["tracker"] <= 0.92, rates
+    assert rates["intercept"] >= 0.97, rates
+
+
+def sim_agents() -> tuple[str, ...]:
+    from services.baseline.core import AGENTS
+
+    return AGENTS
+
+
+# --- the command line --------------------------------------------------------------------------
+
+
+def test_cli_prints_one_json_object(capsys):
+    code = sim.main(["--agent", "tracker", "--serves", "3", "--seed", "2", "--json"])
+    assert code == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["agent"] == "tracker" and result["seed"] == 2 and result["serves"] == 3
+
+
+def test_cli_table_and_overrides(capsys):
+    code = sim.main(["--serves", "2", "--set", "baseline.agent=random", "--no-progress"])
+    assert code == 0
+    out = capsys.readouterr().out
+    assert "random" in out and "hit rate" in out
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [["--set", "physics.paddle_speed=-1"], ["--set", "physics.nonsense=1"], ["--seed", "-5"]],
+)
+def test_cli_config_errors_exit_2(capsys, argv):
+    assert sim.main(["--serves", "1", *argv]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("aifpong sim: ") and ("config key" in err or "seed" in err)
+
+
+def test_add_arguments_leaves_the_callers_config_options_alone():
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--config", dest="sub_config")
+    parser.add_argument("--set", dest="sub_set", action="append")
+    sim.add_arguments(parser)  # must not clash with options the CLI already has
+    args = parser.parse_args(["--agent", "intercept", "--set", "a.b=1", "--progress"])
+    assert args.agent == "intercept" and args.sub_set == ["a.b=1"] and args.progress
+    assert args.serves == 200 and args.seed == 0 and not args.json
