@@ -17,6 +17,7 @@ from pathlib import Path
 
 import psutil
 import pytest
+from conftest import free_port  # tests/ is on sys.path (rootdir conftest)
 
 from aifpong import cli
 from aifpong.monitor import GameTally, MonitorState, game_from_stats
@@ -396,3 +397,31 @@ def _with_marker(marker: str) -> list[int]:
         if marker in cmdline and proc.info["status"] != psutil.STATUS_ZOMBIE:
             found.append(proc.info["pid"])
     return found
+
+
+def test_router_carries_messages_and_stops_cleanly_on_sigterm(
+    cfg: Config, spawned: Spawned
+) -> None:
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    proc = spawned.start("router", "--listen", endpoint)
+    wait_line(proc.stderr, "router listening")
+    sessions = [open_session(cfg.bus, connect=[endpoint]) for _ in range(2)]
+    sender, receiver = (Bus(s, cfg.bus.prefix, f"side{i}") for i, s in enumerate(sessions))
+    try:
+        tap = receiver.tap("tools/ping")
+        time.sleep(0.5)
+        sender.publish("tools/ping", Info(body={"n": 1}))
+        deadline = time.monotonic() + 5
+        items = []
+        while not items and time.monotonic() < deadline:
+            items = tap.drain()
+            time.sleep(0.02)
+        assert [key for key, *_ in items] == ["tools/ping"]
+    finally:
+        for bus, session in zip((sender, receiver), sessions, strict=True):
+            bus.close()
+            session.close()
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(timeout=10) == 0
+    assert "router closed" in proc.stderr.read()

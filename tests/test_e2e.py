@@ -1,0 +1,262 @@
+"""End to end: the real services as subprocesses over a real router, and `aifpong up`.
+
+Every child runs in its own session and its whole process group is killed when the test
+ends, whatever happened; the `up` tests also check that `up` itself left nothing behind.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections import Counter
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import psutil
+import pytest
+from conftest import free_port  # tests/ is on sys.path (rootdir conftest)
+
+from shared.bus import Bus, open_session
+from shared.config import Config
+from shared.messages import MessageError, PhysicsState, Stats, decode
+from shared.service import Subscription
+
+pytestmark = pytest.mark.e2e
+
+ROOT = Path(__file__).resolve().parent.parent
+SERVICES = ("physics", "camera", "baseline")
+START_TIMEOUT_S = 60.0
+MEASURE_S = 10.0
+# A slow opponent misses now and then, so the score moves within the measured window.
+GAME = ["--set", "opponent.speed=0.35"]
+
+
+class Children:
+    """Subprocesses in their own sessions; their process groups are killed at the end."""
+
+    def __init__(self) -> None:
+        self.procs: list[subprocess.Popen] = []
+
+    def start(self, *args: str, stdout: Any = subprocess.DEVNULL) -> subprocess.Popen:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "aifpong.cli", *args],
+            cwd=ROOT,
+            stdin=subprocess.DEVNULL,
+            stdout=stdout,
+            stderr=subprocess.PIPE,
+            start_new_session=True,
+        )
+        self.procs.append(proc)
+        return proc
+
+    def close(self) -> None:
+        for proc in self.procs:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(proc.pid, signal.SIGTERM)
+        deadline = time.monotonic() + 5
+        for proc in self.procs:
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                proc.wait(timeout=max(deadline - time.monotonic(), 0.1))
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(timeout=10)
+
+
+@pytest.fixture
+def children() -> Iterator[Children]:
+    group = Children()
+    try:
+        yield group
+    finally:
+        group.close()
+
+
+@contextlib.contextmanager
+def own_bus(cfg: Config, endpoint: str, retry_s: float = 0.0) -> Iterator[Bus]:
+    """This test's own Bus on a router (retrying while the router comes up)."""
+    deadline = time.monotonic() + retry_s
+    while True:
+        try:
+            session = open_session(cfg.bus, connect=[endpoint])
+            break
+        except Exception:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.2)
+    bus = Bus(session, cfg.bus.prefix, "e2e")
+    try:
+        yield bus
+    finally:
+        bus.close()
+        session.close()
+
+
+def wait_alive(bus: Bus, names: tuple[str, ...], procs: list[subprocess.Popen]) -> None:
+    deadline = time.monotonic() + START_TIMEOUT_S
+    while time.monotonic() < deadline:
+        if set(names) <= set(bus.alive()):
+            return
+        for proc in procs:
+            assert proc.poll() is None, proc.stderr.read().decode()[-3000:]
+        time.sleep(0.2)
+    pytest.fail(f"not alive within {START_TIMEOUT_S} s: {set(names) - set(bus.alive())}")
+
+
+def leftovers(marker: str) -> list[str]:
+    """Live processes (not zombies) whose command line holds ``marker``."""
+    found = []
+    for proc in psutil.process_iter(["pid", "cmdline", "status"]):
+        cmdline = " ".join(proc.info["cmdline"] or [])
+        if marker in cmdline and proc.info["status"] != psutil.STATUS_ZOMBIE:
+            found.append(f"{proc.info['pid']}: {cmdline}")
+    return found
+
+
+# --- the services over a router --------------------------------------------------------
+
+
+def test_services_play_over_the_router(cfg: Config, router: str, children: Children) -> None:
+    procs = [children.start(*GAME, "run", name, "--connect", router) for name in SERVICES]
+    with own_bus(cfg, router) as bus:
+        taps = {
+            topic: bus.tap(topic)
+            for topic in ("physics/state", "physics/event", "camera/frame", "camera/fovea")
+        }
+        stats = bus.subscribe("*/stats", Subscription(Stats, latest=False))
+        wait_alive(bus, SERVICES, procs)
+        for tap in taps.values():
+            tap.drain()  # count from here: every service is up
+        start = time.monotonic()
+        got: dict[str, list] = {topic: [] for topic in taps}
+        while time.monotonic() - start < MEASURE_S:
+            time.sleep(0.05)
+            for topic, tap in taps.items():
+                got[topic].extend(tap.drain())
+        elapsed = time.monotonic() - start
+        alive = bus.alive()
+        latest_stats = {msg.service: msg for msg, _ in bus.receive(stats)}
+
+    decoded = {topic: [_decode(item[1]) for item in items] for topic, items in got.items()}
+    for topic, msgs in decoded.items():
+        assert all(m is not None for m in msgs), f"undecodable payloads on {topic}"
+
+    state_rate = len(got["physics/state"]) / elapsed
+    assert abs(state_rate - cfg.physics.state_rate_hz) < 0.15 * cfg.physics.state_rate_hz
+    fovea_rate = len(got["camera/fovea"]) / elapsed
+    assert fovea_rate > 0.5 * cfg.camera.eye_rate_hz
+    frame_rate = len(got["camera/frame"]) / elapsed
+    assert frame_rate > 0.5 * cfg.camera.frame_rate_hz
+
+    events = Counter(m.kind for m in decoded["physics/event"])
+    assert events["serve"] >= 1 and events["hit"] >= 1, events
+    states: list[PhysicsState] = decoded["physics/state"]
+    ts = [s.t for s in states]
+    assert ts == sorted(ts) and ts[-1] - ts[0] > 0.8 * MEASURE_S  # sim time keeps real time
+    first, last = states[0], states[-1]
+    assert (last.score_player + last.score_opponent) > (first.score_player + first.score_opponent)
+    assert events["point"] >= 1, events
+    assert any(s.cmd_fresh for s in states), "physics never saw a fresh baseline command"
+    # Everything downstream carries the physics sim time (design: t travels in every message).
+    assert abs(decoded["camera/fovea"][-1].t - last.t) < 0.5
+
+    assert set(SERVICES) <= set(alive)
+    assert set(SERVICES) <= set(latest_stats)
+    assert latest_stats["physics"].extra["pid"] == procs[0].pid
+
+
+def _decode(payload: bytes):
+    try:
+        return decode(payload)
+    except MessageError:
+        return None
+
+
+# --- aifpong up ------------------------------------------------------------------------
+
+
+def _up_args(port: int, duration: float) -> list[str]:
+    endpoint = f"tcp/127.0.0.1:{port}"
+    return [
+        "--set",
+        f'bus.connect=["{endpoint}"]',
+        *GAME,
+        "up",
+        "--duration",
+        str(duration),
+        "--no-monitor",
+        "--listen",
+        endpoint,
+    ]
+
+
+def _summary(proc: subprocess.Popen, timeout: float) -> tuple[dict[str, Any], str]:
+    out, err = proc.communicate(timeout=timeout)
+    err_text = err.decode(errors="replace")
+    assert proc.returncode == 0, err_text[-3000:]
+    lines = out.decode().splitlines()
+    assert len(lines) == 1, f"stdout is not one JSON line: {out[:500]!r}"
+    return json.loads(lines[0]), err_text
+
+
+def _assert_no_leftovers(port: int) -> None:
+    deadline = time.monotonic() + 5
+    while leftovers(str(port)) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert leftovers(str(port)) == []
+
+
+def test_up_runs_for_its_duration_and_prints_a_summary(children: Children) -> None:
+    port = free_port()
+    proc = children.start(*_up_args(port, 8), stdout=subprocess.PIPE)
+    summary, err = _summary(proc, timeout=START_TIMEOUT_S + 40)
+
+    assert summary["ok"] is True
+    assert 8.0 <= summary["duration_s"] < 9.0
+    assert set(summary["score"]) == {"player", "opponent"}
+    assert summary["score"]["player"] + summary["score"]["opponent"] >= 1  # a point in 8 s
+    assert summary["hits"] >= 1
+    assert 0.0 <= summary["hit_rate"] <= 1.0
+    assert set(summary["services"]) == set(SERVICES)
+    for name, service in summary["services"].items():
+        assert service["alive"] is True, name
+        assert service["restarts"] == 0, (name, err[-2000:])
+        assert service["rate_hz"] > 0, name
+    assert 0.1 < summary["cpu_cores"] <= psutil.cpu_count()
+    assert summary["cpu_seconds"] == pytest.approx(
+        summary["cpu_cores"] * summary["wall_s"], rel=1e-6
+    )
+    _assert_no_leftovers(port)
+    assert leftovers("aifpong.cli run") == []
+
+
+def test_up_restarts_a_killed_service(cfg: Config, children: Children) -> None:
+    port = free_port()
+    proc = children.start(*_up_args(port, 14), stdout=subprocess.PIPE)
+    with own_bus(cfg, f"tcp/127.0.0.1:{port}", retry_s=20) as bus:
+        stats = bus.subscribe("physics/stats", Subscription(Stats, latest=True))
+        deadline = time.monotonic() + START_TIMEOUT_S
+        victim = None
+        while victim is None and time.monotonic() < deadline:
+            assert proc.poll() is None, "up ended before physics reported"
+            for msg, _ in bus.receive(stats):
+                victim = msg.extra["pid"]
+            time.sleep(0.1)
+        assert victim is not None, "no physics stats"
+        kids = {p.pid for p in psutil.Process(proc.pid).children(recursive=True)}
+        assert victim in kids  # the pid physics reports is one of up's children
+        os.kill(victim, signal.SIGKILL)
+        summary, err = _summary(proc, timeout=60)
+
+    physics = summary["services"]["physics"]
+    assert physics["restarts"] >= 1, err[-2000:]
+    assert -signal.SIGKILL in physics["exit_codes"]
+    assert physics["alive"] is True
+    assert physics["pid"] != victim
+    assert summary["services"]["camera"]["restarts"] == 0
+    _assert_no_leftovers(port)
