@@ -205,7 +205,9 @@ def _alive_cell(view: dict[str, Any]) -> Text:
     return Text("alive", style="green")
 
 
-def render(snapshot: dict[str, Any], notes: dict[str, str] | None = None) -> Group:
+def render(
+    snapshot: dict[str, Any], notes: dict[str, str] | None = None, footer: str = ""
+) -> Group:
     """The table of a snapshot; ``notes`` adds a per-service process column (for `up`)."""
     table = Table(expand=False, header_style="bold")
     columns = ["service", "state", "loop Hz", "loop ms p50/p99"]
@@ -227,7 +229,8 @@ def render(snapshot: dict[str, Any], notes: dict[str, str] | None = None) -> Gro
             tail = [(notes or {}).get(name, "") if i == 0 else ""] if notes is not None else []
             table.add_row(*head, *row, *tail, end_section=False)
         table.add_section()
-    return Group(table, Text(_game_line(snapshot)))
+    lines = [Text(_game_line(snapshot))] + ([Text(footer, style="dim")] if footer else [])
+    return Group(table, *lines)
 
 
 def _game_line(snapshot: dict[str, Any]) -> str:

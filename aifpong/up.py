@@ -229,7 +229,10 @@ class Run:
         self._next_refresh = now + period
         state = watcher.poll()
         if self.live is not None:
-            self.live.update(render(state.snapshot(), self.supervisor.notes()), refresh=True)
+            footer = f"service logs: {self.log_dir}   Ctrl-C stops everything"
+            self.live.update(
+                render(state.snapshot(), self.supervisor.notes(), footer), refresh=True
+            )
 
     def wait_alive(self, watcher: Watcher) -> list[str]:
         """Supervise until every token is present; the names still missing at the timeout."""

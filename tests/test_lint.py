@@ -150,7 +150,10 @@ def test_dockerfile_installs_what_ci_installs_and_runs_aifpong() -> None:
 def test_dockerfile_copies_only_what_exists() -> None:
     dockerfile = (DOCKER / "Dockerfile").read_text()
     sources = re.findall(r"^COPY (\S+)", dockerfile, re.M)
-    assert "pyproject.toml" in sources
+    # The packages, and configs/ beside them: the config loader finds default.toml relative
+    # to shared/, which only an editable install keeps (a wheel carries no configs/).
+    assert {"pyproject.toml", "aifpong", "shared", "services", "configs"} <= set(sources)
+    assert re.search(r"^RUN pip install -e \.$", dockerfile, re.M)
     for source in sources:
         assert (ROOT / source).exists(), source
 
