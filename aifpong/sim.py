@@ -11,9 +11,9 @@ and reproducible (DESIGN.md section 5). The scheduler mirrors the bus:
 - a core with a ``wake`` subscription also ticks at the first scheduler time after a message
   arrives on it (the node's reactive tick), without moving its periodic schedule;
 - outputs are stamped (sender, sequence) and encoded with the wire codec; each subscriber
-  decodes its own copy when it is delivered, just before its tick. ``latest`` inboxes keep
-  only the newest payload (older ones count as drops), queues keep every payload in order up
-  to their bound.
+  decodes its own copy when it is delivered, just before its tick (a payload nobody
+  subscribes to is decoded once at once). ``latest`` inboxes keep only the newest payload
+  (older ones count as drops), queues keep every payload in order up to their bound.
 
 ``aifpong sim`` plays a baseline agent against the world for a number of serves and reports
 hits, misses and the score; the same seed gives the same result.
@@ -129,8 +129,18 @@ class Lockstep:
         self.counts[topic].published += 1
         for tap in self.taps:
             tap(topic, msg)
-        for inbox in self.routes.get(topic, ()):
+        inboxes = self.routes.get(topic)
+        if not inboxes:  # nobody listens: decode once anyway, so every message round-trips
+            self._check(topic, payload)
+            return
+        for inbox in inboxes:
             inbox.put(payload)
+
+    def _check(self, topic: str, payload: bytes) -> None:
+        try:
+            decode(payload)
+        except MessageError:
+            self.counts[topic].bad += 1
 
     def _woken(self, index: int) -> bool:
         return any(inbox.sub.wake and inbox.items for inbox in self.inboxes[index])

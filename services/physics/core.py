@@ -145,8 +145,12 @@ class PhysicsCore:
         )
         self._offset = np.zeros(12)
         self._offset[4], self._offset[8] = self.p.player_x, self.p.opponent_x
-        self._zero = np.zeros(1)
         self._ball_v = (dof(lay.ball_x) - nq, dof(lay.ball_y) - nq)
+        # MjData's arrays are views on buffers that live as long as the data: fetch them once
+        # (each attribute access builds a new numpy wrapper, a cost paid every tick).
+        self._qpos, self._qvel, self._ctrl = self.data.qpos, self.data.qvel, self.data.ctrl
+        self._flat = np.zeros(nq + m.nv + 1)  # [qpos, qvel, 0]
+        self._nq, self._nqv = nq, nq + m.nv
 
     def _init_counters(self) -> None:
         self.step_count = 0  # MuJoCo steps done (the benchmark's counter)
@@ -234,8 +238,8 @@ class PhysicsCore:
         )
         ctrl = (self._cmd_vx, self._cmd_vy) if fresh else (0.0, 0.0)
         if ctrl != self._cmd_applied:  # MjData writes cost; commands change less often
-            self.data.ctrl[self.layout.act_player_vx] = ctrl[0]
-            self.data.ctrl[self.layout.act_player_vy] = ctrl[1]
+            self._ctrl[self.layout.act_player_vx] = ctrl[0]
+            self._ctrl[self.layout.act_player_vy] = ctrl[1]
             self._cmd_applied = ctrl
         return fresh
 
@@ -263,7 +267,7 @@ class PhysicsCore:
 
     def _opponent_update(self) -> None:
         """Record the ball, look at it as it was reaction_s ago, steer toward it."""
-        qpos, qvel = self.data.qpos, self.data.qvel
+        qpos, qvel = self._qpos, self._qvel
         lay = self.layout
         self._seen.append((qpos[lay.ball_y], qvel[self._ball_v[0]]))
         seen_y, seen_vx = self._seen[0]
@@ -272,13 +276,14 @@ class PhysicsCore:
             self._aim = float(self._noise_rng.normal(0.0, self.o.noise_m))
         self._approaching = approaching
         vy = opponent_velocity(float(seen_y), self._aim, float(qpos[lay.opponent_y]), self.o)
-        self.data.ctrl[lay.act_opponent_vy] = vy
+        self._ctrl[lay.act_opponent_vy] = vy
 
     def _state_rows(self) -> np.ndarray:
         """(3, 4) rows [x, y, vx, vy] of ball, player, opponent in world coordinates."""
-        d = self.data
-        flat = np.concatenate((d.qpos, d.qvel, self._zero))[self._gather] + self._offset
-        return flat.reshape(3, 4)
+        flat = self._flat
+        flat[: self._nq] = self._qpos
+        flat[self._nq : self._nqv] = self._qvel
+        return (flat[self._gather] + self._offset).reshape(3, 4)
 
     def _state_message(self, rows: np.ndarray, fresh: bool) -> PhysicsState:
         return PhysicsState(
