@@ -99,10 +99,40 @@ class Message:
     t: float = spec(Num(), default=0.0)
 
     def fields(self) -> dict[str, Any]:
-        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        return {name: getattr(self, name) for name, _ in layout(type(self)).specs}
 
 
 REGISTRY: dict[str, type[Message]] = {}
+
+
+@dataclass(frozen=True)
+class Layout:
+    """A schema's fields, computed once per class (the codec is on every hot path)."""
+
+    specs: tuple[tuple[str, Any], ...]  # (field name, wire spec) in declaration order
+    names: frozenset[str]
+    required: frozenset[str]  # fields without a default
+
+
+_LAYOUTS: dict[type, Layout] = {}
+
+
+def layout(cls: type[Message]) -> Layout:
+    """The cached field layout of a schema class."""
+    found = _LAYOUTS.get(cls)
+    if found is None:
+        fields = dataclasses.fields(cls)
+        found = Layout(
+            specs=tuple((f.name, f.metadata["spec"]) for f in fields),
+            names=frozenset(f.name for f in fields),
+            required=frozenset(
+                f.name
+                for f in fields
+                if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
+            ),
+        )
+        _LAYOUTS[cls] = found
+    return found
 
 
 def schema(cls: type[Message]) -> type[Message]:
@@ -301,18 +331,13 @@ def decode(payload: bytes, expected: type[Message] | None = None) -> Message:
         raise MessageError(f"expected schema {expected.SCHEMA!r}, got {name!r}")
     if version != cls.VERSION:
         raise MessageError(f"{name}: version {version!r} not supported (want {cls.VERSION})")
-    names = {f.name for f in dataclasses.fields(cls)}
-    extra = set(body) - names
+    fields = layout(cls)
+    extra = set(body) - fields.names
     if extra:
         raise MessageError(f"{name}: unknown fields {sorted(map(str, extra))}")
-    missing = {f.name for f in dataclasses.fields(cls) if f.name not in body}
-    defaults = {
-        f.name
-        for f in dataclasses.fields(cls)
-        if f.default is not dataclasses.MISSING or f.default_factory is not dataclasses.MISSING
-    }
-    if missing - defaults:
-        raise MessageError(f"{name}: missing fields {sorted(missing - defaults)}")
+    missing = fields.required - set(body)
+    if missing:
+        raise MessageError(f"{name}: missing fields {sorted(missing)}")
     msg = cls(**body)
     validate(msg)
     return msg
@@ -323,8 +348,8 @@ def decode(payload: bytes, expected: type[Message] | None = None) -> Message:
 
 def validate(msg: Message) -> None:
     """Check every field of msg against its spec; raise MessageError naming the field."""
-    for f in dataclasses.fields(msg):
-        _check(f"{msg.SCHEMA}.{f.name}", f.metadata["spec"], getattr(msg, f.name))
+    for name, kind in layout(type(msg)).specs:
+        _check(f"{msg.SCHEMA}.{name}", kind, getattr(msg, name))
 
 
 def _check(where: str, kind: Any, value: Any) -> None:

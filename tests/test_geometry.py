@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 from hypothesis import given
@@ -84,7 +86,7 @@ def test_cell_centre_maps_back_to_the_cell(k: int, data: st.DataObject) -> None:
 def test_foveal_cells_nest_across_levels() -> None:
     cells = geo.foveal_cells(0.3, -0.6, 1)
     assert [cell.k for cell in cells] == [1, 2, 3, 4, 5]
-    for finer, coarser in zip(cells, cells[1:], strict=False):
+    for finer, coarser in itertools.pairwise(cells):
         assert (finer.row >> 1, finer.col >> 1) == (coarser.row, coarser.col)
     assert len(geo.foveal_cells(0.3, -0.6, 5)) == 1
     with pytest.raises(ValueError, match="acuity"):

@@ -234,5 +234,5 @@ def test_huge_valid_looking_array_is_refused_cheaply() -> None:
     body["coeffs"] = msgpack.ExtType(
         m.ARRAY_EXT, msgpack.packb([big.dtype.str, list(big.shape), big.tobytes()])
     )
-    with pytest.raises(m.MessageError, match="exceed|shape"):
+    with pytest.raises(m.MessageError, match=r"exceed|shape"):
         m.decode(_repack(body), m.Fovea)
