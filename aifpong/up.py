@@ -317,6 +317,7 @@ class Run:
         return {
             "score": game.get("score"),
             "hit_rate": game.get("hit_rate"),
+            "physics_realtime_ratio": realtime_ratio(snapshot["services"].get("physics", {})),
             "hits": game.get("hits"),
             "misses": game.get("misses"),
             "services": services,
@@ -324,6 +325,14 @@ class Run:
             "router": self.listen,
             "log_dir": None if self.log_dir is None else str(self.log_dir),
         }
+
+
+def realtime_ratio(physics: dict[str, Any]) -> float | None:
+    """Sim time over wall time of the physics service since it started (1.0 = real time)."""
+    sim_time, uptime = physics.get("extra", {}).get("sim_time"), physics.get("uptime_s")
+    if sim_time is None or not uptime:
+        return None
+    return sim_time / uptime
 
 
 def run(args: argparse.Namespace, cfg: Config) -> int:

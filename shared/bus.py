@@ -325,7 +325,10 @@ class RateLoop:
             if wake is None:
                 time.sleep(delay)
             elif wake.wait(delay):
+                # A reactive tick: the period now bounds the gap between ticks, so a core
+                # woken at its input's rate does not also tick periodically in between.
                 wake.clear()
+                self._next = time.monotonic() + self.period
                 return
         elif delay < -self.period:
             self.overruns += 1

@@ -35,7 +35,6 @@ class BusConfig:
     mode: str = rng(choices=("client", "peer"))
     multicast_scouting: bool = rng()
     stats_period_s: float = rng(0.05, 60.0)
-    liveliness_timeout_s: float = rng(0.1, 120.0)
 
 
 @dataclass(frozen=True)
