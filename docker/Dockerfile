@@ -17,6 +17,7 @@ ENV MUJOCO_GL=egl \
 
 WORKDIR /app
 COPY pyproject.toml ./
+COPY README.md ./
 COPY aifpong ./aifpong
 COPY shared ./shared
 COPY services ./services

@@ -12,6 +12,7 @@ import json
 import re
 import subprocess
 import sys
+import tomllib
 from pathlib import Path
 
 import pytest
@@ -153,6 +154,9 @@ def test_dockerfile_copies_only_what_exists() -> None:
     # The packages, and configs/ beside them: the config loader finds default.toml relative
     # to shared/, which only an editable install keeps (a wheel carries no configs/).
     assert {"pyproject.toml", "aifpong", "shared", "services", "configs"} <= set(sources)
+    # pip reads the readme named in pyproject.toml while installing: it must be copied too.
+    readme = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["readme"]
+    assert readme in sources
     assert re.search(r"^RUN pip install -e \.$", dockerfile, re.M)
     for source in sources:
         assert (ROOT / source).exists(), source
