@@ -65,17 +65,27 @@ def bench_physics_core(cfg: Config, sim_seconds: float) -> float:
 
 
 def bench_camera(cfg: Config, frames: int, samples: int) -> dict[str, float]:
-    """Render ms per frame, wavedec2 ms per frame, foveal sample us per sample."""
+    """Render ms per grey frame (pose set, scene updated, drawn, read back, made grey),
+    wavedec2 ms per frame, foveal sample us per sample."""
+    import mujoco
+
+    from shared import geometry as geo
     from shared import world
     from shared.vision import render, wavelets
 
     model = world.build_model(cfg.physics, cfg.opponent)
+    data = mujoco.MjData(model)
+    layout = world.Layout.of(model)
     renderer = render.FrameRenderer(model)
     rng = np.random.default_rng(0)
+    balls = rng.uniform(-0.9, 0.9, size=(frames, 2)) * [geo.FIELD_HALF_X, geo.FIELD_HALF_Y]
     try:
+        renderer.grey(data)  # the first frame pays for the GL context
         start = time.perf_counter()
-        for _ in range(frames):
-            image = renderer.grey(rng_state(model, rng))
+        for x, y in balls:  # every frame differs: the ball moves
+            data.qpos[layout.ball_x], data.qpos[layout.ball_y] = x, y
+            mujoco.mj_forward(model, data)
+            image = renderer.grey(data)
         render_ms = (time.perf_counter() - start) / frames * 1e3
     finally:
         renderer.close()
@@ -90,21 +100,6 @@ def bench_camera(cfg: Config, frames: int, samples: int) -> dict[str, float]:
         wavelets.foveal_sample(pyr, float(nx), float(ny), int(h))
     fovea_us = (time.perf_counter() - start) / samples * 1e6
     return {"render_ms": render_ms, "wavedec_ms": wavedec_ms, "fovea_sample_us": fovea_us}
-
-
-def rng_state(model: Any, rng: np.random.Generator) -> Any:
-    """An MjData with the ball somewhere random on the table (so every frame differs)."""
-    import mujoco
-
-    from shared import geometry as geo
-    from shared import world
-
-    data = mujoco.MjData(model)
-    layout = world.Layout.of(model)
-    data.qpos[layout.ball_x] = rng.uniform(-geo.FIELD_HALF_X, geo.FIELD_HALF_X) * 0.9
-    data.qpos[layout.ball_y] = rng.uniform(-geo.FIELD_HALF_Y, geo.FIELD_HALF_Y) * 0.9
-    mujoco.mj_forward(model, data)
-    return data
 
 
 def bench_bus_loop(cfg: Config, seconds: float, config_args: list[str]) -> dict[str, Any]:
