@@ -2,13 +2,25 @@
 
 from __future__ import annotations
 
+import contextlib
+import os
+import signal
 import socket
+import subprocess
+import sys
+import time
 from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
 
+import numpy as np
 import pytest
 
 from shared.bus import open_router
 from shared.config import Config, load_config
+from shared.messages import PhysicsState
+
+ROOT = Path(__file__).resolve().parent.parent
 
 
 def free_port() -> int:
@@ -32,3 +44,73 @@ def router(cfg: Config) -> Iterator[str]:
         yield endpoint
     finally:
         session.close()
+
+
+class Children:
+    """`aifpong` subprocesses in their own sessions; their groups are ended at the close
+    (SIGTERM, then SIGKILL after a grace period), whatever the test did."""
+
+    def __init__(self) -> None:
+        self.procs: list[subprocess.Popen] = []
+
+    def start(self, *args: str, stdout: Any = subprocess.DEVNULL, text: bool = False):
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "aifpong.cli", *args],
+            cwd=ROOT,
+            stdin=subprocess.DEVNULL,
+            stdout=stdout,
+            stderr=subprocess.PIPE,
+            text=text,
+            start_new_session=True,
+        )
+        self.procs.append(proc)
+        return proc
+
+    def start_text(self, *args: str) -> subprocess.Popen:
+        """Start with stdout and stderr as text pipes (for tools that print lines)."""
+        return self.start(*args, stdout=subprocess.PIPE, text=True)
+
+    def close(self) -> None:
+        for proc in self.procs:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(proc.pid, signal.SIGTERM)
+        deadline = time.monotonic() + 5
+        for proc in self.procs:
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                proc.wait(timeout=max(deadline - time.monotonic(), 0.1))
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(timeout=10)
+
+
+@pytest.fixture
+def children() -> Iterator[Children]:
+    group = Children()
+    try:
+        yield group
+    finally:
+        group.close()
+
+
+def make_state(
+    t: float,
+    ball: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0),
+    player_y: float = 0.0,
+    opponent_y: float = 0.0,
+) -> PhysicsState:
+    """A PhysicsState at sim time t; ball as (x, y) or (x, y, vx, vy), paddles at rest x."""
+    ball4 = np.zeros(4)
+    ball4[: len(ball)] = ball
+    return PhysicsState(
+        t=t,
+        ball=ball4,
+        player=np.array([-1.3, player_y, 0.0, 0.0]),
+        opponent=np.array([1.3, opponent_y, 0.0, 0.0]),
+        score_player=0,
+        score_opponent=0,
+        serve=1,
+        rally_hits=0,
+        in_play=True,
+        cmd_t=-1.0,
+        cmd_fresh=False,
+    )

@@ -10,6 +10,7 @@ import time
 import mujoco
 import numpy as np
 import pytest
+from conftest import make_state  # tests/ is on sys.path (rootdir conftest)
 
 from services.baseline import node as baseline_node
 from services.baseline.core import (
@@ -32,19 +33,7 @@ H = BALL_HALF_Y  # 0.725: the ball centre's band between the walls
 
 
 def state(ball, player_y=0.0, t=1.25) -> PhysicsState:
-    return PhysicsState(
-        t=t,
-        ball=np.asarray(ball, dtype=np.float64),
-        player=np.array([-1.3, player_y, 0.0, 0.0]),
-        opponent=np.array([1.3, 0.0, 0.0, 0.0]),
-        score_player=0,
-        score_opponent=0,
-        serve=1,
-        rally_hits=0,
-        in_play=True,
-        cmd_t=-1.0,
-        cmd_fresh=False,
-    )
+    return make_state(t, tuple(ball), player_y=player_y)
 
 
 # --- folding and the crossing point -----------------------------------------------------------

@@ -13,6 +13,7 @@ import mujoco
 import numpy as np
 import pytest
 import pywt
+from conftest import make_state  # tests/ is on sys.path (rootdir conftest)
 
 from services.camera import core as cam
 from services.camera.core import CameraCore
@@ -27,19 +28,7 @@ DT = 1.0 / 250.0  # the default eye tick
 
 
 def state(t: float, ball=(0.3, -0.2), player_y=0.1, opponent_y=-0.25) -> PhysicsState:
-    return PhysicsState(
-        t=t,
-        ball=np.array([ball[0], ball[1], 1.0, 0.5]),
-        player=np.array([-1.3, player_y, 0.0, 0.0]),
-        opponent=np.array([1.3, opponent_y, 0.0, 0.0]),
-        score_player=0,
-        score_opponent=0,
-        serve=1,
-        rally_hits=0,
-        in_play=True,
-        cmd_t=-1.0,
-        cmd_fresh=False,
-    )
+    return make_state(t, (ball[0], ball[1], 1.0, 0.5), player_y, opponent_y)
 
 
 def eye_cmd(t: float, vx: float, vy: float, acuity: int = 1) -> EyeCmd:

@@ -4,7 +4,6 @@ router (echo, hz, monitor), plus the supervisor's restart and stop logic on real
 
 from __future__ import annotations
 
-import contextlib
 import json
 import os
 import signal
@@ -17,7 +16,7 @@ from pathlib import Path
 
 import psutil
 import pytest
-from conftest import free_port  # tests/ is on sys.path (rootdir conftest)
+from conftest import Children, free_port  # tests/ is on sys.path (rootdir conftest)
 
 from aifpong import cli
 from aifpong.monitor import GameTally, MonitorState, game_from_stats
@@ -50,40 +49,6 @@ def bus(cfg: Config, router: str) -> Iterator[Bus]:
     finally:
         bus.close()
         session.close()
-
-
-class Spawned:
-    """Subprocesses in their own sessions, their groups killed at the end whatever happens."""
-
-    def __init__(self) -> None:
-        self.procs: list[subprocess.Popen] = []
-
-    def start(self, *args: str) -> subprocess.Popen:
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "aifpong.cli", *args],
-            cwd=ROOT,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-            text=True,
-            start_new_session=True,
-        )
-        self.procs.append(proc)
-        return proc
-
-    def close(self) -> None:
-        for proc in self.procs:
-            with contextlib.suppress(ProcessLookupError):
-                os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait(timeout=10)
-
-
-@pytest.fixture
-def spawned() -> Iterator[Spawned]:
-    group = Spawned()
-    try:
-        yield group
-    finally:
-        group.close()
 
 
 def wait_line(stream, needle: str, timeout: float = 20.0) -> str:
@@ -196,9 +161,9 @@ def test_no_router_is_a_message_not_a_traceback() -> None:
 
 
 def test_echo_prints_valid_messages_and_counts_garbage(
-    router: str, bus: Bus, spawned: Spawned
+    router: str, bus: Bus, children: Children
 ) -> None:
-    proc = spawned.start("echo", "tools/**", "--count", "3", "--json", "--connect", router)
+    proc = children.start_text("echo", "tools/**", "--count", "3", "--json", "--connect", router)
     wait_line(proc.stderr, "subscribed to")
     time.sleep(1.0)  # the subscription travels to the router before the first put
     bus.put_raw("tools/a", b"\xc1 not msgpack")
@@ -221,8 +186,8 @@ def test_echo_prints_valid_messages_and_counts_garbage(
     assert "3 messages, 2 bad" in err
 
 
-def test_hz_measures_a_50_hz_topic(router: str, bus: Bus, spawned: Spawned) -> None:
-    proc = spawned.start("hz", "tools/tick", "--duration", "3", "--json", "--connect", router)
+def test_hz_measures_a_50_hz_topic(router: str, bus: Bus, children: Children) -> None:
+    proc = children.start_text("hz", "tools/tick", "--duration", "3", "--json", "--connect", router)
     wait_line(proc.stderr, "subscribed to")
     time.sleep(0.5)
     end = time.monotonic() + 2.8
@@ -244,7 +209,7 @@ def _stats(service: str, rate: float, extra: dict | None = None) -> Stats:
 
 
 def test_monitor_once_json_reports_stats_and_liveliness(
-    cfg: Config, router: str, bus: Bus, spawned: Spawned
+    cfg: Config, router: str, bus: Bus, children: Children
 ) -> None:
     bus.declare_token("physics")  # alive, and publishing stats below
     extra = {"score": [3, 1], "hit_rate": 0.75, "hits": 3, "misses": 1}
@@ -400,11 +365,11 @@ def _with_marker(marker: str) -> list[int]:
 
 
 def test_router_carries_messages_and_stops_cleanly_on_sigterm(
-    cfg: Config, spawned: Spawned
+    cfg: Config, children: Children
 ) -> None:
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    proc = spawned.start("router", "--listen", endpoint)
+    proc = children.start_text("router", "--listen", endpoint)
     wait_line(proc.stderr, "router listening")
     sessions = [open_session(cfg.bus, connect=[endpoint]) for _ in range(2)]
     sender, receiver = (Bus(s, cfg.bus.prefix, f"side{i}") for i, s in enumerate(sessions))

@@ -11,7 +11,6 @@ import json
 import os
 import signal
 import subprocess
-import sys
 import time
 from collections import Counter
 from collections.abc import Iterator
@@ -20,7 +19,7 @@ from typing import Any
 
 import psutil
 import pytest
-from conftest import free_port  # tests/ is on sys.path (rootdir conftest)
+from conftest import Children, free_port  # tests/ is on sys.path (rootdir conftest)
 
 from shared.bus import Bus, open_session
 from shared.config import Config
@@ -35,46 +34,6 @@ START_TIMEOUT_S = 60.0
 MEASURE_S = 10.0
 # A slow opponent misses now and then, so the score moves within the measured window.
 GAME = ["--set", "opponent.speed=0.35"]
-
-
-class Children:
-    """Subprocesses in their own sessions; their process groups are killed at the end."""
-
-    def __init__(self) -> None:
-        self.procs: list[subprocess.Popen] = []
-
-    def start(self, *args: str, stdout: Any = subprocess.DEVNULL) -> subprocess.Popen:
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "aifpong.cli", *args],
-            cwd=ROOT,
-            stdin=subprocess.DEVNULL,
-            stdout=stdout,
-            stderr=subprocess.PIPE,
-            start_new_session=True,
-        )
-        self.procs.append(proc)
-        return proc
-
-    def close(self) -> None:
-        for proc in self.procs:
-            with contextlib.suppress(ProcessLookupError):
-                os.killpg(proc.pid, signal.SIGTERM)
-        deadline = time.monotonic() + 5
-        for proc in self.procs:
-            with contextlib.suppress(subprocess.TimeoutExpired):
-                proc.wait(timeout=max(deadline - time.monotonic(), 0.1))
-            with contextlib.suppress(ProcessLookupError):
-                os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait(timeout=10)
-
-
-@pytest.fixture
-def children() -> Iterator[Children]:
-    group = Children()
-    try:
-        yield group
-    finally:
-        group.close()
 
 
 @contextlib.contextmanager
