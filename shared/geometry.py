@@ -159,13 +159,7 @@ def foveal_cells(nx: float, ny: float, acuity: int) -> list[Cell]:
 
     At h = 1 the fovea holds 5 triplets (15 numbers), at h = 5 one (the peripheral gist).
     """
-    if not 1 <= int(acuity) <= N_LEVELS:
-        raise ValueError(f"acuity h must lie in 1..{N_LEVELS}, got {acuity}")
-    cells = []
-    for k in range(int(acuity), N_LEVELS + 1):
-        row, col = norm_to_cell(nx, ny, k)
-        cells.append(Cell(k, int(row), int(col)))
-    return cells
+    return [Cell(int(k), int(row), int(col)) for k, row, col in foveal_cell_array(nx, ny, acuity)]
 
 
 def foveal_cell_array(nx: float, ny: float, acuity: int) -> np.ndarray:

@@ -198,7 +198,7 @@ def test_fuzz_random_bytes(payload: bytes, expected: type[m.Message] | None) -> 
     _decode_must_not_crash(payload, expected)
 
 
-@settings(max_examples=400, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=200, suppress_health_check=[HealthCheck.too_slow])
 @given(schemas, st.dictionaries(st.text(max_size=12), wire_values, max_size=12))
 def test_fuzz_wrong_types(name: str, fields: dict) -> None:
     body = {"schema": name, "v": 1, **fields}

@@ -94,8 +94,10 @@ def test_foveal_sample_equals_pywt_coefficients(image, reference, acuity):
         n = geo.N_LEVELS + 1 - acuity
         assert cells.shape == coeffs.shape == (n, 3)
         assert cells.dtype == np.int16 and coeffs.dtype == np.float32
-        want = geo.foveal_cells(nx, ny, acuity)
-        assert cells.tolist() == [list(c) for c in want]
+        # The cells by the array path of the geometry (norm -> world -> pixel -> cell),
+        # independent of the scalar fast path the sampler uses.
+        want = [[k, *map(int, geo.norm_to_cell(nx, ny, k))] for k in range(acuity, 6)]
+        assert cells.tolist() == want
         for (k, row, col), got in zip(cells.tolist(), coeffs, strict=True):
             triplet = [level_of(reference, k)[i][row, col] for i in range(3)]
             assert np.array_equal(got, np.float32(triplet)), (nx, ny, k)
