@@ -96,6 +96,24 @@ class UpConfig:
 
 
 @dataclass(frozen=True)
+class VisionConfig:
+    model_path: str = rng()
+    train_frames: int = rng(10, 10_000_000)
+    train_seed: int = rng(0, 2**31 - 1)
+    test_frames: int = rng(1, 1_000_000)
+    test_seed: int = rng(0, 2**31 - 1)
+    render_every: int = rng(1, 1000)
+    segment_frames: int = rng(1, 1_000_000)
+    random_pose_fraction: float = rng(0.0, 1.0)
+    null_eps: float = rng(0.0, 0.01)
+    label_min_fraction: float = rng(0.0, 1.0)
+    null_strength: float = rng(0.0, 1e6)
+    mean_strength: float = rng(1e-6, 1e6)
+    cov_strength: float = rng(4.001, 1e6)
+    class_floor: float = rng(1e-300, 1e-2)
+
+
+@dataclass(frozen=True)
 class Config:
     bus: BusConfig
     physics: PhysicsConfig
@@ -103,6 +121,7 @@ class Config:
     camera: CameraConfig
     baseline: BaselineConfig
     up: UpConfig
+    vision: VisionConfig
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

@@ -13,7 +13,15 @@ def test_defaults_load_and_every_section_is_present() -> None:
     cfg = load_config()
     assert cfg.bus.prefix == "aifpong"
     assert cfg.physics.timestep == pytest.approx(0.002)
-    assert set(cfg.to_dict()) == {"bus", "physics", "opponent", "camera", "baseline", "up"}
+    assert set(cfg.to_dict()) == {
+        "bus",
+        "physics",
+        "opponent",
+        "camera",
+        "baseline",
+        "up",
+        "vision",
+    }
 
 
 def test_user_file_and_overrides_layer_in_order(tmp_path: Path) -> None:
