@@ -1,0 +1,166 @@
+"""Discrete-engine benchmark: ours (numpy) against pymdp 1.x (JAX, float64, jitted and warm).
+
+Two models, as issue #4 names them:
+
+- ``2f``: 2 factors of 10 states (100 joint states), 3 modalities, 10 x 5 controls, 50
+  policies of one step;
+- ``3f``: 3 factors of 20 states, 4 modalities (one on all three factors, others on pairs
+  and singles), 5 x 5 x 5 controls, 125 policies of one step.
+
+Keys (microseconds per call, median of repeats): ``discrete_infer_us_<m>`` and
+``discrete_efe_us_<m>`` (state inference with 16 fixed-point iterations; G of all policies
+plus the policy posterior), ``pymdp_infer_us_<m>``, ``pymdp_efe_us_<m>`` (the same calls,
+``run_factorized_fpi`` and ``update_posterior_policies`` under ``equinox.filter_jit``), and
+``discrete_speedup_<m>`` = pymdp / ours for inference plus EFE. The headline keys without a
+suffix are the 3-factor model's (the larger one).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from shared.aif import discrete as dm
+
+
+@dataclass
+class Model:
+    """A random discrete model: A, B, C (normalised), D, the policies and one outcome."""
+
+    A: list[np.ndarray]
+    A_factor_list: list[list[int]]
+    B: list[np.ndarray]
+    C: list[np.ndarray]
+    D: list[np.ndarray]
+    policies: np.ndarray
+    obs: list[int]
+
+
+def _columns(rng: np.random.Generator, shape: Sequence[int], concentration: float) -> np.ndarray:
+    """Random conditional distributions along axis 0 (Dirichlet columns)."""
+    x = rng.gamma(concentration, size=tuple(shape))
+    return x / x.sum(axis=0, keepdims=True)
+
+
+def random_model(
+    rng: np.random.Generator,
+    num_states: Sequence[int],
+    num_obs: Sequence[int],
+    A_factor_list: Sequence[Sequence[int]],
+    num_controls: Sequence[int],
+    horizon: int = 1,
+    concentration: float = 1.0,
+) -> Model:
+    """A seeded random model (A columns Dirichlet(concentration), C ~ N(0, 1) normalised)."""
+    deps = [list(d) for d in A_factor_list]
+    A = [
+        _columns(rng, [n_o, *[num_states[f] for f in d]], concentration)
+        for n_o, d in zip(num_obs, deps, strict=True)
+    ]
+    B = [_columns(rng, [n, n, u], 1.0) for n, u in zip(num_states, num_controls, strict=True)]
+    C = dm.normalise_C([rng.normal(size=n) for n in num_obs])
+    D = [_columns(rng, [n], 1.0) for n in num_states]
+    policies = dm.construct_policies(num_controls, horizon)
+    obs = [int(rng.integers(n)) for n in num_obs]
+    return Model(A, deps, B, C, D, policies, obs)
+
+
+def bench_models(rng: np.random.Generator) -> dict[str, Model]:
+    """The two benchmark models."""
+    return {
+        "2f": random_model(rng, [10, 10], [8, 8, 6], [[0], [0, 1], [1]], [10, 5]),
+        "3f": random_model(
+            rng, [20, 20, 20], [6, 8, 8, 10], [[0, 1, 2], [0, 1], [1, 2], [2]], [5, 5, 5]
+        ),
+    }
+
+
+def ours(model: Model) -> tuple[Callable[[], Any], Callable[[Any], Any]]:
+    """Our inference and EFE (+ policy posterior) as two closures."""
+    lik = dm.DenseLikelihood(model.A, model.A_factor_list)
+    policies = dm.Policies(model.policies)  # the roll-out plan, built once like pymdp's jit
+
+    def infer() -> list[np.ndarray]:
+        return dm.infer_states(lik, model.obs, model.D, num_iter=16).qs
+
+    def efe(qs: list[np.ndarray]) -> np.ndarray:
+        G = dm.expected_free_energy(lik, model.B, model.C, qs, policies)
+        return dm.policy_posterior(G)
+
+    return infer, efe
+
+
+def pymdp_calls(model: Model) -> tuple[Callable[[], Any], Callable[[Any], Any]]:
+    """pymdp's FPI and policy inference, float64, under equinox.filter_jit."""
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    import equinox as eqx
+    import jax.numpy as jnp
+    from pymdp.algos import run_factorized_fpi
+    from pymdp.control import update_posterior_policies
+
+    A = [jnp.asarray(a) for a in model.A]
+    B = [jnp.asarray(b) for b in model.B]
+    C = [jnp.asarray(c) for c in model.C]
+    D = [jnp.asarray(d) for d in model.D]
+    E = jnp.ones(len(model.policies)) / len(model.policies)
+    pol = jnp.asarray(model.policies)
+    obs = [jax.nn.one_hot(o, a.shape[0], dtype=jnp.float64) for o, a in zip(model.obs, A)]
+    deps = model.A_factor_list
+    b_deps = [[f] for f in range(len(B))]
+
+    @eqx.filter_jit
+    def infer(A, obs, D):
+        return run_factorized_fpi(A, obs, D, deps, num_iter=16)
+
+    @eqx.filter_jit
+    def efe(qs, A, B, C, E, pol):
+        return update_posterior_policies(pol, qs, A, B, C, E, None, None, deps, b_deps, gamma=1.0)
+
+    def run_infer() -> Any:
+        return jax.block_until_ready(infer(A, obs, D))
+
+    def run_efe(qs: Any) -> Any:
+        return jax.block_until_ready(efe(qs, A, B, C, E, pol))
+
+    return run_infer, run_efe
+
+
+def _time_us(fn: Callable[[], Any], repeats: int, number: int) -> float:
+    """Median over ``repeats`` of the mean time of ``number`` calls, in microseconds."""
+    fn()  # warm (and, for jitted calls, compile)
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for _ in range(number):
+            fn()
+        times.append((time.perf_counter() - t0) / number)
+    return float(np.median(times) * 1e6)
+
+
+def bench_discrete(quick: bool) -> dict[str, float]:
+    """Per-model and headline timings of ours and pymdp's inference and EFE."""
+    repeats, number = (5, 20) if quick else (15, 100)
+    out: dict[str, float] = {}
+    for name, model in bench_models(np.random.default_rng(0)).items():
+        for label, (infer, efe) in (("discrete", ours(model)), ("pymdp", pymdp_calls(model))):
+            qs = infer()
+            out[f"{label}_infer_us_{name}"] = _time_us(infer, repeats, number)
+            out[f"{label}_efe_us_{name}"] = _time_us(lambda e=efe, q=qs: e(q), repeats, number)
+        mine = out[f"discrete_infer_us_{name}"] + out[f"discrete_efe_us_{name}"]
+        theirs = out[f"pymdp_infer_us_{name}"] + out[f"pymdp_efe_us_{name}"]
+        out[f"discrete_speedup_{name}"] = theirs / mine
+    for key in ("discrete_infer_us", "discrete_efe_us", "pymdp_infer_us", "pymdp_efe_us"):
+        out[key] = out[f"{key}_3f"]
+    return out
+
+
+if __name__ == "__main__":
+    import json
+
+    print(json.dumps(bench_discrete(quick=True), indent=1))

@@ -1,0 +1,1 @@
+"""Inference engines: discrete MDP, generalised filtering with action, Bayesian model reduction."""

@@ -1,0 +1,138 @@
+"""Fused parallel fixed-point iteration for dense models with a small joint state space.
+
+Fold every modality's ln P(o_m | s) into one tensor L over all factors (each padded to n
+states); then the messages of all factors in one sweep are a single batched product,
+
+    m_f = L_(f) . (outer product of q_g, g != f),     ln q_f <- ln D_f + m_f,
+
+L_(f) being L with axis f first, flattened to (n, n^(nf-1)). The unfolded L_(f) of each
+modality and outcome index are tabulated once per likelihood, so a call sums a few tables
+and runs the sweeps: pymdp's scheme (uniform start, all factors at once, fixed number of
+sweeps) at a fraction of the calls. Padding states get ln q = -inf, so q = 0 there.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+if TYPE_CHECKING:
+    from .likelihood import DenseLikelihood, Outcome, SoftRule
+
+#: Largest padded joint state space n^nf tabulated (per outcome of each modality).
+FUSED_MAX = 1 << 15
+
+
+class FusedTables:
+    """Unfolded log-likelihood tables of one dense likelihood."""
+
+    def __init__(self, nf: int, n: int, sizes: tuple[int, ...]):
+        self.nf, self.n, self.sizes = nf, n, sizes
+        others = [[g for g in range(nf) if g != f] for f in range(nf)]
+        self.idx = [np.array([o[k] for o in others]) for k in range(nf - 1)]
+        self.const: list[np.ndarray | None] = []  # (n_o, nf, n) rows of one-factor modalities
+        self.unfolded: list[np.ndarray | None] = []  # (n_o, nf, n, n^(nf-1)) otherwise
+        q0 = np.zeros((nf, n))
+        for f, k in enumerate(sizes):
+            q0[f, :k] = 1.0 / k
+        self.q0 = q0
+
+    @classmethod
+    def build(cls, lik: DenseLikelihood) -> FusedTables | None:
+        sizes = lik.num_states
+        nf, n = len(sizes), max(sizes)
+        if nf < 2 or n**nf > FUSED_MAX:
+            return None
+        tables = cls(nf, n, sizes)
+        for m, deps in enumerate(lik.factors):
+            rows = [tables.unfold(deps, lik.log_A[m][o]) for o in range(lik.num_obs[m])]
+            if len(deps) == 1:
+                tables.const.append(np.stack([r[0] for r in rows]))
+                tables.unfolded.append(None)
+            else:
+                tables.const.append(None)
+                tables.unfolded.append(np.stack([r[1] for r in rows]))
+        return tables
+
+    def unfold(self, deps: Sequence[int], L: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """A term over ``deps`` as a const row (nf, n) (one factor) or L_(f) stack."""
+        nf, n = self.nf, self.n
+        if len(deps) == 1:
+            row = np.zeros((nf, n))
+            row[deps[0], : L.size] = L
+            return row, None
+        order = np.argsort(deps)
+        L = np.transpose(L, order)
+        sorted_deps = [deps[i] for i in order]
+        L = np.pad(L, [(0, n - L.shape[i]) for i in range(L.ndim)])
+        full = L.reshape([n if f in sorted_deps else 1 for f in range(nf)])
+        full = np.broadcast_to(full, (n,) * nf)
+        Lf = np.stack([np.moveaxis(full, f, 0).reshape(n, -1) for f in range(nf)])
+        return np.zeros((nf, n)), Lf
+
+    def _term(
+        self, lik: DenseLikelihood, m: int, o: Outcome, soft: SoftRule
+    ) -> tuple[np.ndarray | None, np.ndarray | None]:
+        const, unf = self.const[m], self.unfolded[m]
+        table = const if const is not None else unf
+        assert table is not None
+        if np.ndim(o) == 0:
+            return (table[int(o)], None) if const is not None else (None, table[int(o)])
+        if soft == "expected":
+            # O . ln A is linear in the tables.
+            x = np.tensordot(np.asarray(o, dtype=np.float64), table, axes=1)
+            return (x, None) if const is not None else (None, x)
+        row, Lf = self.unfold(lik.factors[m], lik.log_likelihood(m, o, soft))
+        return (row, None) if const is not None else (None, Lf)
+
+    def infer(
+        self,
+        lik: DenseLikelihood,
+        obs: Sequence[Outcome],
+        log_prior: Sequence[np.ndarray],
+        num_iter: int,
+        soft: SoftRule,
+    ) -> tuple[list[np.ndarray], float]:
+        nf, n = self.nf, self.n
+        x0 = np.full((nf, n), -np.inf)
+        for f, lp in enumerate(log_prior):
+            x0[f, : lp.size] = lp
+        Lf = None
+        for m, o in enumerate(obs):
+            row, unf = self._term(lik, m, o, soft)
+            if row is not None:
+                x0 = x0 + row
+            if unf is not None:
+                Lf = unf if Lf is None else Lf + unf
+        if Lf is None:
+            Lf = np.zeros((nf, n, n ** (nf - 1)))
+        # Shift each row of ln q by a lower bound on its maximum (softmax does not change):
+        # exp then needs no max subtraction and no row can underflow to all zeros. The
+        # messages lie between the row minima and maxima of L_(f).
+        lo = np.max(x0 + Lf.min(axis=2), axis=1)[:, None]
+        hi = np.max(x0 + Lf.max(axis=2), axis=1)[:, None]
+        safe = bool(np.all(np.isfinite(lo)) and np.max(hi - lo) < 600.0)
+        x0 = x0 - lo if safe else x0
+        q = self.q0
+        for _ in range(num_iter):
+            x = x0 + (Lf @ self._others(q)[:, :, None])[:, :, 0]
+            if not safe:
+                x = x - x.max(axis=1)[:, None]
+            e = np.exp(x)
+            q = e / e.sum(axis=1)[:, None]
+        qs = [q[f, :k].copy() for f, k in enumerate(self.sizes)]
+        # E_q[ln P(o | s)]: the joint term once (through factor 0) plus the constant rows.
+        with np.errstate(invalid="ignore"):
+            const = np.where(q > 0, x0 + (lo if safe else 0.0), 0.0)
+        lp_part = sum(float(q_f @ lp) for q_f, lp in zip(qs, log_prior, strict=True))
+        acc = float(q[0] @ (Lf[0] @ self._others(q)[0])) + float(np.sum(q * const)) - lp_part
+        return qs, acc
+
+    def _others(self, q: np.ndarray) -> np.ndarray:
+        """Row f: the outer product of q_g over g != f, flattened (nf, n^(nf-1))."""
+        out = q[self.idx[0]]
+        for k in range(1, self.nf - 1):
+            out = (out[:, :, None] * q[self.idx[k]][:, None, :]).reshape(self.nf, -1)
+        return out

@@ -1,0 +1,109 @@
+"""State inference: mean-field fixed-point iteration over hidden factors.
+
+q(s) = prod_f q(s_f) minimises the variational free energy
+
+    F = sum_f E_q[ln q(s_f) - ln D_f(s_f)] - E_q(s)[ln P(o | s)]
+
+(D_f the prior, e.g. the empirical prior B q(s_{t-1})). Its stationary point per factor is
+
+    ln q(s_f) = ln D_f + sum_m E_{q(s\\f)}[ln P(o_m | s)]   (then normalised),
+
+iterated from uniform q. ``schedule="parallel"`` updates every factor from the previous
+iterate at once (pymdp 1.x's FPI, so the two agree iteration for iteration);
+``"sequential"`` updates one factor after another (coordinate descent: F never increases).
+One factor needs one step: q(s) = softmax(ln D + ln P(o | s)), exact Bayes.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+
+from .likelihood import DenseLikelihood, Likelihood, Outcome, SoftRule
+from .maths import log_stable, softmax
+
+
+@dataclass
+class Posterior:
+    """q(s_f) per factor, the free energy F of that q, and the iterations used."""
+
+    qs: list[np.ndarray]
+    F: float
+    iterations: int
+    F_trace: list[float] | None = None
+
+
+def as_likelihood(
+    A: Likelihood | Sequence[np.ndarray], A_factor_list: Sequence[Sequence[int]] | None = None
+) -> Likelihood:
+    """A likelihood object as it is, or dense arrays A[m] wrapped in :class:`DenseLikelihood`."""
+    if hasattr(A, "evidence") and hasattr(A, "predict"):
+        return A  # type: ignore[return-value]
+    return DenseLikelihood(A, A_factor_list)  # type: ignore[arg-type]
+
+
+def free_energy(
+    qs: Sequence[np.ndarray], log_prior: Sequence[np.ndarray], accuracy: float
+) -> float:
+    """F = sum_f q_f . (ln q_f - ln D_f) - E_q[ln P(o | s)]."""
+    complexity = sum(float(q @ (log_stable(q) - lp)) for q, lp in zip(qs, log_prior, strict=True))
+    return complexity - accuracy
+
+
+def infer_states(
+    A: Likelihood | Sequence[np.ndarray],
+    obs: Sequence[Outcome],
+    prior: Sequence[np.ndarray],
+    num_iter: int = 16,
+    *,
+    A_factor_list: Sequence[Sequence[int]] | None = None,
+    soft: SoftRule = "marginal",
+    schedule: Literal["parallel", "sequential"] = "parallel",
+    tol: float = 0.0,
+    trace: bool = False,
+) -> Posterior:
+    """Posterior marginals q(s_f) given one outcome per modality (index or categorical vector).
+
+    A: dense arrays A[m] (with ``A_factor_list``) or a :class:`Likelihood`; prior: D_f per
+    factor. Iteration stops after ``num_iter`` sweeps (as pymdp), or earlier once no q(s_f)
+    moves by more than ``tol`` > 0. ``trace`` records F after each sweep. Dense models
+    whose joint state space is small run the parallel sweeps fused (one batched matmul per
+    sweep, :mod:`.fused`); the result is the same.
+    """
+    lik = as_likelihood(A, A_factor_list)
+    log_prior = [log_stable(np.asarray(p, dtype=np.float64)) for p in prior]
+    nf = len(log_prior)
+    fused = getattr(lik, "fused_infer", None)
+    if nf > 1 and schedule == "parallel" and not trace and tol <= 0 and fused is not None:
+        out = fused(obs, log_prior, num_iter, soft)
+        if out is not None:
+            return Posterior(out[0], free_energy(out[0], log_prior, out[1]), num_iter)
+    ev = lik.evidence(obs, soft)
+    if nf == 1:
+        # Exact Bayes: the message does not depend on q.
+        qs = [softmax(log_prior[0] + ev.messages([np.ones_like(log_prior[0])])[0])]
+        F = free_energy(qs, log_prior, ev.accuracy(qs))
+        return Posterior(qs, F, 1, [F] if trace else None)
+    qs = [np.full(lp.shape, 1.0 / lp.size) for lp in log_prior]
+    F_trace: list[float] | None = [] if trace else None
+    it = 0
+    while it < num_iter:
+        it += 1
+        if schedule == "parallel":
+            msgs = ev.messages(qs)
+            new = [softmax(lp + m) for lp, m in zip(log_prior, msgs, strict=True)]
+        else:
+            new = list(qs)
+            for f in range(nf):
+                new[f] = softmax(log_prior[f] + ev.messages(new)[f])
+        moved = max(float(np.max(np.abs(n - q))) for n, q in zip(new, qs, strict=True))
+        qs = new
+        if F_trace is not None:
+            F_trace.append(free_energy(qs, log_prior, ev.accuracy(qs)))
+        if moved <= tol:
+            break
+    F = free_energy(qs, log_prior, ev.accuracy(qs))
+    return Posterior(qs, F, it, F_trace)

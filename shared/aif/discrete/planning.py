@@ -1,0 +1,180 @@
+"""Planning: expected free energy of policies, the policy posterior, actions.
+
+For a policy pi (a sequence of actions u_t, one per factor) the predicted states roll out
+factor by factor from the current posterior, q(s_f, t+1 | pi) = B_f[:, :, u_f,t] q(s_f, t | pi)
+(the first step acts on q(s) itself), and
+
+    G(pi) = sum_t  KL[q(o_t | pi) || softmax(C)]            (risk)
+                 + E_q(s_t | pi)[H[P(o_t | s_t)]]           (ambiguity)
+                 - E_q(o_t, s_t | pi)[W . counts]           (novelty, optional, A's Dirichlet a)
+
+with q(o_t | pi) = sum_s P(o | s) prod_f q(s_f, t | pi) under the mean field. With C
+normalised (C = ln softmax(C)) risk + ambiguity is exactly minus pymdp 1.x's
+"neg_efe" = sum_t H[q(o_t)] - E_q(s_t)[H[P(o | s)]] + q(o_t) . C (its state information
+gain plus utility): -H[q(o)] - q(o) . C = KL[q(o) || exp C]. With an unnormalised C the two
+differ by a constant per step (the log normaliser of C), which no policy comparison sees.
+
+Policies are an int array (n_policies, horizon, n_factors); all of them roll out together
+(one batched matmul per factor and step), and each distinct prefix is computed once.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from itertools import product
+
+import numpy as np
+
+from .inference import as_likelihood
+from .likelihood import Likelihood, _contract_rows, _unique_rows
+from .maths import log_stable, novelty_weights, softmax
+
+
+def construct_policies(num_controls: Sequence[int], horizon: int = 1) -> np.ndarray:
+    """Every sequence of joint actions: int array (prod(num_controls) ** horizon, horizon, nf)."""
+    joint = np.array(list(product(*[range(n) for n in num_controls])), dtype=np.int64)
+    seqs = np.array(list(product(range(len(joint)), repeat=horizon)), dtype=np.int64)
+    return joint[seqs]
+
+
+class Policies:
+    """Policies (n_policies, horizon, n_factors) with their roll-out plan, built once.
+
+    A factor's predicted states depend only on its own actions so far, so each distinct
+    prefix of them rolls out once: per factor and step, ``plan[f][t]`` holds the action u
+    and parent prefix of each distinct prefix and the prefix of each policy.
+    """
+
+    def __init__(self, policies: np.ndarray):
+        arr = np.asarray(policies, dtype=np.int64)
+        self.array = arr[:, None, :] if arr.ndim == 2 else arr
+        P, T, nf = self.array.shape
+        self.plan: list[list[tuple[np.ndarray, np.ndarray, np.ndarray]]] = []
+        for f in range(nf):
+            steps = []
+            inv_prev = np.zeros(P, dtype=np.int64)
+            for t in range(T):
+                first, inv = _unique_rows(self.array[:, : t + 1, f])
+                steps.append((self.array[first, t, f], inv_prev[first], inv))
+                inv_prev = inv
+            self.plan.append(steps)
+
+    def __len__(self) -> int:
+        return self.array.shape[0]
+
+
+def rollout(
+    B: Sequence[np.ndarray], qs: Sequence[np.ndarray], policies: Policies
+) -> list[tuple[list[np.ndarray], list[np.ndarray]]]:
+    """Per step t: the distinct q(s_f, t | pi) per factor, (K_f, n_f), and each policy's row.
+
+    q(s_f, t+1 | pi) = B_f[:, :, u_f,t] q(s_f, t | pi), one batched matrix-vector product
+    per factor and step over the distinct prefixes.
+    """
+    T = policies.array.shape[1]
+    steps: list[tuple[list[np.ndarray], list[np.ndarray]]] = [([], []) for _ in range(T)]
+    for f, plan in enumerate(policies.plan):
+        Bf = np.asarray(B[f], dtype=np.float64)
+        q_prev = np.asarray(qs[f], dtype=np.float64)[None]
+        for t, (u, parent, inv) in enumerate(plan):
+            if t == 0:
+                # Every prefix starts from q(s): the chosen B slices against one vector.
+                q_next = np.moveaxis(Bf[:, :, u], 2, 0) @ q_prev[0]
+            else:
+                q_next = np.einsum("iju,uj->ui", Bf[:, :, u], q_prev[parent])
+            steps[t][0].append(q_next)
+            steps[t][1].append(inv)
+            q_prev = q_next
+    return steps
+
+
+def expected_free_energy(
+    A: Likelihood | Sequence[np.ndarray],
+    B: Sequence[np.ndarray],
+    C: Sequence[np.ndarray],
+    qs: Sequence[np.ndarray],
+    policies: np.ndarray | Policies,
+    *,
+    A_factor_list: Sequence[Sequence[int]] | None = None,
+    a: Sequence[np.ndarray] | None = None,
+    terms: bool = False,
+) -> np.ndarray | tuple[np.ndarray, dict[str, np.ndarray]]:
+    """G (n_policies,): risk + ambiguity (- novelty when Dirichlet counts ``a`` are given).
+
+    C[m] are log preferences, (n_o,) or (horizon, n_o) per step; pass them through
+    :func:`normalise_C` first for the risk to be a KL divergence. ``terms`` also returns the
+    per-policy "risk", "ambiguity" and "novelty" summed over the horizon.
+    """
+    lik = as_likelihood(A, A_factor_list)
+    if not isinstance(policies, Policies):
+        policies = Policies(policies)
+    P, T, _ = policies.array.shape
+    steps = rollout(B, qs, policies)
+    W = None if a is None else [novelty_weights(np.asarray(x, dtype=np.float64)) for x in a]
+    risk = np.zeros(P)
+    ambiguity = np.zeros(P)
+    novelty = np.zeros(P)
+    for t in range(T):
+        rows, index = steps[t]
+        for m, pred in enumerate(lik.predict(rows, index)):
+            c = np.asarray(C[m], dtype=np.float64)
+            c = c[t] if c.ndim > 1 else c
+            # KL[q(o) || exp C] = q(o) . (ln q(o) - C), per distinct case, then gathered.
+            risk += (pred.qo * (log_stable(pred.qo) - c)).sum(axis=1)[pred.index]
+            ambiguity += pred.ambiguity[pred.index]
+        if W is not None:
+            novelty += _novelty(W, lik, rows, index)
+    G = risk + ambiguity - novelty
+    if terms:
+        return G, {"risk": risk, "ambiguity": ambiguity, "novelty": novelty}
+    return G
+
+
+def _novelty(
+    W: Sequence[np.ndarray],
+    lik: Likelihood,
+    rows: Sequence[np.ndarray],
+    index: Sequence[np.ndarray],
+) -> np.ndarray:
+    """sum_m q(o_m) . (W_m . q(s)) per policy (pymdp's and SPM's form of the A novelty)."""
+    factors = getattr(lik, "factors", None)
+    if factors is None:
+        raise ValueError("novelty needs a dense likelihood (its factor lists)")
+    total = np.zeros(index[0].shape[0])
+    for pred, w, deps in zip(lik.predict(rows, index), W, factors, strict=True):
+        wq, _ = _contract_rows(w, [rows[f] for f in deps], [index[f] for f in deps])
+        total += np.sum(pred.qo * wq, axis=1)[pred.index]
+    return total
+
+
+def policy_posterior(G: np.ndarray, gamma: float = 1.0, E: np.ndarray | None = None) -> np.ndarray:
+    """q(pi) = softmax(ln E - gamma G); E the prior over policies (uniform when None)."""
+    logits = -gamma * np.asarray(G, dtype=np.float64)
+    if E is not None:
+        logits = logits + log_stable(np.asarray(E, dtype=np.float64))
+    return softmax(logits)
+
+
+def action_marginals(
+    q_pi: np.ndarray, policies: np.ndarray, num_controls: Sequence[int]
+) -> list[np.ndarray]:
+    """P(u_f) = sum_pi q(pi) [pi's first action on factor f = u], per factor."""
+    policies = np.asarray(policies)
+    first = policies[:, 0, :] if policies.ndim == 3 else policies
+    return [np.bincount(first[:, f], weights=q_pi, minlength=n) for f, n in enumerate(num_controls)]
+
+
+def select_action(
+    marginals: Sequence[np.ndarray],
+    alpha: float | None = None,
+    rng: np.random.Generator | None = None,
+) -> np.ndarray:
+    """One action per factor: argmax P(u_f), or a sample from softmax(alpha ln P(u_f)).
+
+    Sampling needs ``alpha`` (the action precision) and a seeded ``rng``.
+    """
+    if alpha is None:
+        return np.array([int(np.argmax(p)) for p in marginals])
+    if rng is None:
+        raise ValueError("sampled actions need a seeded numpy Generator")
+    return np.array([int(rng.choice(p.size, p=softmax(alpha * log_stable(p)))) for p in marginals])
