@@ -1,0 +1,404 @@
+"""Generalised filtering (the DEM D-step) with action, in generalised coordinates of motion.
+
+Model (continuous time, states x in R^nx, causes v in R^nv, sensations y in R^ny)::
+
+    x' = f(x, v) + w        w ~ N(0, Pi_w^-1), smoothness s
+    y  = g(x, v) + z        z ~ N(0, Pi_z^-1), smoothness s
+    v  = eta + u_v          u_v ~ N(0, Pi_v^-1)
+
+Generalised coordinates stack a variable and its temporal derivatives:
+x~ = [x, x', ..., x^(n-1)], y~ likewise to order n, v~ = [v, ..., v^(d-1)].
+D is the block shift (D x~)_i = x~_(i+1) with a zero last order. The noise is analytic
+with the Gaussian autocorrelation rho(h) = exp(-h^2 / (4 s^2)), so the covariance of
+generalised noise is S_ij = (-1)^i rho^(i+j)(0) and its precision R = S^-1
+(:func:`temporal_precision`); generalised precisions are kron(R, Pi).
+
+Prediction errors (higher orders of f and g linearised at order 0, as SPM does)::
+
+    eps_y = y~ - g~(x~, v~),   g~_i = g(x, v) for i = 0, g_x x^(i) + g_v v^(i) for i > 0
+    eps_x = D x~ - f~(x~, v~), f~_i likewise
+    eps_v = v~ - eta~
+
+Free energy under the Laplace assumption (up to constants) and the filter's flow::
+
+    F = -1/2 (eps_y' Pi_y eps_y + eps_x' Pi_x eps_x + eps_v' Pi_v eps_v)
+    du/dt = D u + dF/du,     u = [x~, v~]
+
+integrated over each sample interval dt jointly with the sensations (dy~/dt = D y~) by
+local linearisation (:func:`local_linear_step`): du = (expm(dt J) - I) J^-1 f, J the
+Jacobian of the joint flow. The conditional covariance is Sigma = (-d2F/du2)^-1.
+
+Generalised sensations from samples: the filter keeps the last n samples and fits the
+polynomial of degree n-1 through them (causal Taylor embedding, the online version of
+SPM's spm_DEM_embed). Its derivatives at the newest sample are y~(t); the joint flow is
+integrated from t - dt (the polynomial's y~ there, and the previous posterior) to t, so
+the returned mean is the estimate at the time of the newest sample. Before n samples have
+arrived the polynomial uses those there are (higher orders zero). For white sampled noise
+choose s <= dt / 2: the derivative orders then carry little precision.
+
+Action (ADEM): sensations depend on action a through a declared sensory effect
+dy~/da (which generalised sensations action changes, and how); the agent descends free
+energy, da/dt = dF/da = -(d eps_y / da)' Pi_y eps_y - Pi_a a, with d eps_y / da = dy~/da
+and a small prior precision Pi_a pulling a to 0; also integrated by local linearisation.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from math import factorial
+
+import numpy as np
+
+Array = np.ndarray
+Flow = Callable[[Array, Array], Array]
+Jac = Callable[[Array, Array], Array] | None
+
+
+def temporal_precision(n: int, s: float) -> tuple[Array, Array]:
+    """(S, R): covariance S and precision R = S^-1 of n orders of generalised noise.
+
+    S_ij = (-1)^i rho^(i+j)(0) for rho(h) = exp(-h^2 / (4 s^2)). Odd derivatives of rho
+    vanish at 0 and the even ones follow from its Taylor series,
+    rho^(2k)(0) = (-1)^k (2k)! / (k! (4 s^2)^k).
+    """
+    rho = np.zeros(2 * n - 1)
+    for k in range(n):
+        rho[2 * k] = (-1) ** k * factorial(2 * k) / (factorial(k) * (4.0 * s * s) ** k)
+    S = np.empty((n, n))
+    for i in range(n):
+        S[i] = (-1) ** i * rho[i : i + n]
+    return S, np.linalg.inv(S)
+
+
+def shift_operator(n: int, m: int) -> Array:
+    """D for n orders of an m-vector: (D u)_i = u_(i+1), the last order 0."""
+    return np.kron(np.eye(n, k=1), np.eye(m))
+
+
+def _pade13_coefficients() -> Array:
+    """b_k = (26 - k)! 13! / (26! k! (13 - k)!), the [13/13] Pade approximant of exp."""
+    m = 13
+    return np.array(
+        [
+            factorial(2 * m - k)
+            * factorial(m)
+            / (factorial(2 * m) * factorial(k) * factorial(m - k))
+            for k in range(m + 1)
+        ]
+    )
+
+
+_B13 = _pade13_coefficients()
+_THETA13 = 5.371920351148152  # largest 1-norm where [13/13] Pade is accurate to unit roundoff
+
+
+def expm_small(A: Array) -> Array:
+    """Matrix exponential by scaling and squaring with the [13/13] Pade approximant.
+
+    numpy-only on purpose: scipy's own LAPACK can spin threads on these small systems
+    (milliseconds where numpy takes microseconds on a loaded machine).
+    """
+    norm = float(np.abs(A).sum(axis=0).max())
+    squarings = max(0, int(np.ceil(np.log2(norm / _THETA13)))) if norm > _THETA13 else 0
+    A = A * (1.0 / 2.0**squarings)
+    b = _B13
+    A2 = A @ A
+    A4 = A2 @ A2
+    A6 = A4 @ A2
+    diag = np.arange(A.shape[0])
+    W = A6 @ (b[13] * A6 + b[11] * A4 + b[9] * A2)
+    W += b[7] * A6 + b[5] * A4 + b[3] * A2
+    W[diag, diag] += b[1]
+    U = A @ W
+    V = A6 @ (b[12] * A6 + b[10] * A4 + b[8] * A2)
+    V += b[6] * A6 + b[4] * A4 + b[2] * A2
+    V[diag, diag] += b[0]
+    E = np.linalg.solve(V - U, V + U)
+    for _ in range(squarings):
+        E = E @ E
+    return E
+
+
+def local_linear_step(f: Array, J: Array, dt: float) -> Array:
+    """du = (expm(dt J) - I) J^-1 f, the exact increment of du/dt = f + J (u - u0) over dt.
+
+    Computed as the top-right column of expm(dt [[J, f], [0, 0]]), which equals
+    (expm(dt J) - I) J^-1 f where J is invertible and stays finite where it is singular
+    (it is the series dt sum_k (dt J)^k f / (k+1)!).
+    """
+    m = f.size
+    A = np.zeros((m + 1, m + 1))
+    A[:m, :m] = J * dt
+    A[:m, m] = f * dt
+    return expm_small(A)[:m, m]
+
+
+def numerical_jacobian(fun: Flow, x: Array, v: Array, wrt: int, h: float = 1e-6) -> Array:
+    """Central finite differences of fun(x, v) with respect to x (wrt=0) or v (wrt=1)."""
+    base = (x, v)[wrt]
+    out0 = np.asarray(fun(x, v), dtype=float)
+    J = np.empty((out0.size, base.size))
+    for k in range(base.size):
+        step = h * max(1.0, abs(base[k]))
+        hi, lo = base.copy(), base.copy()
+        hi[k] += step
+        lo[k] -= step
+        args_hi = (hi, v) if wrt == 0 else (x, hi)
+        args_lo = (lo, v) if wrt == 0 else (x, lo)
+        J[:, k] = (np.asarray(fun(*args_hi)) - np.asarray(fun(*args_lo))) / (2 * step)
+    return J
+
+
+def _as_precision(P: float | Array, m: int) -> Array:
+    """A scalar, a diagonal vector or a full matrix as an m x m precision matrix."""
+    P = np.asarray(P, dtype=float)
+    if P.ndim == 0:
+        return float(P) * np.eye(m)
+    if P.ndim == 1:
+        return np.diag(P)
+    return P
+
+
+class GeneralizedFilter:
+    """Online generalised filter: one sample in, the posterior mean of x out.
+
+    Attributes after each :meth:`step`: ``x`` (n, nx) and ``v`` (d, nv) generalised
+    means, ``y`` (n, ny) the generalised sensations y~, ``eps_y`` the sensory prediction
+    error, ``cov`` the conditional covariance Sigma of [x~, v~] (order-major, as ``mu``),
+    ``F`` the free energy (Laplace, without its log-determinant terms).
+    """
+
+    def __init__(
+        self,
+        f: Flow,
+        g: Flow,
+        nx: int,
+        nv: int,
+        ny: int,
+        Pz: float | Array,
+        Pw: float | Array,
+        Pv: float | Array = 1.0,
+        eta: Array | None = None,
+        n: int = 3,
+        d: int = 2,
+        s: float = 0.5,
+        dt: float = 1.0,
+        x0: Array | None = None,
+        df_dx: Jac = None,
+        df_dv: Jac = None,
+        dg_dx: Jac = None,
+        dg_dv: Jac = None,
+        dy_da: Array | None = None,
+        Pa: float | Array = 1e-2,
+    ) -> None:
+        """Set up the model; see the module docstring for the symbols.
+
+        dy_da: the sensory effect of action, shape (n * ny, na) on generalised sensations
+        (order-major, like y~.ravel()) or (ny, na) meaning order 0 only; None: no action.
+        Pa: prior precision of action (scalar, diagonal or matrix).
+        """
+        self.f, self.g = f, g
+        self.nx, self.nv, self.ny, self.n, self.d = nx, nv, ny, n, d
+        self.s, self.dt = s, dt
+        self._jac = (df_dx, df_dv, dg_dx, dg_dv)
+        self.S, self.R = temporal_precision(n, s)
+        _, Rd = temporal_precision(d, s)
+        # Generalised precisions: kron(R, Pi), block (i, j) = R_ij Pi for orders i, j.
+        self.Pi_y = np.kron(self.R, _as_precision(Pz, ny))
+        self.Pi_x = np.kron(self.R, _as_precision(Pw, nx))
+        self.Pi_v = np.kron(Rd, _as_precision(Pv, nv))
+        self.eta = np.zeros((d, nv))
+        if eta is not None:
+            self.set_eta(eta)
+        self.x = np.zeros((n, nx))
+        if x0 is not None:
+            self.x[0] = x0
+        self.v = self.eta.copy()
+        self.y = np.zeros((n, ny))
+        self._setup_operators()
+        self._setup_embedding()
+        self._setup_action(dy_da, Pa)
+        self._H = -np.eye(self.nu)
+        self._cov: Array | None = None
+        self.eps_y = np.zeros(n * ny)
+        self.F = 0.0
+
+    # -- constant pieces, computed once -----------------------------------------------
+    def _setup_operators(self) -> None:
+        n, d, nx, nv, ny = self.n, self.d, self.nx, self.nv, self.ny
+        self.nu = n * nx + d * nv
+        self.Dy = shift_operator(n, ny)
+        Du = np.zeros((self.nu, self.nu))
+        Du[: n * nx, : n * nx] = shift_operator(n, nx)
+        Du[n * nx :, n * nx :] = shift_operator(d, nv)
+        self.Du = Du
+        # d eps_x / d x~ = D - I (x) f_x; its constant part D is set here.
+        self._Dx = shift_operator(n, nx)
+        # Causes enter orders 0..min(n, d)-1 of the state and sensory equations.
+        self._nd = min(n, d)
+        # The exponentiated matrix; its polynomial-clock block (e_k' = e_(k-1)) is fixed.
+        self._A = np.zeros((self.nu + n, self.nu + n))
+        for k in range(1, n):
+            self._A[self.nu + k, self.nu + k - 1] = self.dt
+
+    def _setup_embedding(self) -> None:
+        """Taylor embedding: y~(t) = E [y_t, y_(t-dt), ...], and y~(t - dt) = B y~(t)."""
+        n, dt = self.n, self.dt
+        self._E = []
+        for k in range(1, n + 1):
+            T = np.array([[(-j * dt) ** i / factorial(i) for i in range(k)] for j in range(k)])
+            self._E.append(np.linalg.inv(T))
+        # Polynomial motion backwards by dt: y~(t - dt) = expm(-dt D) y~(t), exactly.
+        self._back = expm_small(-dt * np.eye(n, k=1))
+        self._hist: list[Array] = []
+
+    def _setup_action(self, dy_da: Array | None, Pa: float | Array) -> None:
+        self.dy_da = None
+        self.a = np.zeros(0)
+        if dy_da is None:
+            return
+        dy_da = np.asarray(dy_da, dtype=float)
+        if dy_da.shape[0] == self.ny:
+            full = np.zeros((self.n * self.ny, dy_da.shape[1]))
+            full[: self.ny] = dy_da
+            dy_da = full
+        self.dy_da = dy_da
+        self.a = np.zeros(dy_da.shape[1])
+        self.Pi_a = _as_precision(Pa, dy_da.shape[1])
+
+    def set_eta(self, eta: Array) -> None:
+        """Prior mean of the causes: eta (nv,) at order 0, or generalised (d, nv)."""
+        eta = np.asarray(eta, dtype=float)
+        self.eta[:] = 0.0
+        if eta.ndim == 1:
+            self.eta[0] = eta
+        else:
+            self.eta[: eta.shape[0]] = eta
+
+    @property
+    def cov(self) -> Array:
+        """Conditional covariance Sigma = (-d2F/du2)^-1 of [x~, v~] at the last step."""
+        if self._cov is None:
+            # Computed on demand: the step itself never needs it.
+            self._cov = np.linalg.inv(-self._H)
+        return self._cov
+
+    @property
+    def mu(self) -> Array:
+        """Generalised means [x~, v~] flattened order-major."""
+        return np.concatenate([self.x.ravel(), self.v.ravel()])
+
+    # -- the step ----------------------------------------------------------------------
+    def embed(self, y: Array) -> Array:
+        """Push sample y; return y~(t) (n, ny) from the polynomial through recent samples."""
+        self._hist.insert(0, np.asarray(y, dtype=float).reshape(self.ny))
+        del self._hist[self.n :]
+        k = len(self._hist)
+        out = np.zeros((self.n, self.ny))
+        out[:k] = self._E[k - 1] @ np.array(self._hist)
+        return out
+
+    def _jacobians(self, x: Array, v: Array) -> tuple[Array, Array, Array, Array]:
+        df_dx, df_dv, dg_dx, dg_dv = self._jac
+        fx = df_dx(x, v) if df_dx else numerical_jacobian(self.f, x, v, 0)
+        fv = df_dv(x, v) if df_dv else numerical_jacobian(self.f, x, v, 1)
+        gx = dg_dx(x, v) if dg_dx else numerical_jacobian(self.g, x, v, 0)
+        gv = dg_dv(x, v) if dg_dv else numerical_jacobian(self.g, x, v, 1)
+        return (
+            np.reshape(fx, (self.nx, self.nx)),
+            np.reshape(fv, (self.nx, self.nv)),
+            np.reshape(gx, (self.ny, self.nx)),
+            np.reshape(gv, (self.ny, self.nv)),
+        )
+
+    def _errors(self, y: Array) -> tuple[Array, Array, Array, Array, Array]:
+        """Generalised errors eps_y, eps_x, eps_v and their Jacobians wrt u = [x~, v~]."""
+        n, nx, nv, ny, nd = self.n, self.nx, self.nv, self.ny, self._nd
+        x, v = self.x, self.v
+        fx, fv, gx, gv = self._jacobians(x[0], v[0])
+        # Higher orders linearised at order 0: f~_i = f_x x^(i) + f_v v^(i).
+        gt = x @ gx.T
+        ft = x @ fx.T
+        gt[:nd] += v[:nd] @ gv.T
+        ft[:nd] += v[:nd] @ fv.T
+        gt[0] = self.g(x[0], v[0])
+        ft[0] = self.f(x[0], v[0])
+        Dx = np.zeros_like(x)
+        Dx[:-1] = x[1:]
+        eps_y = (y - gt).ravel()
+        eps_x = (Dx - ft).ravel()
+        eps_v = (v - self.eta).ravel()
+        # Jacobians: block diagonal in the orders, plus D for eps_x.
+        Ey = np.zeros((n * ny, self.nu))
+        Ex = np.zeros((n * nx, self.nu))
+        Ex[:, : n * nx] = self._Dx
+        for i in range(n):
+            Ey[i * ny : (i + 1) * ny, i * nx : (i + 1) * nx] = -gx
+            Ex[i * nx : (i + 1) * nx, i * nx : (i + 1) * nx] -= fx
+        for i in range(nd):
+            col = n * nx + i * nv
+            Ey[i * ny : (i + 1) * ny, col : col + nv] = -gv
+            Ex[i * nx : (i + 1) * nx, col : col + nv] = -fv
+        return eps_y, eps_x, eps_v, Ey, Ex
+
+    def step(self, y: Array, eta: Array | None = None) -> Array:
+        """Integrate one sample y (ny,) over dt; return the posterior mean of x (nx,).
+
+        Joint system [y~, u]: d/dt [y~, u] = [D y~, D u + dF/du] with Jacobian
+        J = [[D, 0], [-Ey' Pi_y, D + d2F/du2]], d2F/du2 = -(Ey' Pi_y Ey + Ex' Pi_x Ex +
+        Pi_v) (Gauss-Newton; Ey, Ex the Jacobians of eps_y, eps_x wrt u), integrated as
+        du = (expm(dt J) - I) J^-1 flow. Since y~ only shifts (y~(t) = expm(t D) y~(0), a
+        polynomial in t), its block enters the exponential as n polynomial forcing terms
+        instead of n * ny rows: expm of a (n nx + d nv + n)-square matrix.
+        """
+        if eta is not None:
+            self.set_eta(eta)
+        n, nx, nu = self.n, self.nx, self.nu
+        self.y = self.embed(y)
+        # Start at t - dt: the sensations' polynomial there; the posterior from last step.
+        y0 = self._back @ self.y
+        eps_y, eps_x, eps_v, Ey, Ex = self._errors(y0)
+        EyPy = Ey.T @ self.Pi_y
+        ExPx = Ex.T @ self.Pi_x
+        Pv_ev = self.Pi_v @ eps_v
+        dF = -(EyPy @ eps_y + ExPx @ eps_x)
+        dF[n * nx :] -= Pv_ev
+        H = -(EyPy @ Ey + ExPx @ Ex)
+        H[n * nx :, n * nx :] -= self.Pi_v
+        u = self.mu
+        # Augmented system [u - u0, e_0..e_(n-1)], e_k = t^k / k!: the sensations' motion
+        # y~(t) - y~(0) = sum_k e_k D^k y~(0) drives u through -Ey' Pi_y.
+        A = self._A
+        A[:nu, :nu] = (self.Du + H) * self.dt
+        A[:nu, nu] = (self.Du @ u + dF) * self.dt
+        if n > 1:
+            # Columns D^k y~(0), k = 1..n-1: the orders shifted up by k.
+            shifted = np.zeros((n, self.ny, n - 1))
+            for k in range(1, n):
+                shifted[: n - k, :, k - 1] = y0[k:]
+            A[:nu, nu + 1 :] = (EyPy @ shifted.reshape(-1, n - 1)) * -self.dt
+        u = u + expm_small(A)[:nu, nu]
+        self.x = u[: n * nx].reshape(n, nx)
+        self.v = u[n * nx :].reshape(self.d, self.nv)
+        self._H = H
+        self._cov = None
+        self.eps_y = eps_y
+        self.F = -0.5 * float(eps_y @ self.Pi_y @ eps_y + eps_x @ self.Pi_x @ eps_x + eps_v @ Pv_ev)
+        return self.x[0].copy()
+
+    def action(self) -> Array:
+        """Update and return the action a by da/dt = -dy~/da' Pi_y eps_y - Pi_a a.
+
+        Uses the sensory prediction error at the current posterior and the newest y~
+        (so call it after :meth:`step`); one local-linearisation step of dt with
+        Jacobian -(dy~/da' Pi_y dy~/da + Pi_a), the sensations' assumed linear response.
+        """
+        if self.dy_da is None:
+            raise ValueError("no sensory effect of action (dy_da) was declared")
+        eps_y = self._errors(self.y)[0]
+        G = self.dy_da
+        GP = G.T @ self.Pi_y
+        flow = -GP @ eps_y - self.Pi_a @ self.a
+        J = -(GP @ G) - self.Pi_a
+        self.a = self.a + local_linear_step(flow, J, self.dt)
+        return self.a.copy()
