@@ -1,0 +1,110 @@
+"""Bayesian model reduction (shared.aif.link) against brute-force integration.
+
+dF = ln int q(theta) r(theta) / p(theta) dtheta is integrated numerically (scipy quad in
+1-D, a dense grid in 2-D) and compared with the closed form; plus the identities the
+closed form must satisfy and the posterior over discrete states built on it.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.integrate import quad
+from scipy.special import logsumexp
+from scipy.stats import multivariate_normal, norm
+
+from shared.aif.link import bmr_log_evidence, bmr_shifted_means, posterior_over_states
+
+
+def random_spd(k: int, rng, scale: float = 1.0) -> np.ndarray:
+    M = rng.standard_normal((k, k))
+    return scale * (M @ M.T / k + 0.5 * np.eye(k))
+
+
+def test_one_dimensional_equals_quadrature() -> None:
+    cases = [  # (qE, qC, pE, pC, rE, rC)
+        (0.3, 0.2, 0.0, 4.0, 1.0, 0.5),
+        (-1.2, 0.05, 0.5, 1.0, -1.0, 0.1),
+        (2.0, 0.5, 0.0, 2.0, 1.0, 2.0),  # reduced = full covariance, other mean
+        (0.0, 0.3, 0.0, 1.0, 3.0, 0.3),  # far from the posterior: large negative dF
+    ]
+    for qE, qC, pE, pC, rE, rC in cases:
+
+        def integrand(t, qE=qE, qC=qC, pE=pE, pC=pC, rE=rE, rC=rC):
+            # q r / p evaluated in logs so the tails do not underflow to 0 / 0.
+            return np.exp(
+                norm.logpdf(t, qE, np.sqrt(qC))
+                + norm.logpdf(t, rE, np.sqrt(rC))
+                - norm.logpdf(t, pE, np.sqrt(pC))
+            )
+
+        brute = np.log(quad(integrand, -30, 30, points=[qE, rE], limit=200, epsabs=0)[0])
+        closed = bmr_log_evidence(
+            np.array([qE]), [[qC]], np.array([pE]), [[pC]], np.array([rE]), [[rC]]
+        )
+        assert closed == pytest.approx(brute, abs=1e-8)
+
+
+def test_two_dimensional_equals_grid_quadrature() -> None:
+    rng = np.random.default_rng(1)
+    h = 0.02
+    axis = np.arange(-7, 7, h)
+    grid = np.stack(np.meshgrid(axis, axis, indexing="ij"), -1).reshape(-1, 2)
+    for _ in range(3):
+        qE, pE, rE = rng.normal(0, 0.7, 2), rng.normal(0, 0.5, 2), rng.normal(0, 0.7, 2)
+        qC, pC, rC = random_spd(2, rng, 0.2), random_spd(2, rng, 3.0), random_spd(2, rng, 0.5)
+        log_integrand = (
+            multivariate_normal(qE, qC).logpdf(grid)
+            + multivariate_normal(rE, rC).logpdf(grid)
+            - multivariate_normal(pE, pC).logpdf(grid)
+        )
+        brute = logsumexp(log_integrand) + 2 * np.log(h)
+        assert bmr_log_evidence(qE, qC, pE, pC, rE, rC) == pytest.approx(brute, abs=1e-9)
+
+
+def test_reduced_equal_to_full_gives_zero() -> None:
+    rng = np.random.default_rng(2)
+    for k in (1, 2, 5):
+        qE, pE = rng.standard_normal(k), rng.standard_normal(k)
+        qC, pC = random_spd(k, rng, 0.3), random_spd(k, rng, 2.0)
+        assert bmr_log_evidence(qE, qC, pE, pC, pE, pC) == pytest.approx(0.0, abs=1e-10)
+
+
+def test_vectorised_equals_loop_and_design_special_case() -> None:
+    rng = np.random.default_rng(3)
+    k, m = 2, 64
+    qE, pE = rng.standard_normal(k), rng.standard_normal(k)
+    qC, pC = random_spd(k, rng, 0.2), random_spd(k, rng, 2.0)
+    means, rC = rng.standard_normal((m, k)), random_spd(k, rng, 0.5)
+    vectorised = bmr_log_evidence(qE, qC, pE, pC, means, rC)
+    loop = np.array([bmr_log_evidence(qE, qC, pE, pC, mu, rC) for mu in means])
+    assert vectorised.shape == (m,)
+    np.testing.assert_allclose(vectorised, loop, rtol=1e-12, atol=1e-12)
+    # Same covariance, shifted means: DESIGN's dF_m equals the general formula.
+    general = bmr_log_evidence(qE, qC, pE, pC, means, pC)
+    np.testing.assert_allclose(bmr_shifted_means(qE, qC, pE, pC, means), general, atol=1e-10)
+    # ... and differs when the covariances do not match (the check can fail).
+    assert not np.allclose(bmr_shifted_means(qE, qC, pE, pC, means), vectorised, atol=1e-3)
+
+
+def test_posterior_over_states_peaks_at_the_nearest_candidate() -> None:
+    # A 4 x 4 grid of candidate locations in [-1, 1]^2; the prior (eta) at its centre,
+    # broad; the posterior concentrated near one cell centre.
+    centres = np.linspace(-0.75, 0.75, 4)
+    cands = np.stack(np.meshgrid(centres, centres, indexing="ij"), -1).reshape(-1, 2)
+    eta, pC = np.zeros(2), np.eye(2) * 0.5
+    qE, qC = np.array([0.3, -0.65]), np.eye(2) * 0.01
+    q, dF = posterior_over_states(qE, qC, eta, pC, cands)
+    nearest = np.argmin(np.sum((cands - qE) ** 2, 1))
+    assert np.argmax(q) == nearest and q.sum() == pytest.approx(1.0)
+    # A log prior against the nearest candidate moves the peak; evidence accumulated over
+    # time bins sharpens the posterior (the same bin twice = twice the dF).
+    log_prior = np.zeros(len(cands))
+    log_prior[nearest] = -50.0
+    assert np.argmax(posterior_over_states(qE, qC, eta, pC, cands, log_prior)[0]) != nearest
+    q2, dF2 = posterior_over_states(qE, qC, eta, pC, cands, accumulated=dF)
+    np.testing.assert_allclose(dF2, 2 * dF)
+    assert q2[nearest] > q[nearest]
+    # The general path (an explicit reduced covariance) gives the same answer when rC = pC.
+    q3, _ = posterior_over_states(qE, qC, eta, pC, cands, rC=pC)
+    np.testing.assert_allclose(q3, q, atol=1e-12)
