@@ -75,48 +75,57 @@ def shift_operator(n: int, m: int) -> Array:
     return np.kron(np.eye(n, k=1), np.eye(m))
 
 
-def _pade13_coefficients() -> Array:
-    """b_k = (26 - k)! 13! / (26! k! (13 - k)!), the [13/13] Pade approximant of exp."""
-    m = 13
-    return np.array(
-        [
-            factorial(2 * m - k)
-            * factorial(m)
-            / (factorial(2 * m) * factorial(k) * factorial(m - k))
-            for k in range(m + 1)
-        ]
-    )
-
-
-_B13 = _pade13_coefficients()
-_THETA13 = 5.371920351148152  # largest 1-norm where [13/13] Pade is accurate to unit roundoff
+_TAYLOR = 1.0 / np.array([factorial(k) for k in range(19)])  # 1 / k!, k = 0..18
+# Row j: the coefficients of A, A^2, A^3 in the Paterson-Stockmeyer block B_j (0 past 18).
+_TAYLOR_BLOCKS = np.array(
+    [[_TAYLOR[4 * j + i] if 4 * j + i < 19 else 0.0 for i in (1, 2, 3)] for j in range(5)]
+)
 
 
 def expm_small(A: Array) -> Array:
-    """Matrix exponential by scaling and squaring with the [13/13] Pade approximant.
+    """Matrix exponential: scaling and squaring with a degree-18 Taylor polynomial.
 
-    numpy-only on purpose: scipy's own LAPACK can spin threads on these small systems
-    (milliseconds where numpy takes microseconds on a loaded machine).
+    A is scaled by 2^-j to 1-norm <= 1, where the truncation error is below
+    1 / 19! < 1e-17 relative; the polynomial is evaluated Paterson-Stockmeyer style in
+    powers of A^4 (7 products, no linear solve), then squared j times. numpy-only on
+    purpose: matrix products are cheap at these sizes while a LAPACK solve is not, and
+    scipy's own LAPACK can spin threads (milliseconds on a loaded machine).
     """
     norm = float(np.abs(A).sum(axis=0).max())
-    squarings = max(0, int(np.ceil(np.log2(norm / _THETA13)))) if norm > _THETA13 else 0
+    squarings = max(0, int(np.ceil(np.log2(norm)))) if norm > 1.0 else 0
     A = A * (1.0 / 2.0**squarings)
-    b = _B13
+    m = A.shape[0]
     A2 = A @ A
     A4 = A2 @ A2
-    A6 = A4 @ A2
-    diag = np.arange(A.shape[0])
-    W = A6 @ (b[13] * A6 + b[11] * A4 + b[9] * A2)
-    W += b[7] * A6 + b[5] * A4 + b[3] * A2
-    W[diag, diag] += b[1]
-    U = A @ W
-    V = A6 @ (b[12] * A6 + b[10] * A4 + b[8] * A2)
-    V += b[6] * A6 + b[4] * A4 + b[2] * A2
-    V[diag, diag] += b[0]
-    E = np.linalg.solve(V - U, V + U)
+    # All blocks B_j = sum_(i < 4) c_(4j+i) A^i at once: one contraction over [A, A2, A3].
+    B = np.tensordot(_TAYLOR_BLOCKS, np.stack((A, A2, A2 @ A)), axes=1)
+    B.reshape(5, m * m)[:, :: m + 1] += _TAYLOR[::4, None]
+    # p(A) = B_0 + A^4 (B_1 + A^4 (B_2 + A^4 (B_3 + A^4 B_4))).
+    E = B[4]
+    for j in (3, 2, 1, 0):
+        E = B[j] + A4 @ E
     for _ in range(squarings):
         E = E @ E
     return E
+
+
+def forced_increment(J: Array, forcing: Array, dt: float) -> Array:
+    """u(dt) - u(0) for du/dt = J (u - u(0)) + sum_k forcing[:, k] t^k / k!, exactly.
+
+    The top-right column of expm(dt [[J, F], [0, N]]), N the shift that makes the clock
+    e_k = t^k / k! (e_k' = e_(k-1), e_0 = 1). With one column this is local linearisation,
+    (expm(dt J) - I) J^-1 f, finite for singular J too. The forcing columns are scaled by
+    a similarity transform (divided by c, the result multiplied by c) so that large
+    forcing does not inflate the norm and the number of squarings.
+    """
+    m, k = forcing.shape
+    A = np.zeros((m + k, m + k))
+    A[:m, :m] = J * dt
+    A[np.arange(m + 1, m + k), np.arange(m, m + k - 1)] = dt
+    F = forcing * dt
+    c = max(1.0, float(np.abs(F).sum(axis=0).max()) / max(1.0, float(np.abs(A).sum(axis=0).max())))
+    A[:m, m:] = F / c
+    return expm_small(A)[:m, m] * c
 
 
 def local_linear_step(f: Array, J: Array, dt: float) -> Array:
@@ -126,11 +135,7 @@ def local_linear_step(f: Array, J: Array, dt: float) -> Array:
     (expm(dt J) - I) J^-1 f where J is invertible and stays finite where it is singular
     (it is the series dt sum_k (dt J)^k f / (k+1)!).
     """
-    m = f.size
-    A = np.zeros((m + 1, m + 1))
-    A[:m, :m] = J * dt
-    A[:m, m] = f * dt
-    return expm_small(A)[:m, m]
+    return forced_increment(J, f[:, None], dt)
 
 
 def numerical_jacobian(fun: Flow, x: Array, v: Array, wrt: int, h: float = 1e-6) -> Array:
@@ -236,10 +241,7 @@ class GeneralizedFilter:
         self._Dx = shift_operator(n, nx)
         # Causes enter orders 0..min(n, d)-1 of the state and sensory equations.
         self._nd = min(n, d)
-        # The exponentiated matrix; its polynomial-clock block (e_k' = e_(k-1)) is fixed.
-        self._A = np.zeros((self.nu + n, self.nu + n))
-        for k in range(1, n):
-            self._A[self.nu + k, self.nu + k - 1] = self.dt
+        self._forcing = np.zeros((self.nu, n))
 
     def _setup_embedding(self) -> None:
         """Taylor embedding: y~(t) = E [y_t, y_(t-dt), ...], and y~(t - dt) = B y~(t)."""
@@ -353,7 +355,7 @@ class GeneralizedFilter:
         """
         if eta is not None:
             self.set_eta(eta)
-        n, nx, nu = self.n, self.nx, self.nu
+        n, nx = self.n, self.nx
         self.y = self.embed(y)
         # Start at t - dt: the sensations' polynomial there; the posterior from last step.
         y0 = self._back @ self.y
@@ -366,18 +368,17 @@ class GeneralizedFilter:
         H = -(EyPy @ Ey + ExPx @ Ex)
         H[n * nx :, n * nx :] -= self.Pi_v
         u = self.mu
-        # Augmented system [u - u0, e_0..e_(n-1)], e_k = t^k / k!: the sensations' motion
-        # y~(t) - y~(0) = sum_k e_k D^k y~(0) drives u through -Ey' Pi_y.
-        A = self._A
-        A[:nu, :nu] = (self.Du + H) * self.dt
-        A[:nu, nu] = (self.Du @ u + dF) * self.dt
+        # Forcing of u: its flow at the start, then the sensations' motion
+        # y~(t) - y~(0) = sum_k t^k / k! D^k y~(0), entering through -Ey' Pi_y.
+        forcing = self._forcing
+        forcing[:, 0] = self.Du @ u + dF
         if n > 1:
             # Columns D^k y~(0), k = 1..n-1: the orders shifted up by k.
             shifted = np.zeros((n, self.ny, n - 1))
             for k in range(1, n):
                 shifted[: n - k, :, k - 1] = y0[k:]
-            A[:nu, nu + 1 :] = (EyPy @ shifted.reshape(-1, n - 1)) * -self.dt
-        u = u + expm_small(A)[:nu, nu]
+            forcing[:, 1:] = -EyPy @ shifted.reshape(-1, n - 1)
+        u = u + forced_increment(self.Du + H, forcing, self.dt)
         self.x = u[: n * nx].reshape(n, nx)
         self.v = u[n * nx :].reshape(self.d, self.nv)
         self._H = H
