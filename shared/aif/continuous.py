@@ -170,7 +170,8 @@ class GeneralizedFilter:
     Attributes after each :meth:`step`: ``x`` (n, nx) and ``v`` (d, nv) generalised
     means, ``y`` (n, ny) the generalised sensations y~, ``eps_y`` the sensory prediction
     error, ``cov`` the conditional covariance Sigma of [x~, v~] (order-major, as ``mu``),
-    ``F`` the free energy (Laplace, without its log-determinant terms).
+    ``F`` the free energy at the start of the last interval (Laplace, without its
+    log-determinant terms).
     """
 
     def __init__(
@@ -313,21 +314,26 @@ class GeneralizedFilter:
             np.reshape(gv, (self.ny, self.nv)),
         )
 
+    def _sensory_error(self, y: Array, gx: Array, gv: Array) -> Array:
+        """eps_y = y~ - g~, g~_0 = g(x, v), g~_i = g_x x^(i) + g_v v^(i) for i > 0."""
+        x, v, nd = self.x, self.v, self._nd
+        gt = x @ gx.T
+        gt[:nd] += v[:nd] @ gv.T
+        gt[0] = self.g(x[0], v[0])
+        return (y - gt).ravel()
+
     def _errors(self, y: Array) -> tuple[Array, Array, Array, Array, Array]:
         """Generalised errors eps_y, eps_x, eps_v and their Jacobians wrt u = [x~, v~]."""
         n, nx, nv, ny, nd = self.n, self.nx, self.nv, self.ny, self._nd
         x, v = self.x, self.v
         fx, fv, gx, gv = self._jacobians(x[0], v[0])
+        eps_y = self._sensory_error(y, gx, gv)
         # Higher orders linearised at order 0: f~_i = f_x x^(i) + f_v v^(i).
-        gt = x @ gx.T
         ft = x @ fx.T
-        gt[:nd] += v[:nd] @ gv.T
         ft[:nd] += v[:nd] @ fv.T
-        gt[0] = self.g(x[0], v[0])
         ft[0] = self.f(x[0], v[0])
         Dx = np.zeros_like(x)
         Dx[:-1] = x[1:]
-        eps_y = (y - gt).ravel()
         eps_x = (Dx - ft).ravel()
         eps_v = (v - self.eta).ravel()
         # Jacobians: block diagonal in the orders, plus D for eps_x.
@@ -396,7 +402,13 @@ class GeneralizedFilter:
         """
         if self.dy_da is None:
             raise ValueError("no sensory effect of action (dy_da) was declared")
-        eps_y = self._errors(self.y)[0]
+        x, v = self.x[0], self.v[0]
+        dg_dx, dg_dv = self._jac[2:]
+        gx = dg_dx(x, v) if dg_dx else numerical_jacobian(self.g, x, v, 0)
+        gv = dg_dv(x, v) if dg_dv else numerical_jacobian(self.g, x, v, 1)
+        eps_y = self._sensory_error(
+            self.y, np.reshape(gx, (self.ny, self.nx)), np.reshape(gv, (self.ny, self.nv))
+        )
         G = self.dy_da
         GP = G.T @ self.Pi_y
         flow = -GP @ eps_y - self.Pi_a @ self.a
