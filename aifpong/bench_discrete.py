@@ -110,7 +110,9 @@ def pymdp_calls(model: Model) -> tuple[Callable[[], Any], Callable[[Any], Any]]:
     D = [jnp.asarray(d) for d in model.D]
     E = jnp.ones(len(model.policies)) / len(model.policies)
     pol = jnp.asarray(model.policies)
-    obs = [jax.nn.one_hot(o, a.shape[0], dtype=jnp.float64) for o, a in zip(model.obs, A)]
+    obs = [
+        jax.nn.one_hot(o, a.shape[0], dtype=jnp.float64) for o, a in zip(model.obs, A, strict=True)
+    ]
     deps = model.A_factor_list
     b_deps = [[f] for f in range(len(B))]
 

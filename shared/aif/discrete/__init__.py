@@ -5,6 +5,7 @@ Models as in SPM and pymdp: A[m] (n_o, n_s(f) for f in A_factor_list[m]) per mod
 Large models give a :class:`Likelihood` object instead of dense A (see ``likelihood``).
 """
 
+from .box import BoxLikelihood
 from .inference import Posterior, as_likelihood, free_energy, infer_states
 from .learning import update_A, update_B
 from .likelihood import DenseLikelihood, Evidence, Likelihood, Prediction
@@ -28,6 +29,7 @@ from .planning import (
 )
 
 __all__ = [
+    "BoxLikelihood",
     "DenseLikelihood",
     "Evidence",
     "Likelihood",

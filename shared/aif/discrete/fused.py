@@ -99,36 +99,54 @@ class FusedTables:
         x0 = np.full((nf, n), -np.inf)
         for f, lp in enumerate(log_prior):
             x0[f, : lp.size] = lp
+        crow = np.zeros((nf, n))  # the one-factor modalities' messages
         Lf = None
         for m, o in enumerate(obs):
             row, unf = self._term(lik, m, o, soft)
             if row is not None:
-                x0 = x0 + row
+                crow = crow + row
             if unf is not None:
                 Lf = unf if Lf is None else Lf + unf
         if Lf is None:
             Lf = np.zeros((nf, n, n ** (nf - 1)))
+        x0 = x0 + crow
         # Shift each row of ln q by a lower bound on its maximum (softmax does not change):
-        # exp then needs no max subtraction and no row can underflow to all zeros. The
-        # messages lie between the row minima and maxima of L_(f).
-        lo = np.max(x0 + Lf.min(axis=2), axis=1)[:, None]
-        hi = np.max(x0 + Lf.max(axis=2), axis=1)[:, None]
-        safe = bool(np.all(np.isfinite(lo)) and np.max(hi - lo) < 600.0)
-        x0 = x0 - lo if safe else x0
-        q = self.q0
-        for _ in range(num_iter):
-            x = x0 + (Lf @ self._others(q)[:, :, None])[:, :, 0]
-            if not safe:
-                x = x - x.max(axis=1)[:, None]
-            e = np.exp(x)
-            q = e / e.sum(axis=1)[:, None]
+        # the messages are at least the row minima of L_(f), so after the shift every row
+        # has an entry >= 0 and exp needs no max subtraction per sweep (all terms are log
+        # probabilities, <= 0, so only a range over ~700 nats could overflow: checked).
+        x0 = x0 - np.max(x0 + Lf.min(axis=2), axis=1)[:, None]
+        q = self._sweeps(x0, Lf, num_iter, shifted=True)
+        if not np.all(np.isfinite(q)):
+            q = self._sweeps(x0, Lf, num_iter, shifted=False)
         qs = [q[f, :k].copy() for f, k in enumerate(self.sizes)]
         # E_q[ln P(o | s)]: the joint term once (through factor 0) plus the constant rows.
-        with np.errstate(invalid="ignore"):
-            const = np.where(q > 0, x0 + (lo if safe else 0.0), 0.0)
-        lp_part = sum(float(q_f @ lp) for q_f, lp in zip(qs, log_prior, strict=True))
-        acc = float(q[0] @ (Lf[0] @ self._others(q)[0])) + float(np.sum(q * const)) - lp_part
+        acc = float(q[0] @ (Lf[0] @ self._others(q)[0])) + float(np.sum(q * crow))
         return qs, acc
+
+    def _sweeps(self, x0: np.ndarray, Lf: np.ndarray, num_iter: int, shifted: bool) -> np.ndarray:
+        """``num_iter`` parallel updates q <- softmax(x0 + m(q)) from uniform q."""
+        nf, n = self.nf, self.n
+        q = self.q0
+        reduce = np.add.reduce
+        if nf == 2 and shifted:
+            # Two factors: the messages are linear in q, [m_0; m_1] = [[0, L], [L', 0]] q.
+            M = np.zeros((2 * n, 2 * n))
+            M[:n, n:] = Lf[0]
+            M[n:, :n] = Lf[1]
+            x0f = x0.ravel()
+            qf = q.ravel()
+            for _ in range(num_iter):
+                e = np.exp(M @ qf + x0f).reshape(2, n)
+                q = e / reduce(e, axis=1)[:, None]
+                qf = q.ravel()
+            return q
+        for _ in range(num_iter):
+            x = x0 + (Lf @ self._others(q)[:, :, None])[:, :, 0]
+            if not shifted:
+                x = x - x.max(axis=1)[:, None]
+            e = np.exp(x)
+            q = e / reduce(e, axis=1)[:, None]
+        return q
 
     def _others(self, q: np.ndarray) -> np.ndarray:
         """Row f: the outer product of q_g over g != f, flattened (nf, n^(nf-1))."""
