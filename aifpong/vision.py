@@ -45,6 +45,13 @@ CHI2_LEVELS = (0.5, 0.9, 0.99)
 SEED_MAX = 2**31 - 1
 # Config keys that do not change what a model learns (where it is kept, how it is tested).
 _HASH_EXCLUDE = {"model_path", "test_frames", "test_seed"}
+CONFUSION_DOC = (
+    "counts on held-out frames, every cell and fovea position; confusion_level[k-1, t, p]: "
+    "level-k weak model alone (one triplet, prior p(z|u_k)), true class t, argmax p; "
+    "confusion_acuity[h-1, j-1, t, p]: sample at acuity h (levels h..5, prior p(z|u_h)) "
+    "against the label t of its level-j cell, j >= h (zero for j < h); row-normalise for "
+    "p(predicted | true)"
+)
 
 
 # --- configuration ------------------------------------------------------------------------
@@ -74,7 +81,9 @@ def config_hash(cfg: Config, frames: int | None = None, seed: int | None = None)
 
 def shrinkage(cfg: Config) -> vm.Shrinkage:
     v = cfg.vision
-    return vm.Shrinkage(v.null_strength, v.mean_strength, v.cov_strength, v.class_floor)
+    return vm.Shrinkage(
+        v.null_strength, v.mean_strength, v.cov_strength, v.class_floor, v.class_smoothing
+    )
 
 
 # --- frames from the real pipeline ----------------------------------------------------------
@@ -354,13 +363,23 @@ def evaluate_models(
     model.confusion = {"level": level, "acuity": acuity}
     model.meta["confusion_frames"] = n_frames
     model.meta["confusion_seed"] = seed
+    model.meta["confusion_doc"] = CONFUSION_DOC
     return models_summary(level, acuity, n_frames, seed)
 
 
 def models_summary(
     level: np.ndarray, acuity: np.ndarray, n_frames: int, seed: int
 ) -> dict[str, Any]:
-    """The JSON summary of test-models: per level, per acuity, ball balanced accuracy."""
+    """The JSON summary of test-models (held-out frames, every cell / fovea position).
+
+    - ``levels[k]``: the level-k weak model alone, one triplet, against the cell's label;
+    - ``acuity[h]``: a sample at acuity h (the triplets of levels h..5 under the fovea)
+      against the label of its level-h cell, with its balanced accuracy also against the
+      labels of the coarser cells it lies in (``ball_balanced_accuracy_vs_level``);
+    - ``full_acuity_ball_balanced_accuracy_by_level[k]``: what a full-acuity sample says
+      about its level-k cell, using the triplets about blocks that contain that cell
+      (levels k..5; the finer ones describe sub-blocks): the acuity-k figure above.
+    """
     out: dict[str, Any] = {"frames": n_frames, "seed": seed, "levels": {}, "acuity": {}}
     for k in range(level.shape[0]):
         c = level[k]
@@ -381,6 +400,9 @@ def models_summary(
             },
             "confusion": c.tolist(),
         }
+    out["full_acuity_ball_balanced_accuracy_by_level"] = {
+        h: row["ball_balanced_accuracy"] for h, row in out["acuity"].items()
+    }
     return out
 
 

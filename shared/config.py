@@ -111,6 +111,7 @@ class VisionConfig:
     mean_strength: float = rng(1e-6, 1e6)
     cov_strength: float = rng(4.001, 1e6)
     class_floor: float = rng(1e-300, 1e-2)
+    class_smoothing: float = rng(0.0, 1e6)
 
 
 @dataclass(frozen=True)

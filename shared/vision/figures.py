@@ -3,8 +3,8 @@
 Like the seed's Figure 1 (the frame, one level's diagonal details, the reconstruction by
 inverse transform, the 5-level decomposition as the classic square mosaic) and Figure 2
 (every level's H, V, D coefficients), plus maps of what the models learned per level: the
-class prior p(z | u) and the probability of a non-null triplet 1 - p_{z,u}, for the ball
-and each paddle. Every figure has a fixed size in pixels, FIGSIZE[name] x DPI.
+class prior p(z | u) and the Bernoulli null probability p_{z,u}, for the ball and each
+paddle. Every figure has a fixed size in pixels, FIGSIZE[name] x DPI.
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ FIGSIZE = {
     "figure1": (12.0, 7.0),
     "figure2": (12.0, 12.0),
     "presence": (16.0, 8.0),
-    "nonnull": (16.0, 8.0),
+    "bernoulli": (16.0, 8.0),
 }
 DETAIL_NAMES = ("horizontal H", "vertical V", "diagonal D")
 
@@ -50,8 +50,9 @@ def _world_axes(ax: plt.Axes) -> None:
     ax.set_ylabel("y (m)")
 
 
-def _mosaic(pyr: wavelets.HaarPyramid) -> np.ndarray:
-    """The classic square layout of a 5-level decomposition, each block scaled to [-1, 1].
+def _mosaic(pyr: wavelets.HaarPyramid) -> tuple[np.ndarray, list]:
+    """The classic square layout of a 5-level decomposition, each block scaled to [-1, 1],
+    and the slices of its blocks (for drawing their borders).
 
     Details are divided by their level's largest |coefficient| so every level is visible
     (their raw range grows as 2^k); the approximation A_5 is scaled to [0, 1].
@@ -62,8 +63,31 @@ def _mosaic(pyr: wavelets.HaarPyramid) -> np.ndarray:
         d = pyr.detail(k)
         scale = max(np.abs(d).max(), 1e-12)
         coeffs.append(tuple(d[i] / scale for i in range(3)))
-    array, _ = pywt.coeffs_to_array(coeffs)
-    return array
+    array, slices = pywt.coeffs_to_array(coeffs)
+    blocks = [slices[0]] + [s for level in slices[1:] for s in level.values()]
+    return array, blocks
+
+
+def _draw_mosaic(fig: plt.Figure, ax: plt.Axes, pyr: wavelets.HaarPyramid) -> None:
+    """|coefficients|^(1/2) of the mosaic (the square root lifts faint levels), block borders."""
+    array, blocks = _mosaic(pyr)
+    im = ax.imshow(np.sqrt(np.abs(array)), cmap="magma", vmin=0, vmax=1)
+    for rows, cols in blocks:
+        r0, c0 = rows.start or 0, cols.start or 0
+        ax.add_patch(
+            plt.Rectangle(
+                (c0 - 0.5, r0 - 0.5),
+                cols.stop - c0,
+                rows.stop - r0,
+                fill=False,
+                edgecolor="0.6",
+                linewidth=0.6,
+            )
+        )
+    ax.set_title("decomposition to 5 levels: A5 and (H, V, D) per level")
+    ax.set_xlabel("column (coefficient array)")
+    ax.set_ylabel("row")
+    fig.colorbar(im, ax=ax, label="sqrt(|coefficient| / level max)")
 
 
 def _save(fig: plt.Figure, path: Path) -> Path:
@@ -91,14 +115,10 @@ def figure1(grey: np.ndarray, pyr: wavelets.HaarPyramid, path: Path, level: int 
     rec = wavelets.reconstruct(pyr)
     im = axes[1, 0].imshow(rec, cmap="gray", vmin=0, vmax=1, extent=ext)
     err = float(np.abs(rec - grey).max())
-    axes[1, 0].set_title(f"reconstruction by inverse transform (max error {err:.1e})")
+    axes[1, 0].set_title(f"inverse transform W^-1 (max error {err:.0e})")
     _world_axes(axes[1, 0])
     fig.colorbar(im, ax=axes[1, 0], label="luminance")
-    im = axes[1, 1].imshow(np.abs(_mosaic(pyr)), cmap="magma", vmin=0, vmax=1)
-    axes[1, 1].set_title("decomposition to 5 levels (|coefficient| / level max)")
-    axes[1, 1].set_xlabel("column (coefficient array)")
-    axes[1, 1].set_ylabel("row")
-    fig.colorbar(im, ax=axes[1, 1], label="relative magnitude")
+    _draw_mosaic(fig, axes[1, 1], pyr)
     fig.suptitle("Haar retina: frame, details, reconstruction, decomposition")
     return _save(fig, path)
 
@@ -125,18 +145,18 @@ def figure2(pyr: wavelets.HaarPyramid, path: Path) -> Path:
     return _save(fig, path)
 
 
-def _class_maps(maps: np.ndarray, path: Path, name: str, title: str, label: str) -> Path:
-    """A 3 x 5 grid (ball, player, opponent x level) of per-cell maps in [floor, 1], log10."""
-    fig, axes = plt.subplots(3, geo.N_LEVELS, figsize=FIGSIZE[name], layout="constrained")
-    ext = _extent_world()
+def _class_maps(maps: np.ndarray, path: Path, name: str, title: str, label: str, **style):
+    """A 3 x 5 grid (ball, player, opponent x level) of per-cell maps (NaN drawn blank)."""
     from shared.vision import model as vm
 
+    fig, axes = plt.subplots(3, geo.N_LEVELS, figsize=FIGSIZE[name], layout="constrained")
+    ext = _extent_world()
     for row, z in enumerate(range(1, len(CLASSES))):
         for k in range(1, geo.N_LEVELS + 1):
             grid = maps[vm.level_slice(k), z].reshape(geo.level_shape(k))
             ax = axes[row, k - 1]
-            im = ax.imshow(np.log10(np.maximum(grid, 1e-12)), cmap="viridis", vmin=-12, vmax=0)
-            im.set_extent(ext)
+            im = ax.imshow(grid, extent=ext, **style)
+            ax.set_facecolor("0.85")  # cells with no value (class never seen there)
             ax.set_title(f"{CLASSES[z]}, level {k}", fontsize=9)
             ax.tick_params(labelsize=7)
             if k == 1:
@@ -151,24 +171,29 @@ def _class_maps(maps: np.ndarray, path: Path, name: str, title: str, label: str)
 def presence_maps(model, path: Path) -> Path:
     """log10 p(z | u): where each object can be (paddles only along their lines)."""
     return _class_maps(
-        model.class_prior,
+        np.log10(np.maximum(model.class_prior, 1e-12)),
         path,
         "presence",
-        "learned class prior p(z | u) per cell (log10; floor 1e-12 = never seen)",
+        "learned class prior p(z | u) per cell (log10; -12 = the floor: never seen there)",
         "log10 p(z | u)",
+        cmap="viridis",
+        vmin=-12,
+        vmax=0,
     )
 
 
-def nonnull_maps(model, path: Path) -> Path:
-    """log10 p(z | u) (1 - p_{z,u}): how likely each cell shows the object by a non-null
-    triplet (the Bernoulli gate times the presence)."""
-    live = model.class_prior * (1.0 - model.p_null)
+def bernoulli_maps(model, path: Path) -> Path:
+    """The learned Bernoulli p_{z,u} = p(null | z, u), blank where z was never seen at u."""
+    seen = model.counts > 0
     return _class_maps(
-        live,
+        np.where(seen, model.p_null, np.nan),
         path,
-        "nonnull",
-        "learned p(z | u) (1 - p_null): the object present and its triplet non-null (log10)",
-        "log10 p(z | u) (1 - p)",
+        "bernoulli",
+        "learned Bernoulli p(null triplet | z, u) (grey: class never seen at that cell)",
+        "p(null | z, u)",
+        cmap="magma",
+        vmin=0,
+        vmax=1,
     )
 
 
@@ -179,5 +204,5 @@ def all_figures(grey: np.ndarray, pyr: wavelets.HaarPyramid, model, out: Path) -
         "figure1": figure1(grey, pyr, out / "figure1_frame_details_reconstruction.png"),
         "figure2": figure2(pyr, out / "figure2_levels.png"),
         "presence": presence_maps(model, out / "presence_maps.png"),
-        "nonnull": nonnull_maps(model, out / "nonnull_maps.png"),
+        "bernoulli": bernoulli_maps(model, out / "bernoulli_maps.png"),
     }

@@ -9,8 +9,9 @@ shared.world.CLASSES, the triplet v = (H, V, D) the cell holds is modelled as
 where "null" means max_i |v_i| <= eps (the table is one flat grey, so a block without an
 object edge has details exactly zero; eps only absorbs float32 rounding). The class
 itself has a per-cell prior p(z | u), the frequency of label z at u in the training frames,
-floored so that a class never seen at u (a paddle beyond its travel) stays all but
-impossible there.
+with a small pseudo-count where u's neighbours saw z so rarely that missing it at u is
+chance (``class_prior``), and floored, so that a class never seen at u while common next
+door (a paddle beside its line, beyond its travel) stays all but impossible there.
 
 Estimation (``fit``) shrinks every cell toward its level's pooled statistics:
 
@@ -128,12 +129,13 @@ class Stats:
 @dataclass(frozen=True)
 class Shrinkage:
     """Prior strengths: a0 (Beta pseudo-counts), kappa0 (mean), nu0 (> 4, covariance);
-    floor of the class prior p(z | u)."""
+    floor and neighbourhood smoothing weight of the class prior p(z | u)."""
 
     null_strength: float = 2.0
     mean_strength: float = 1.0
     cov_strength: float = 6.0
     class_floor: float = 1e-12
+    class_smoothing: float = 1.0
 
 
 def _pooled_gaussian(n_live: float, s1: np.ndarray, s2: np.ndarray) -> tuple | None:
@@ -192,15 +194,14 @@ def fit(stats: Stats, shrink: Shrinkage, meta: dict[str, Any] | None = None) -> 
         mu[sl] = mu_n
         cov[sl] = psi_n / (nu0 + live[..., None] - DIM - 1)
     cov = 0.5 * (cov + np.swapaxes(cov, -1, -2)) + COV_JITTER * np.eye(DIM)
-    freq = stats.n / np.maximum(stats.n.sum(axis=1, keepdims=True), 1.0)
-    prior = np.maximum(freq, shrink.class_floor)
-    prior /= prior.sum(axis=1, keepdims=True)
+    prior = class_prior(stats.n, shrink.class_smoothing, shrink.class_floor)
     info = {"frames": stats.frames, "null_eps": stats.eps, **(meta or {})}
     info["shrinkage"] = {
         "null_strength": a0,
         "mean_strength": kappa0,
         "cov_strength": nu0,
         "class_floor": shrink.class_floor,
+        "class_smoothing": shrink.class_smoothing,
     }
     return WeakModels(
         class_prior=prior,
@@ -211,6 +212,42 @@ def fit(stats: Stats, shrink: Shrinkage, meta: dict[str, Any] | None = None) -> 
         null_counts=stats.n_null.copy(),
         meta=info,
     )
+
+
+def _neighbour_mean(grid: np.ndarray) -> np.ndarray:
+    """Mean of a (rows, cols, C) grid over each cell's 3 x 3 neighbourhood inside the grid."""
+    rows, cols = grid.shape[:2]
+    padded = np.pad(grid, ((1, 1), (1, 1), (0, 0)))
+    inside = np.pad(np.ones((rows, cols, 1)), ((1, 1), (1, 1), (0, 0)))
+    total = np.zeros_like(grid, dtype=np.float64)
+    n = np.zeros((rows, cols, 1))
+    for dr in range(3):
+        for dc in range(3):
+            total += padded[dr : dr + rows, dc : dc + cols]
+            n += inside[dr : dr + rows, dc : dc + cols]
+    return total / n
+
+
+def class_prior(counts: np.ndarray, smoothing: float, floor: float) -> np.ndarray:
+    """p(z | u) proportional to n_z(u) + s nbar e^-nbar (nbar = nbar_z(u)), floored, normalised.
+
+    n_z(u) counts the frames with label z at u and nbar_z(u) is its mean over u's 3 x 3
+    neighbourhood at the same level. If z were as frequent at u as next door, a count of
+    zero would happen by chance with probability e^-nbar (Poisson): the pseudo-count
+    s nbar e^-nbar keeps a class that was rare next door possible at u (the ball at a
+    fine cell it happened never to visit), while a class seen often next door but never at
+    u (a paddle beside its line, nbar in the thousands) is structurally absent and keeps the
+    floor, so q(z | v, u) ~ 0 there.
+    """
+    smooth = np.empty_like(counts, dtype=np.float64)
+    for k in range(1, geo.N_LEVELS + 1):
+        sl = level_slice(k)
+        grid = counts[sl].reshape(*geo.level_shape(k), counts.shape[1])
+        nbar = _neighbour_mean(grid)
+        smooth[sl] = (grid + smoothing * nbar * np.exp(-nbar)).reshape(-1, counts.shape[1])
+    total = np.maximum(smooth.sum(axis=1, keepdims=True), 1e-300)
+    prior = np.maximum(smooth / total, floor)
+    return prior / prior.sum(axis=1, keepdims=True)
 
 
 class WeakModels:
