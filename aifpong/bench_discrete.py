@@ -133,27 +133,36 @@ def pymdp_calls(model: Model) -> tuple[Callable[[], Any], Callable[[Any], Any]]:
     return run_infer, run_efe
 
 
-def _time_us(fn: Callable[[], Any], repeats: int, number: int) -> float:
-    """Median over ``repeats`` of the mean time of ``number`` calls, in microseconds."""
-    fn()  # warm (and, for jitted calls, compile)
-    times = []
+def _interleaved_us(
+    fns: dict[str, Callable[[], Any]], repeats: int, number: int
+) -> dict[str, float]:
+    """Median over ``repeats`` rounds of the mean time of ``number`` calls, microseconds.
+
+    The calls take turns within each round, so a busy machine slows all of them alike.
+    """
+    for fn in fns.values():
+        fn()  # warm (and, for jitted calls, compile)
+    times: dict[str, list[float]] = {k: [] for k in fns}
     for _ in range(repeats):
-        t0 = time.perf_counter()
-        for _ in range(number):
-            fn()
-        times.append((time.perf_counter() - t0) / number)
-    return float(np.median(times) * 1e6)
+        for key, fn in fns.items():
+            t0 = time.perf_counter()
+            for _ in range(number):
+                fn()
+            times[key].append((time.perf_counter() - t0) / number)
+    return {k: float(np.median(v) * 1e6) for k, v in times.items()}
 
 
 def bench_discrete(quick: bool) -> dict[str, float]:
     """Per-model and headline timings of ours and pymdp's inference and EFE."""
-    repeats, number = (5, 20) if quick else (15, 100)
+    repeats, number = (7, 20) if quick else (21, 100)
     out: dict[str, float] = {}
     for name, model in bench_models(np.random.default_rng(0)).items():
+        fns: dict[str, Callable[[], Any]] = {}
         for label, (infer, efe) in (("discrete", ours(model)), ("pymdp", pymdp_calls(model))):
             qs = infer()
-            out[f"{label}_infer_us_{name}"] = _time_us(infer, repeats, number)
-            out[f"{label}_efe_us_{name}"] = _time_us(lambda e=efe, q=qs: e(q), repeats, number)
+            fns[f"{label}_infer_us_{name}"] = infer
+            fns[f"{label}_efe_us_{name}"] = lambda e=efe, q=qs: e(q)
+        out.update(_interleaved_us(fns, repeats, number))
         mine = out[f"discrete_infer_us_{name}"] + out[f"discrete_efe_us_{name}"]
         theirs = out[f"pymdp_infer_us_{name}"] + out[f"pymdp_efe_us_{name}"]
         out[f"discrete_speedup_{name}"] = theirs / mine

@@ -49,10 +49,16 @@ def test_one_hot_soft_outcome_equals_index(soft: str) -> None:
         assert np.allclose(x, y, atol=1e-15)
 
 
-def test_sequential_sweeps_never_increase_F_and_fused_equals_generic() -> None:
-    m = random_model(
-        np.random.default_rng(2), [3, 4, 5], [4, 5, 3], [[0, 1, 2], [1, 2], [0]], [2, 2, 2]
-    )
+@pytest.mark.parametrize(
+    "shape",
+    [
+        ([3, 4, 5], [4, 5, 3], [[0, 1, 2], [1, 2], [0]]),
+        ([4, 6], [3, 5, 2], [[1, 0], [0], [0, 1]]),  # two factors: the block-matrix sweeps
+    ],
+)
+def test_sequential_sweeps_never_increase_F_and_fused_equals_generic(shape: tuple) -> None:
+    ns, no, deps = shape
+    m = random_model(np.random.default_rng(2), ns, no, deps, [2] * len(ns))
     seq = dm.infer_states(
         m.A, m.obs, m.D, 30, A_factor_list=m.A_factor_list, schedule="sequential", trace=True
     )

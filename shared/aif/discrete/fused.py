@@ -38,6 +38,7 @@ class FusedTables:
         for f, k in enumerate(sizes):
             q0[f, :k] = 1.0 / k
         self.q0 = q0
+        self._M: list[np.ndarray | None] | None = None  # two-factor block matrices
 
     @classmethod
     def build(cls, lik: DenseLikelihood) -> FusedTables | None:
@@ -96,6 +97,8 @@ class FusedTables:
         soft: SoftRule,
     ) -> tuple[list[np.ndarray], float]:
         nf, n = self.nf, self.n
+        if nf == 2 and all(np.ndim(o) == 0 for o in obs):
+            return self._infer2(obs, log_prior, num_iter)
         x0 = np.full((nf, n), -np.inf)
         for f, lp in enumerate(log_prior):
             x0[f, : lp.size] = lp
@@ -123,23 +126,49 @@ class FusedTables:
         acc = float(q[0] @ (Lf[0] @ self._others(q)[0])) + float(np.sum(q * crow))
         return qs, acc
 
+    def _infer2(
+        self, obs: Sequence[Outcome], log_prior: Sequence[np.ndarray], num_iter: int
+    ) -> tuple[list[np.ndarray], float]:
+        """Two factors, index outcomes: the messages are linear in q = [q_0; q_1],
+        m = M q with M = [[0, L], [L', 0]], tabulated per outcome; one matvec per sweep."""
+        n = self.n
+        if self._M is None:
+            self._M = [None if u is None else _block2(u) for u in self.unfolded]
+        x0 = np.full(2 * n, -np.inf)
+        x0[: log_prior[0].size] = log_prior[0]
+        x0[n : n + log_prior[1].size] = log_prior[1]
+        crow = np.zeros(2 * n)
+        M = None
+        for m, o in enumerate(obs):
+            const, Mm = self.const[m], self._M[m]
+            if const is not None:
+                crow = crow + const[int(o)].ravel()
+            else:
+                assert Mm is not None
+                M = Mm[int(o)] if M is None else M + Mm[int(o)]
+        if M is None:
+            M = np.zeros((2 * n, 2 * n))
+        x0 = (x0 + crow).reshape(2, n)
+        # The row minima of M (zeros included) bound each message from below: see infer.
+        x0 = (x0 - np.max(x0 + M.min(axis=1).reshape(2, n), axis=1)[:, None]).ravel()
+        reduce = np.add.reduce
+        q = self.q0
+        qf = q.ravel()
+        for _ in range(num_iter):
+            e = np.exp(M @ qf + x0).reshape(2, n)
+            q = e / reduce(e, axis=1)[:, None]
+            qf = q.ravel()
+        if not np.all(np.isfinite(qf)):
+            Lf = np.stack([M[:n, n:], M[n:, :n]])
+            q = self._sweeps(x0.reshape(2, n), Lf, num_iter, shifted=False)
+            qf = q.ravel()
+        acc = 0.5 * float(qf @ (M @ qf)) + float(qf @ crow)
+        return [q[0, : self.sizes[0]].copy(), q[1, : self.sizes[1]].copy()], acc
+
     def _sweeps(self, x0: np.ndarray, Lf: np.ndarray, num_iter: int, shifted: bool) -> np.ndarray:
         """``num_iter`` parallel updates q <- softmax(x0 + m(q)) from uniform q."""
-        nf, n = self.nf, self.n
         q = self.q0
         reduce = np.add.reduce
-        if nf == 2 and shifted:
-            # Two factors: the messages are linear in q, [m_0; m_1] = [[0, L], [L', 0]] q.
-            M = np.zeros((2 * n, 2 * n))
-            M[:n, n:] = Lf[0]
-            M[n:, :n] = Lf[1]
-            x0f = x0.ravel()
-            qf = q.ravel()
-            for _ in range(num_iter):
-                e = np.exp(M @ qf + x0f).reshape(2, n)
-                q = e / reduce(e, axis=1)[:, None]
-                qf = q.ravel()
-            return q
         for _ in range(num_iter):
             x = x0 + (Lf @ self._others(q)[:, :, None])[:, :, 0]
             if not shifted:
@@ -154,3 +183,12 @@ class FusedTables:
         for k in range(1, self.nf - 1):
             out = (out[:, :, None] * q[self.idx[k]][:, None, :]).reshape(self.nf, -1)
         return out
+
+
+def _block2(unfolded: np.ndarray) -> np.ndarray:
+    """Per outcome, M = [[0, L_(0)], [L_(1), 0]] from the (n_o, 2, n, n) unfolded tables."""
+    n_o, _, n, _ = unfolded.shape
+    M = np.zeros((n_o, 2 * n, 2 * n))
+    M[:, :n, n:] = unfolded[:, 0]
+    M[:, n:, :n] = unfolded[:, 1]
+    return M
