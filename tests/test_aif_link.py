@@ -13,6 +13,7 @@ from scipy.integrate import quad
 from scipy.special import logsumexp
 from scipy.stats import multivariate_normal, norm
 
+from shared.aif.continuous import GeneralizedFilter
 from shared.aif.link import bmr_log_evidence, bmr_shifted_means, posterior_over_states
 
 
@@ -108,3 +109,38 @@ def test_posterior_over_states_peaks_at_the_nearest_candidate() -> None:
     # The general path (an explicit reduced covariance) gives the same answer when rC = pC.
     q3, _ = posterior_over_states(qE, qC, eta, pC, cands, rC=pC)
     np.testing.assert_allclose(q3, q, atol=1e-12)
+
+
+def test_filter_posterior_tells_where_the_eye_landed() -> None:
+    """DESIGN's oculomotor link end to end: the eye model x' = kappa (v - x), y = x, with a
+    broad prior on the cause v at 0; the eye (the generative process) actually rests at
+    0.6. The filter's posterior over v in each of the last 20 time bins, reduced against
+    candidate locations with DESIGN's formula and accumulated, picks 0.6."""
+    kappa, dt = 2.0, 0.05
+    filt = GeneralizedFilter(
+        lambda x, v: kappa * (v - x),
+        lambda x, v: x,
+        1,
+        1,
+        1,
+        Pz=np.exp(4),
+        Pw=np.exp(4),
+        Pv=1.0,
+        eta=np.zeros(1),
+        n=3,
+        d=2,
+        s=0.25,
+        dt=dt,
+    )
+    rng = np.random.default_rng(4)
+    candidates = np.array([[-0.6], [0.0], [0.6], [1.2]])
+    accumulated, means = None, []
+    for t in range(120):
+        filt.step(np.array([0.6 + 0.002 * rng.standard_normal()]))
+        if t >= 100:  # the last time bins of the "saccade"
+            qE, qC, pE, pC = filt.cause_moments()
+            q, accumulated = posterior_over_states(qE, qC, pE, pC, candidates, None, accumulated)
+            means.append(qE[0])
+    np.testing.assert_allclose(pC, [[1.0]])  # d = 2: orders uncorrelated, pC = Pi_v^-1
+    assert abs(np.mean(means) - 0.6) < 0.1 and qC[0, 0] < 0.1 * pC[0, 0]
+    assert np.argmax(q) == 2 and q[2] > 0.9, q

@@ -34,7 +34,11 @@ SPM's spm_DEM_embed). Its derivatives at the newest sample are y~(t); the joint 
 integrated from t - dt (the polynomial's y~ there, and the previous posterior) to t, so
 the returned mean is the estimate at the time of the newest sample. Before n samples have
 arrived the polynomial uses those there are (higher orders zero). For white sampled noise
-choose s <= dt / 2: the derivative orders then carry little precision.
+choose s <= dt / 2: the derivative orders then carry little precision. The converse
+matters: s of many dt on white samples makes the model trust derivative orders that the
+differences fill with amplified noise (y'' ~ noise / dt^2). With rough noise (small s) the
+motion x' is weakly constrained and the equilibrium of the flow (D u = -dF/du) may keep a
+believed motion, biasing slowly identified causes toward their prior.
 
 Action (ADEM): sensations depend on action a through a declared sensory effect
 dy~/da (which generalised sensations action changes, and how); the agent descends free
@@ -285,6 +289,17 @@ class GeneralizedFilter:
             # Computed on demand: the step itself never needs it.
             self._cov = np.linalg.inv(-self._H)
         return self._cov
+
+    def cause_moments(self) -> tuple[Array, Array, Array, Array]:
+        """(qE, qC, pE, pC) of the causes at order 0: posterior and prior, for the link.
+
+        qC is the order-0 cause block of Sigma; pC the order-0 block of the generalised
+        prior covariance (kron(R_d, Pi_v))^-1 (the marginal prior, which differs from
+        Pi_v^-1 once d >= 3 because the orders are correlated).
+        """
+        i, nv = self.n * self.nx, self.nv
+        pC = np.linalg.inv(self.Pi_v)[:nv, :nv]
+        return self.v[0].copy(), self.cov[i : i + nv, i : i + nv].copy(), self.eta[0].copy(), pC
 
     @property
     def mu(self) -> Array:
