@@ -292,3 +292,11 @@ def test_action_alone_reaches_the_prior_on_the_cause(target: float) -> None:
     # Without the declared effect, no action: the same filter cannot move anything.
     with pytest.raises(ValueError):
         linear_filter(*OSCILLATOR, 1.0, 1.0, 0.5).action()
+
+
+def test_bench_reports_its_figures() -> None:
+    from aifpong.bench_continuous import bench_continuous
+
+    figures = bench_continuous(quick=True)
+    for key in ("gf_step_us", "gf_step_numeric_us", "gf_action_us", "bmr_us", "bmr_shifted_us"):
+        assert isinstance(figures[key], float) and figures[key] > 0, key
