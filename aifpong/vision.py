@@ -24,6 +24,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import dataclasses
+import fcntl
 import hashlib
 import json
 import sys
@@ -492,16 +493,34 @@ def ensure_default_model(cfg: Config, progress: bool | None = None) -> vm.WeakMo
     """The model at vision.model_path, trained and cached first when the file is missing or
     its config hash is not this configuration's (progress on stderr while training)."""
     path = model_path(cfg)
+    cached = _cached(path, config_hash(cfg))
+    if cached is not None:
+        return cached
+    path.parent.mkdir(parents=True, exist_ok=True)
+    # Several services may start at once: one trains, the others wait on the lock and
+    # then find the fresh file.
+    with open(path.with_name(path.name + ".lock"), "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        cached = _cached(path, config_hash(cfg))
+        if cached is not None:
+            return cached
+        show = sys.stderr.isatty() if progress is None else progress
+        why = "missing" if not path.exists() else "trained under another configuration"
+        print(f"aifpong vision: model {path} {why}; training it", file=sys.stderr)
+        model, _ = train_and_measure(cfg, progress=show)
+        model.save(path)
+        return model
+
+
+def _cached(path: Path, wanted_hash: str) -> vm.WeakModels | None:
+    """The model at path if it exists, reads, and was trained under ``wanted_hash``."""
     meta = vm.read_meta(path) if path.exists() else None
-    if meta is not None and meta.get("config_hash") == config_hash(cfg):
-        with contextlib.suppress(ValueError, KeyError, OSError):
-            return vm.WeakModels.load(path)
-    show = sys.stderr.isatty() if progress is None else progress
-    why = "missing" if meta is None else "trained under another configuration"
-    print(f"aifpong vision: model {path} {why}; training it", file=sys.stderr)
-    model, _ = train_and_measure(cfg, progress=show)
-    model.save(path)
-    return model
+    if meta is None or meta.get("config_hash") != wanted_hash:
+        return None
+    try:
+        return vm.WeakModels.load(path)
+    except (ValueError, KeyError, OSError):
+        return None
 
 
 # --- command line ---------------------------------------------------------------------------

@@ -27,6 +27,11 @@ SMALL = ["vision.segment_frames=100"]
 # 300-frame one about 0.9996 / 1.0 / 0.994 / 0.986 / 0.968, so these floors leave margin
 # for another machine's renderer or a changed default.
 ACUITY_FLOORS = {1: 0.95, 2: 0.93, 3: 0.92, 4: 0.9, 5: 0.9}
+# The same for each level's weak model alone (one triplet): level 1 is capped near 0.85 by a
+# Haar fact, a 2 x 2 block inside the 4 x 4 px ball is uniform, so its triplet is null like
+# the background's (the default model: 0.85 / 0.998 / 0.992 / 0.979 / 0.986; 300 frames:
+# 0.81 / 0.99 / 0.98 / 0.96 / 0.97).
+LEVEL_FLOORS = {1: 0.75, 2: 0.93, 3: 0.92, 4: 0.88, 5: 0.88}
 
 
 @pytest.fixture(scope="module")
@@ -41,6 +46,9 @@ def test_small_model_tells_the_ball_from_the_rest_on_held_out_frames(small_model
     for h, floor in ACUITY_FLOORS.items():
         value = summary["acuity"][str(h)]["ball_balanced_accuracy"]
         assert value is not None and value >= floor, (h, value)
+    for k, floor in LEVEL_FLOORS.items():
+        value = summary["levels"][str(k)]["ball_balanced_accuracy"]
+        assert value is not None and value >= floor, (k, value)
     # Background is always recognised: a null triplet is what it always shows.
     for k in range(1, 6):
         assert summary["levels"][str(k)]["recall"]["background"] > 0.99
