@@ -15,11 +15,13 @@
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import os
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -175,6 +177,9 @@ def run_bench(cfg: Config, quick: bool, config_args: list[str], progress: bool) 
         ),
         ("camera", lambda: bench_camera(cfg, 50 if quick else 500, 2000 if quick else 20000)),
         ("bus loop", lambda: bench_bus_loop(cfg, 3.0 if quick else 8.0, config_args)),
+        ("vision recognition", lambda: _section("bench_vision", "bench_vision")(cfg, quick)),
+        ("discrete engine vs pymdp", lambda: _section("bench_discrete", "bench_discrete")(quick)),
+        ("generalised filter", lambda: _section("bench_continuous", "bench_continuous")(quick)),
     ]
     out: dict[str, Any] = {}
     for label, fn in sections:
@@ -183,6 +188,11 @@ def run_bench(cfg: Config, quick: bool, config_args: list[str], progress: bool) 
         out.update(fn())
     out["physics_vs_raw"] = out["physics_steps_per_s"] / out["raw_mujoco_steps_per_s"]
     return {key: _round(value) for key, value in out.items()}
+
+
+def _section(module: str, function: str) -> Callable[..., dict[str, Any]]:
+    """A bench section of its own module (imported late: pymdp and jax are heavy)."""
+    return getattr(importlib.import_module(f"aifpong.{module}"), function)
 
 
 def _round(value: Any) -> Any:

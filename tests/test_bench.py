@@ -18,6 +18,12 @@ REQUIRED = {
     "fovea_sample_us",
     "bus_loop_latency_ms_p50",
     "bus_loop_latency_ms_p99",
+    "recognition_us",
+    "discrete_infer_us",
+    "discrete_efe_us",
+    "pymdp_infer_us",
+    "pymdp_efe_us",
+    "gf_step_us",
 }
 
 
@@ -26,7 +32,7 @@ def test_bench_quick_json_reports_every_figure() -> None:
         [sys.executable, "-m", "aifpong.cli", "bench", "--quick", "--json"],
         capture_output=True,
         text=True,
-        timeout=240,
+        timeout=420,
     )
     assert proc.returncode == 0, proc.stderr[-2000:]
     result = json.loads(proc.stdout.strip().splitlines()[-1])
