@@ -7,7 +7,7 @@ Two models, as issue #4 names them:
 - ``3f``: 3 factors of 20 states, 4 modalities (one on all three factors, others on pairs
   and singles), 5 x 5 x 5 controls, 125 policies of one step.
 
-Keys (microseconds per call, median of repeats): ``discrete_infer_us_<m>`` and
+Keys (microseconds per call, best of interleaved rounds): ``discrete_infer_us_<m>`` and
 ``discrete_efe_us_<m>`` (state inference with 16 fixed-point iterations; G of all policies
 plus the policy posterior), ``pymdp_infer_us_<m>``, ``pymdp_efe_us_<m>`` (the same calls,
 ``run_factorized_fpi`` and ``update_posterior_policies`` under ``equinox.filter_jit``), and
@@ -136,9 +136,10 @@ def pymdp_calls(model: Model) -> tuple[Callable[[], Any], Callable[[Any], Any]]:
 def _interleaved_us(
     fns: dict[str, Callable[[], Any]], repeats: int, number: int
 ) -> dict[str, float]:
-    """Median over ``repeats`` rounds of the mean time of ``number`` calls, microseconds.
+    """Best over ``repeats`` rounds of the mean time of ``number`` calls, microseconds.
 
-    The calls take turns within each round, so a busy machine slows all of them alike.
+    The calls take turns within each round, so a busy machine slows all of them alike;
+    the best round (timeit's rule) is the least disturbed by the other processes.
     """
     for fn in fns.values():
         fn()  # warm (and, for jitted calls, compile)
@@ -149,7 +150,7 @@ def _interleaved_us(
             for _ in range(number):
                 fn()
             times[key].append((time.perf_counter() - t0) / number)
-    return {k: float(np.median(v) * 1e6) for k, v in times.items()}
+    return {k: float(np.min(v) * 1e6) for k, v in times.items()}
 
 
 def bench_discrete(quick: bool) -> dict[str, float]:

@@ -95,8 +95,8 @@ class BoxLikelihood:
         amb = amb + (qk @ self.HR[:, 0])[None, None]
         K1, K2 = ql.shape[0], qk.shape[0]
         flat = (index[0] * K1 + index[1]) * K2 + index[2]
-        where = Prediction(ql, np.zeros(ql.shape[0]), index[1])
-        what = Prediction(qo.reshape(-1, qo.shape[-1]), amb.reshape(-1), flat)
+        where = Prediction(ql, np.zeros(ql.shape[0]), index[1], (0,))
+        what = Prediction(qo.reshape(-1, qo.shape[-1]), amb.reshape(-1), flat, (1,))
         return [where, what]
 
     def to_dense(self) -> list[np.ndarray]:

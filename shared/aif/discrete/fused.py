@@ -151,13 +151,18 @@ class FusedTables:
         x0 = (x0 + crow).reshape(2, n)
         # The row minima of M (zeros included) bound each message from below: see infer.
         x0 = (x0 - np.max(x0 + M.min(axis=1).reshape(2, n), axis=1)[:, None]).ravel()
+        # x0 rides along as one more column of M against a constant 1 appended to q, and
+        # each sweep writes its q into that buffer: four calls per sweep.
+        Ma = np.concatenate([M, x0[:, None]], axis=1)
+        qa = np.ones(2 * n + 1)
+        qa[: 2 * n] = self.q0.ravel()
+        q = qa[: 2 * n].reshape(2, n)
         reduce = np.add.reduce
-        q = self.q0
-        qf = q.ravel()
         for _ in range(num_iter):
-            e = np.exp(M @ qf + x0).reshape(2, n)
-            q = e / reduce(e, axis=1)[:, None]
-            qf = q.ravel()
+            e = np.exp(Ma @ qa).reshape(2, n)
+            np.divide(e, reduce(e, axis=1)[:, None], out=q)
+        q = q.copy()
+        qf = q.ravel()
         if not np.all(np.isfinite(qf)):
             Lf = np.stack([M[:n, n:], M[n:, :n]])
             q = self._sweeps(x0.reshape(2, n), Lf, num_iter, shifted=False)

@@ -45,11 +45,16 @@ JOINT_MAX = 1 << 18
 
 
 class Prediction(NamedTuple):
-    """One modality's predictions: ``qo[index[p]]`` and ``ambiguity[index[p]]`` for row p."""
+    """Predictions of some modalities: ``qo[index[p]]`` and ``ambiguity[index[p]]`` for row p.
 
-    qo: np.ndarray  # (K, n_o) q(o_m) for each distinct case
-    ambiguity: np.ndarray  # (K,) E_q(s)[H[P(o_m | s)]]
+    ``qo`` holds q(o_m) of the listed ``modalities`` side by side along its last axis, and
+    ``ambiguity`` their summed E_q(s)[H[P(o_m | s)]] (both add over modalities in G).
+    """
+
+    qo: np.ndarray  # (K, sum of n_o) for each distinct case
+    ambiguity: np.ndarray  # (K,)
     index: np.ndarray  # (P,) the case of each row
+    modalities: tuple[int, ...]
 
 
 class Evidence(Protocol):
@@ -166,7 +171,7 @@ class DenseLikelihood:
         )
         # H[P(o | s)] per state configuration, for the ambiguity term.
         self.H = [entropy_xlogx(a, axis=0) for a in self.A]
-        self._stacked: list[np.ndarray] | None = None
+        self._stacked: list[tuple[tuple[int, ...], tuple[int, ...], np.ndarray]] | None = None
         self._fused: FusedTables | bool | None = None
 
     @classmethod
@@ -223,19 +228,49 @@ class DenseLikelihood:
             P = qs[0].shape[0]
             index = [np.arange(P)] * len(qs)
         out = []
-        for T, deps in zip(self._AH, self.factors, strict=True):
+        for mods, deps, T in self._groups():
             X, flat = _contract_rows(T, [qs[f] for f in deps], [index[f] for f in deps])
-            out.append(Prediction(X[:, :-1], X[:, -1], flat))
+            out.append(Prediction(X[:, :-1], X[:, -1], flat, mods))
         return out
 
-    @property
-    def _AH(self) -> list[np.ndarray]:
-        # A with H[P(o | s)] stacked as one more outcome row: both contract in one pass.
+    def _groups(self) -> list[tuple[tuple[int, ...], tuple[int, ...], np.ndarray]]:
+        """(modalities, factors, T) to contract together; T = the A's side by side over the
+        outcome axis plus one row of summed H[P(o | s)], so one pass predicts them all.
+
+        All modalities share one T over the joint state space while it stays small (fewer
+        calls); otherwise each modality keeps its own factors.
+        """
         if self._stacked is None:
-            self._stacked = [
-                np.concatenate([A, H[None]], axis=0) for A, H in zip(self.A, self.H, strict=True)
-            ]
+            nf = len(self.num_states)
+            rows = sum(self.num_obs) + 1
+            if int(np.prod(self.num_states)) * rows <= JOINT_MAX:
+                full = [
+                    self._broadcast(A, deps) for A, deps in zip(self.A, self.factors, strict=True)
+                ]
+                H = sum(
+                    self._broadcast(h, deps, outcome=False)
+                    for h, deps in zip(self.H, self.factors, strict=True)
+                )
+                T = np.concatenate([*full, np.asarray(H)[None]], axis=0)
+                self._stacked = [(tuple(range(len(self.A))), tuple(range(nf)), T)]
+            else:
+                self._stacked = [
+                    ((m,), deps, np.concatenate([A, H[None]], axis=0))
+                    for m, (A, H, deps) in enumerate(zip(self.A, self.H, self.factors, strict=True))
+                ]
         return self._stacked
+
+    def _broadcast(self, X: np.ndarray, deps: Sequence[int], outcome: bool = True) -> np.ndarray:
+        """X over ``deps`` (after an outcome axis if ``outcome``) spread over all factors."""
+        lead = 1 if outcome else 0
+        order = np.argsort(deps)
+        X = np.transpose(X, [*range(lead), *(lead + i for i in order)])
+        sorted_deps = [deps[i] for i in order]
+        shape = [
+            *X.shape[:lead],
+            *(n if f in sorted_deps else 1 for f, n in enumerate(self.num_states)),
+        ]
+        return np.broadcast_to(X.reshape(shape), (*X.shape[:lead], *self.num_states))
 
 
 def _all_messages(L: np.ndarray, qs: Sequence[np.ndarray]) -> list[np.ndarray]:

@@ -27,7 +27,7 @@ import numpy as np
 
 from .inference import as_likelihood
 from .likelihood import Likelihood, _contract_rows, _unique_rows
-from .maths import log_stable, novelty_weights, softmax
+from .maths import EPS, log_stable, novelty_weights, softmax
 
 
 def construct_policies(num_controls: Sequence[int], horizon: int = 1) -> np.ndarray:
@@ -78,8 +78,8 @@ def rollout(
         q_prev = np.asarray(qs[f], dtype=np.float64)[None]
         for t, (u, parent, inv) in enumerate(plan):
             if t == 0:
-                # Every prefix starts from q(s): the chosen B slices against one vector.
-                q_next = np.moveaxis(Bf[:, :, u], 2, 0) @ q_prev[0]
+                # Every prefix starts from q(s): B_f[:, :, u] q for all u at once, then gather.
+                q_next = (Bf.transpose(0, 2, 1) @ q_prev[0]).T[u]
             else:
                 q_next = np.einsum("iju,uj->ui", Bf[:, :, u], q_prev[parent])
             steps[t][0].append(q_next)
@@ -114,20 +114,31 @@ def expected_free_energy(
     risk = np.zeros(P)
     ambiguity = np.zeros(P)
     novelty = np.zeros(P)
+    G = np.zeros(P)
     for t in range(T):
         rows, index = steps[t]
-        for m, pred in enumerate(lik.predict(rows, index)):
-            c = np.asarray(C[m], dtype=np.float64)
-            c = c[t] if c.ndim > 1 else c
+        for pred in lik.predict(rows, index):
+            c = np.concatenate([_preference(C[m], t) for m in pred.modalities])
             # KL[q(o) || exp C] = q(o) . (ln q(o) - C), per distinct case, then gathered.
-            risk += (pred.qo * (log_stable(pred.qo) - c)).sum(axis=1)[pred.index]
-            ambiguity += pred.ambiguity[pred.index]
+            r = (pred.qo * (np.log(np.maximum(pred.qo, EPS)) - c)).sum(axis=1)
+            if terms:
+                risk += r[pred.index]
+                ambiguity += pred.ambiguity[pred.index]
+            else:
+                G += (r + pred.ambiguity)[pred.index]
         if W is not None:
             novelty += _novelty(W, lik, rows, index)
-    G = risk + ambiguity - novelty
+    G = G - novelty
     if terms:
+        G = risk + ambiguity - novelty
         return G, {"risk": risk, "ambiguity": ambiguity, "novelty": novelty}
     return G
+
+
+def _preference(c: np.ndarray, t: int) -> np.ndarray:
+    """C_m at policy step t: the row t of a (horizon, n_o) C, else C itself."""
+    c = np.asarray(c, dtype=np.float64)
+    return c[t] if c.ndim > 1 else c
 
 
 def _novelty(
@@ -137,13 +148,16 @@ def _novelty(
     index: Sequence[np.ndarray],
 ) -> np.ndarray:
     """sum_m q(o_m) . (W_m . q(s)) per policy (pymdp's and SPM's form of the A novelty)."""
-    factors = getattr(lik, "factors", None)
-    if factors is None:
-        raise ValueError("novelty needs a dense likelihood (its factor lists)")
+    A, factors = getattr(lik, "A", None), getattr(lik, "factors", None)
+    if A is None or factors is None:
+        raise ValueError("novelty needs a dense likelihood (its A and factor lists)")
     total = np.zeros(index[0].shape[0])
-    for pred, w, deps in zip(lik.predict(rows, index), W, factors, strict=True):
-        wq, _ = _contract_rows(w, [rows[f] for f in deps], [index[f] for f in deps])
-        total += np.sum(pred.qo * wq, axis=1)[pred.index]
+    for a_m, w, deps in zip(A, W, factors, strict=True):
+        X, flat = _contract_rows(
+            np.concatenate([a_m, w], axis=0), [rows[f] for f in deps], [index[f] for f in deps]
+        )
+        n_o = a_m.shape[0]
+        total += np.sum(X[:, :n_o] * X[:, n_o:], axis=1)[flat]
     return total
 
 
