@@ -65,8 +65,19 @@ def test_sequential_sweeps_never_increase_F_and_fused_equals_generic(shape: tupl
     assert seq.F_trace is not None
     assert np.all(np.diff(seq.F_trace) <= 1e-12)
     # The fused parallel sweeps and the protocol loop (trace forces it) agree, F included.
-    fused = dm.infer_states(m.A, m.obs, m.D, 16, A_factor_list=m.A_factor_list)
-    loop = dm.infer_states(m.A, m.obs, m.D, 16, A_factor_list=m.A_factor_list, trace=True)
+    lik = dm.DenseLikelihood(m.A, m.A_factor_list)
+    loop = dm.infer_states(lik, m.obs, m.D, 16)  # first use: the generic loop
+    fused = dm.infer_states(lik, m.obs, m.D, 16)  # then the tables
+    assert lik._fused not in (None, False)
+    rng = np.random.default_rng(8)
+    soft_obs = [_rand_dist(rng, (a.shape[0],)) for a in m.A]
+    for rule in ("marginal", "expected"):
+        fresh = dm.DenseLikelihood(m.A, m.A_factor_list)
+        ref = dm.infer_states(fresh, soft_obs, m.D, 16, soft=rule)
+        got = dm.infer_states(lik, soft_obs, m.D, 16, soft=rule)
+        for x, y in zip(ref.qs, got.qs, strict=True):
+            assert np.allclose(x, y, atol=1e-13)
+        assert abs(ref.F - got.F) < 1e-10
     for x, y in zip(fused.qs, loop.qs, strict=True):
         assert np.allclose(x, y, atol=1e-13)
     assert abs(fused.F - loop.F) < 1e-10

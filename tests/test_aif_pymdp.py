@@ -112,11 +112,13 @@ def test_posteriors_match_pymdp(name: str, soft: bool) -> None:
             obs = [_soft(rng, a.shape[0]) for a in m.A]
         else:
             obs = [_one_hot(o, a.shape[0]) for o, a in zip(m.obs, m.A, strict=True)]
-        ours = dm.infer_states(
-            m.A, obs if soft else m.obs, m.D, 16, A_factor_list=m.A_factor_list, soft="expected"
-        ).qs
         ref = _pymdp_qs(m, obs)
-        worst = max(worst, *(float(np.max(np.abs(a - b))) for a, b in zip(ours, ref, strict=True)))
+        lik = dm.DenseLikelihood(m.A, m.A_factor_list)
+        # The first call runs the generic loop, later ones the fused tables: both must agree.
+        for _ in range(2):
+            ours = dm.infer_states(lik, obs if soft else m.obs, m.D, 16, soft="expected").qs
+            diffs = [float(np.max(np.abs(a - b))) for a, b in zip(ours, ref, strict=True)]
+            worst = max(worst, *diffs)
     # One factor is exact Bayes; several run the same fixed-point scheme.
     assert worst < (1e-6 if len(m.D) == 1 else 1e-4), worst
 
@@ -130,10 +132,14 @@ def test_G_is_minus_pymdp_neg_efe(name: str, horizon: int) -> None:
         m = _model(name, seed, horizon)
         qs = dm.infer_states(m.A, m.obs, m.D, A_factor_list=m.A_factor_list).qs
         E = np.random.default_rng(seed).dirichlet(np.ones(len(m.policies)))
-        G = dm.expected_free_energy(m.A, m.B, m.C, qs, m.policies, A_factor_list=m.A_factor_list)
+        lik = dm.DenseLikelihood(m.A, m.A_factor_list)
+        policies = dm.Policies(m.policies)
         gamma = 4.0
         q_pi_ref, neg_efe = _pymdp_policies(m, qs, E, gamma, None)
-        assert np.max(np.abs(G + neg_efe)) < 1e-6
+        # First call per modality, later ones through the joint prediction table.
+        for _ in range(2):
+            G = dm.expected_free_energy(lik, m.B, m.C, qs, policies)
+            assert np.max(np.abs(G + neg_efe)) < 1e-6
         q_pi = dm.policy_posterior(G, gamma=gamma, E=E)
         assert np.max(np.abs(q_pi - q_pi_ref)) < 1e-6
         num_controls = [b.shape[2] for b in m.B]

@@ -173,6 +173,9 @@ class DenseLikelihood:
         self.H = [entropy_xlogx(a, axis=0) for a in self.A]
         self._stacked: list[tuple[tuple[int, ...], tuple[int, ...], np.ndarray]] | None = None
         self._fused: FusedTables | bool | None = None
+        # Tables pay off on reuse: build them from a second call on (see fused_infer).
+        self._inferences = 0
+        self._predictions = 0
 
     @classmethod
     def from_dirichlet(
@@ -204,9 +207,13 @@ class DenseLikelihood:
     ) -> tuple[list[np.ndarray], float] | None:
         """Parallel fixed-point sweeps fused over factors: (q(s_f) list, accuracy) or None.
 
-        See :mod:`.fused`; None when the joint state space is too big for it.
+        See :mod:`.fused`; None when the joint state space is too big for it, and on the
+        first call (a likelihood used once is not worth tabulating).
         """
+        self._inferences += 1
         if self._fused is None:
+            if self._inferences < 2:
+                return None
             self._fused = FusedTables.build(self) or False
         if self._fused is False:
             return None
@@ -238,12 +245,15 @@ class DenseLikelihood:
         outcome axis plus one row of summed H[P(o | s)], so one pass predicts them all.
 
         All modalities share one T over the joint state space while it stays small (fewer
-        calls); otherwise each modality keeps its own factors.
+        calls); otherwise each modality keeps its own factors. The joint table is built
+        from the second prediction on: a likelihood used once does not pay for it.
         """
-        if self._stacked is None:
+        self._predictions += 1
+        if self._stacked is None or (self._predictions == 2 and len(self._stacked) > 1):
             nf = len(self.num_states)
             rows = sum(self.num_obs) + 1
-            if int(np.prod(self.num_states)) * rows <= JOINT_MAX:
+            joint = int(np.prod(self.num_states)) * rows <= JOINT_MAX
+            if joint and self._predictions >= 2:
                 full = [
                     self._broadcast(A, deps) for A, deps in zip(self.A, self.factors, strict=True)
                 ]
