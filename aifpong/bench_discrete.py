@@ -146,6 +146,9 @@ def _interleaved_us(
     times: dict[str, list[float]] = {k: [] for k in fns}
     for _ in range(repeats):
         for key, fn in fns.items():
+            # A pause between blocks lets the previous call's threads (XLA's pool) go idle,
+            # so no block pays for the one before it.
+            time.sleep(0.005)
             t0 = time.perf_counter()
             for _ in range(number):
                 fn()
