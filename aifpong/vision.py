@@ -655,14 +655,17 @@ def _cmd_figures(cfg: Config, args: argparse.Namespace, progress: bool) -> dict:
 def _print_summary(action: str, result: dict[str, Any]) -> None:
     from rich.console import Console
 
+    def num(x: float | None) -> str:
+        return "-" if x is None else f"{x:.4f}"
+
     console = Console()
     if action == "test-models":
         console.print("level  accuracy  ball balanced (weak model alone)")
         for k, row in result["levels"].items():
-            console.print(f"{k:>5}  {row['accuracy']:.4f}    {row['ball_balanced_accuracy']}")
+            console.print(f"{k:>5}  {num(row['accuracy'])}    {num(row['ball_balanced_accuracy'])}")
         console.print("acuity accuracy  ball balanced (sample of levels h..5)")
         for h, row in result["acuity"].items():
-            console.print(f"{h:>5}  {row['accuracy']:.4f}    {row['ball_balanced_accuracy']}")
+            console.print(f"{h:>5}  {num(row['accuracy'])}    {num(row['ball_balanced_accuracy'])}")
     elif action == "test-gaussians":
         console.print(f"chi2(3) quantiles: {result['chi2_3']}")
         for k, row in result["levels"].items():
