@@ -158,7 +158,7 @@ def _interleaved_us(
 
 def bench_discrete(quick: bool) -> dict[str, float]:
     """Per-model and headline timings of ours and pymdp's inference and EFE."""
-    repeats, number = (7, 20) if quick else (21, 100)
+    repeats, number = (15, 30) if quick else (31, 100)
     out: dict[str, float] = {}
     for name, model in bench_models(np.random.default_rng(0)).items():
         fns: dict[str, Callable[[], Any]] = {}

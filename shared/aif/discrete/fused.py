@@ -39,6 +39,7 @@ class FusedTables:
             q0[f, :k] = 1.0 / k
         self.q0 = q0
         self._M: list[np.ndarray | None] | None = None  # two-factor block matrices
+        self._cache2: dict[tuple[int, ...], tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
 
     @classmethod
     def build(cls, lik: DenseLikelihood) -> FusedTables | None:
@@ -137,20 +138,10 @@ class FusedTables:
         x0 = np.full(2 * n, -np.inf)
         x0[: log_prior[0].size] = log_prior[0]
         x0[n : n + log_prior[1].size] = log_prior[1]
-        crow = np.zeros(2 * n)
-        M = None
-        for m, o in enumerate(obs):
-            const, Mm = self.const[m], self._M[m]
-            if const is not None:
-                crow = crow + const[int(o)].ravel()
-            else:
-                assert Mm is not None
-                M = Mm[int(o)] if M is None else M + Mm[int(o)]
-        if M is None:
-            M = np.zeros((2 * n, 2 * n))
+        M, crow, row_min = self._outcome2(tuple(int(o) for o in obs))
         x0 = (x0 + crow).reshape(2, n)
         # The row minima of M (zeros included) bound each message from below: see infer.
-        x0 = (x0 - np.max(x0 + M.min(axis=1).reshape(2, n), axis=1)[:, None]).ravel()
+        x0 = (x0 - np.max(x0 + row_min, axis=1)[:, None]).ravel()
         # x0 rides along as one more column of M against a constant 1 appended to q, and
         # each sweep writes its q into that buffer: four calls per sweep.
         Ma = np.concatenate([M, x0[:, None]], axis=1)
@@ -169,6 +160,27 @@ class FusedTables:
             qf = q.ravel()
         acc = 0.5 * float(qf @ (M @ qf)) + float(qf @ crow)
         return [q[0, : self.sizes[0]].copy(), q[1, : self.sizes[1]].copy()], acc
+
+    def _outcome2(self, key: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """M, the constant messages and M's row minima for one outcome, cached (outcomes
+        are discrete and recur; the cache is bounded)."""
+        hit = self._cache2.get(key)
+        if hit is not None:
+            return hit
+        assert self._M is not None
+        n = self.n
+        crow = np.zeros(2 * n)
+        M = np.zeros((2 * n, 2 * n))
+        for m, o in enumerate(key):
+            const, Mm = self.const[m], self._M[m]
+            if const is not None:
+                crow = crow + const[o].ravel()
+            elif Mm is not None:
+                M = M + Mm[o]
+        if len(self._cache2) >= 1024:
+            self._cache2.clear()
+        self._cache2[key] = (M, crow, M.min(axis=1).reshape(2, n))
+        return self._cache2[key]
 
     def _sweeps(self, x0: np.ndarray, Lf: np.ndarray, num_iter: int, shifted: bool) -> np.ndarray:
         """``num_iter`` parallel updates q <- softmax(x0 + m(q)) from uniform q."""

@@ -23,7 +23,7 @@ from typing import Literal
 import numpy as np
 
 from .likelihood import DenseLikelihood, Likelihood, Outcome, SoftRule
-from .maths import log_stable, softmax
+from .maths import EPS, log_stable, softmax
 
 
 @dataclass
@@ -74,7 +74,7 @@ def infer_states(
     sweep, :mod:`.fused`); the result is the same.
     """
     lik = as_likelihood(A, A_factor_list)
-    log_prior = [log_stable(np.asarray(p, dtype=np.float64)) for p in prior]
+    log_prior = [np.log(np.maximum(np.asarray(p, dtype=np.float64), EPS)) for p in prior]
     nf = len(log_prior)
     fused = getattr(lik, "fused_infer", None)
     if nf > 1 and schedule == "parallel" and not trace and tol <= 0 and fused is not None:
