@@ -13,7 +13,7 @@ sweeps) at a fraction of the calls. Padding states get ln q = -inf, so q = 0 the
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -96,7 +96,7 @@ class FusedTables:
         log_prior: Sequence[np.ndarray],
         num_iter: int,
         soft: SoftRule,
-    ) -> tuple[list[np.ndarray], float]:
+    ) -> tuple[list[np.ndarray], Callable[[], float]]:
         nf, n = self.nf, self.n
         if nf == 2 and all(np.ndim(o) == 0 for o in obs):
             return self._infer2(obs, log_prior, num_iter)
@@ -123,13 +123,16 @@ class FusedTables:
         if not np.all(np.isfinite(q)):
             q = self._sweeps(x0, Lf, num_iter, shifted=False)
         qs = [q[f, :k].copy() for f, k in enumerate(self.sizes)]
+
         # E_q[ln P(o | s)]: the joint term once (through factor 0) plus the constant rows.
-        acc = float(q[0] @ (Lf[0] @ self._others(q)[0])) + float(np.sum(q * crow))
+        def acc() -> float:
+            return float(q[0] @ (Lf[0] @ self._others(q)[0])) + float(np.sum(q * crow))
+
         return qs, acc
 
     def _infer2(
         self, obs: Sequence[Outcome], log_prior: Sequence[np.ndarray], num_iter: int
-    ) -> tuple[list[np.ndarray], float]:
+    ) -> tuple[list[np.ndarray], Callable[[], float]]:
         """Two factors, index outcomes: the messages are linear in q = [q_0; q_1],
         m = M q with M = [[0, L], [L', 0]], tabulated per outcome; one matvec per sweep."""
         n = self.n
@@ -158,7 +161,10 @@ class FusedTables:
             Lf = np.stack([M[:n, n:], M[n:, :n]])
             q = self._sweeps(x0.reshape(2, n), Lf, num_iter, shifted=False)
             qf = q.ravel()
-        acc = 0.5 * float(qf @ (M @ qf)) + float(qf @ crow)
+
+        def acc() -> float:
+            return 0.5 * float(qf @ (M @ qf)) + float(qf @ crow)
+
         return [q[0, : self.sizes[0]].copy(), q[1, : self.sizes[1]].copy()], acc
 
     def _outcome2(self, key: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

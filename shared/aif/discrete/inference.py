@@ -16,8 +16,7 @@ One factor needs one step: q(s) = softmax(ln D + ln P(o | s)), exact Bayes.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-from dataclasses import dataclass
+from collections.abc import Callable, Sequence
 from typing import Literal
 
 import numpy as np
@@ -26,14 +25,27 @@ from .likelihood import DenseLikelihood, Likelihood, Outcome, SoftRule
 from .maths import EPS, log_stable, softmax
 
 
-@dataclass
 class Posterior:
-    """q(s_f) per factor, the free energy F of that q, and the iterations used."""
+    """q(s_f) per factor, the free energy F of that q, and the iterations used.
 
-    qs: list[np.ndarray]
-    F: float
-    iterations: int
-    F_trace: list[float] | None = None
+    F may be given as a function, evaluated on first access (the fused path: most callers
+    never read it, so they do not pay for it).
+    """
+
+    def __init__(
+        self,
+        qs: list[np.ndarray],
+        F: float | Callable[[], float],
+        iterations: int,
+        F_trace: list[float] | None = None,
+    ):
+        self.qs, self._F, self.iterations, self.F_trace = qs, F, iterations, F_trace
+
+    @property
+    def F(self) -> float:
+        if callable(self._F):
+            self._F = float(self._F())
+        return self._F
 
 
 def as_likelihood(
@@ -80,7 +92,8 @@ def infer_states(
     if nf > 1 and schedule == "parallel" and not trace and tol <= 0 and fused is not None:
         out = fused(obs, log_prior, num_iter, soft)
         if out is not None:
-            return Posterior(out[0], free_energy(out[0], log_prior, out[1]), num_iter)
+            qs_f, accuracy = out
+            return Posterior(qs_f, lambda: free_energy(qs_f, log_prior, accuracy()), num_iter)
     ev = lik.evidence(obs, soft)
     if nf == 1:
         # Exact Bayes: the message does not depend on q.

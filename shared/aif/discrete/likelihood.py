@@ -20,7 +20,7 @@ likelihood O . ln A instead: ``soft="expected"``. Both equal ln A[o] for a one-h
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Literal, NamedTuple, Protocol
 
 import numpy as np
@@ -204,8 +204,9 @@ class DenseLikelihood:
 
     def fused_infer(
         self, obs: Sequence[Outcome], log_prior: Sequence[np.ndarray], num_iter: int, soft: SoftRule
-    ) -> tuple[list[np.ndarray], float] | None:
-        """Parallel fixed-point sweeps fused over factors: (q(s_f) list, accuracy) or None.
+    ) -> tuple[list[np.ndarray], Callable[[], float]] | None:
+        """Parallel fixed-point sweeps fused over factors: (q(s_f) list, accuracy) or None;
+        the accuracy E_q[ln P(o | s)] as a function, evaluated when F is asked for.
 
         See :mod:`.fused`; None when the joint state space is too big for it, and on the
         first call (a likelihood used once is not worth tabulating).
