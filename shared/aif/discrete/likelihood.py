@@ -5,12 +5,15 @@ Inference and expected free energy never index A themselves: they ask a likeliho
 - ``evidence(obs)`` -> an :class:`Evidence` for one outcome per modality, whose
   ``messages(qs)`` are the mean-field log-likelihood messages per factor f,
   sum_m E_{q(s\\f)}[ln P(o_m | s)], and whose ``accuracy(qs)`` is E_q(s)[ln P(o | s)];
-- ``predict(qs, labels)`` -> the predicted outcomes q(o_m) = sum_s P(o_m | s) q(s) per
-  modality and the ambiguity E_q(s)[H[P(o | s)]] summed over modalities, for a batch of
-  beliefs (one row per policy step).
+- ``predict(rows, index)`` -> :class:`Prediction` tables: the predicted outcomes
+  q(o_m) = sum_s P(o_m | s) prod_f q(s_f) and the ambiguity E_q(s)[H[P(o_m | s)]] for
+  every distinct combination of predicted factor beliefs at one policy step (``rows[f]``
+  the distinct q(s_f | pi), ``index[f]`` which one each policy has), with the gather
+  that maps them back to policies;
 
 so a model too big for a dense A (level 2: 512 x 512 x 5 states) supplies these from its
-structure (box sums), and :class:`DenseLikelihood` is the reference for small models.
+structure (box sums, :mod:`.box`), and :class:`DenseLikelihood` is the reference for
+small models (and the fast path for them: see :mod:`.fused`).
 
 Soft outcomes: an outcome O (a categorical vector) enters as ln(O . A), the log probability
 of the evidence O under each state (SPM's convention, exact Bayes for a recognised class

@@ -6,13 +6,18 @@ factor by factor from the current posterior, q(s_f, t+1 | pi) = B_f[:, :, u_f,t]
 
     G(pi) = sum_t  KL[q(o_t | pi) || softmax(C)]            (risk)
                  + E_q(s_t | pi)[H[P(o_t | s_t)]]           (ambiguity)
-                 - E_q(o_t, s_t | pi)[W . counts]           (novelty, optional, A's Dirichlet a)
+                 - sum_m q(o_m,t | pi) . (W_m . q(s_t | pi))  (novelty, optional)
 
-with q(o_t | pi) = sum_s P(o | s) prod_f q(s_f, t | pi) under the mean field. With C
-normalised (C = ln softmax(C)) risk + ambiguity is exactly minus pymdp 1.x's
-"neg_efe" = sum_t H[q(o_t)] - E_q(s_t)[H[P(o | s)]] + q(o_t) . C (its state information
-gain plus utility): -H[q(o)] - q(o) . C = KL[q(o) || exp C]. With an unnormalised C the two
-differ by a constant per step (the log normaliser of C), which no policy comparison sees.
+with q(o_t | pi) = sum_s P(o | s) prod_f q(s_f, t | pi) under the mean field and
+W = ln(sum a) - ln a + psi(a + 1) - psi(sum a + 1) from A's Dirichlet counts a.
+
+pymdp 1.x scores policies by "neg_efe" = sum_t H[q(o_t)] - E_q(s_t)[H[P(o | s)]] +
+q(o_t) . C: its state information gain (in the form H[q(o)] - E_q(s) H[P(o | s)], which
+is the mutual information of s and o when q(s) is the joint; both it and we evaluate q(o)
+and the expectation under the same product of marginals) plus utility. Since
+-H[q(o)] - q(o) . C = KL[q(o) || exp C] when C is normalised (C = ln softmax(C)), risk +
+ambiguity is exactly -neg_efe, term by term; with an unnormalised C they differ by the log
+normaliser of C per step, the same for every policy, so q(pi) does not change.
 
 Policies are an int array (n_policies, horizon, n_factors); all of them roll out together
 (one batched matmul per factor and step), and each distinct prefix is computed once.
