@@ -55,14 +55,14 @@ def _fpi(deps: tuple[tuple[int, ...], ...]) -> Any:
 
 
 @functools.cache
-def _policy_inference(deps: tuple[tuple[int, ...], ...], nf: int, with_pA: bool) -> Any:
+def _policy_inference(deps: tuple[tuple[int, ...], ...], nf: int, with_params: bool) -> Any:
     lists = [list(d) for d in deps]
     b_deps = [[f] for f in range(nf)]
 
-    def run(pol: Any, qs: Any, A: Any, B: Any, C: Any, E: Any, gamma: Any, pA: Any) -> Any:
+    def run(pol: Any, qs: Any, A: Any, B: Any, C: Any, E: Any, gamma: Any, pA: Any, pB: Any) -> Any:
         return pymdp_control.update_posterior_policies(
-            pol, qs, A, B, C, E, pA, None, lists, b_deps, gamma=gamma,
-            use_param_info_gain=with_pA,
+            pol, qs, A, B, C, E, pA, pB, lists, b_deps, gamma=gamma,
+            use_param_info_gain=with_params,
         )  # fmt: skip
 
     return jax.jit(run)
@@ -80,9 +80,15 @@ def _pymdp_qs(m: Model, obs: list[np.ndarray]) -> list[np.ndarray]:
 
 
 def _pymdp_policies(
-    m: Model, qs: list[np.ndarray], E: np.ndarray, gamma: float, pA: list[np.ndarray] | None
+    m: Model,
+    qs: list[np.ndarray],
+    E: np.ndarray,
+    gamma: float,
+    pA: list[np.ndarray] | None,
+    pB: list[np.ndarray] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    q_pi, neg_efe = _policy_inference(_key(m), len(m.B), pA is not None)(
+    with_params = pA is not None or pB is not None
+    q_pi, neg_efe = _policy_inference(_key(m), len(m.B), with_params)(
         jnp.asarray(m.policies),
         [jnp.asarray(q) for q in qs],
         [jnp.asarray(a) for a in m.A],
@@ -91,6 +97,7 @@ def _pymdp_policies(
         jnp.asarray(E),
         gamma,
         None if pA is None else [jnp.asarray(x) for x in pA],
+        None if pB is None else [jnp.asarray(x) for x in pB],
     )
     return np.asarray(q_pi), np.asarray(neg_efe)
 
@@ -152,15 +159,22 @@ def test_G_is_minus_pymdp_neg_efe(name: str, horizon: int) -> None:
 
 
 @pytest.mark.parametrize("name", ["1f3m", "2f", "3f"])
-def test_novelty_matches_pymdp_param_info_gain(name: str) -> None:
+@pytest.mark.parametrize("counts", ["a", "b", "ab"])
+def test_novelty_matches_pymdp_param_info_gain(name: str, counts: str) -> None:
     m = _model(name, 7, horizon=2 if name != "3f" else 1)
     rng = np.random.default_rng(7)
-    pA = [rng.gamma(2.0, size=a.shape) + 0.1 for a in m.A]
-    m.A = [dm.dirichlet_mean(x) for x in pA]
+    pA = [rng.gamma(2.0, size=a.shape) + 0.1 for a in m.A] if "a" in counts else None
+    pB = [rng.gamma(2.0, size=b.shape) + 0.1 for b in m.B] if "b" in counts else None
+    if pA is not None:
+        m.A = [dm.dirichlet_mean(x) for x in pA]
+    if pB is not None:
+        m.B = [dm.dirichlet_mean(x) for x in pB]
     qs = dm.infer_states(m.A, m.obs, m.D, A_factor_list=m.A_factor_list).qs
-    G = dm.expected_free_energy(m.A, m.B, m.C, qs, m.policies, A_factor_list=m.A_factor_list, a=pA)
+    G = dm.expected_free_energy(
+        m.A, m.B, m.C, qs, m.policies, A_factor_list=m.A_factor_list, a=pA, b=pB
+    )
     E = np.ones(len(m.policies)) / len(m.policies)
-    _, neg_efe = _pymdp_policies(m, qs, E, 1.0, pA)
+    _, neg_efe = _pymdp_policies(m, qs, E, 1.0, pA, pB)
     assert np.max(np.abs(G + neg_efe)) < 1e-6
 
 

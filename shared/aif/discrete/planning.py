@@ -69,17 +69,24 @@ class Policies:
 
 
 def rollout(
-    B: Sequence[np.ndarray], qs: Sequence[np.ndarray], policies: Policies
-) -> list[tuple[list[np.ndarray], list[np.ndarray]]]:
-    """Per step t: the distinct q(s_f, t | pi) per factor, (K_f, n_f), and each policy's row.
+    B: Sequence[np.ndarray],
+    qs: Sequence[np.ndarray],
+    policies: Policies,
+    b: Sequence[np.ndarray] | None = None,
+) -> tuple[list[tuple[list[np.ndarray], list[np.ndarray]]], np.ndarray]:
+    """Per step t: the distinct q(s_f, t | pi) per factor, (K_f, n_f), and each policy's row;
+    and the B novelty per policy (zeros without Dirichlet counts ``b``).
 
     q(s_f, t+1 | pi) = B_f[:, :, u_f,t] q(s_f, t | pi), one batched matrix-vector product
-    per factor and step over the distinct prefixes.
+    per factor and step over the distinct prefixes. The novelty of B (as pymdp's) is
+    sum_t,f q(s_f, t+1 | pi) . (W_f[:, :, u_f,t] q(s_f, t | pi)), W from the counts b_f.
     """
-    T = policies.array.shape[1]
+    P, T, _ = policies.array.shape
+    novelty = np.zeros(P)
     steps: list[tuple[list[np.ndarray], list[np.ndarray]]] = [([], []) for _ in range(T)]
     for f, plan in enumerate(policies.plan):
         Bf = np.asarray(B[f], dtype=np.float64)
+        Wf = None if b is None else novelty_weights(np.asarray(b[f], dtype=np.float64))
         q_prev = np.asarray(qs[f], dtype=np.float64)[None]
         for t, (u, parent, inv) in enumerate(plan):
             if t == 0:
@@ -87,10 +94,13 @@ def rollout(
                 q_next = (Bf.transpose(0, 2, 1) @ q_prev[0]).T[u]
             else:
                 q_next = np.einsum("iju,uj->ui", Bf[:, :, u], q_prev[parent])
+            if Wf is not None:
+                gain = np.einsum("ki,ijk,kj->k", q_next, Wf[:, :, u], q_prev[parent])
+                novelty += gain[inv]
             steps[t][0].append(q_next)
             steps[t][1].append(inv)
             q_prev = q_next
-    return steps
+    return steps, novelty
 
 
 def expected_free_energy(
@@ -102,9 +112,11 @@ def expected_free_energy(
     *,
     A_factor_list: Sequence[Sequence[int]] | None = None,
     a: Sequence[np.ndarray] | None = None,
+    b: Sequence[np.ndarray] | None = None,
     terms: bool = False,
 ) -> np.ndarray | tuple[np.ndarray, dict[str, np.ndarray]]:
-    """G (n_policies,): risk + ambiguity (- novelty when Dirichlet counts ``a`` are given).
+    """G (n_policies,): risk + ambiguity (- novelty when Dirichlet counts ``a`` of A and/or
+    ``b`` of B are given; pass their means as A and B).
 
     C[m] are log preferences, (n_o,) or (horizon, n_o) per step; pass them through
     :func:`normalise_C` first for the risk to be a KL divergence. ``terms`` also returns the
@@ -114,11 +126,10 @@ def expected_free_energy(
     if not isinstance(policies, Policies):
         policies = Policies(policies)
     P, T, _ = policies.array.shape
-    steps = rollout(B, qs, policies)
+    steps, novelty = rollout(B, qs, policies, b)
     W = None if a is None else [novelty_weights(np.asarray(x, dtype=np.float64)) for x in a]
     risk = np.zeros(P)
     ambiguity = np.zeros(P)
-    novelty = np.zeros(P)
     G = np.zeros(P)
     for t in range(T):
         rows, index = steps[t]
