@@ -203,3 +203,16 @@ def test_dense_prediction_dedupes_without_changing_G() -> None:
                 H = -(A * np.log(A)).sum(axis=0)
                 g += qo @ (np.log(qo) - c) + np.sum(H * joint)
         assert abs(G[p] - g) < 1e-12
+
+
+def test_readme_discrete_example_runs() -> None:
+    """The Discrete section's example in shared/aif/README.md runs as written."""
+    from pathlib import Path
+
+    text = (Path(__file__).parents[1] / "shared" / "aif" / "README.md").read_text()
+    section = text.split("## Discrete", 1)[1].split("\n## ", 1)[0]
+    code = section.split("```python\n", 1)[1].split("```", 1)[0]
+    scope: dict = {}
+    exec(compile(code, "README.md", "exec"), scope)
+    assert scope["G"].shape == (4,)
+    assert abs(scope["q_pi"].sum() - 1.0) < 1e-12
