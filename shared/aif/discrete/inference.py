@@ -81,9 +81,10 @@ def infer_states(
 
     A: dense arrays A[m] (with ``A_factor_list``) or a :class:`Likelihood`; prior: D_f per
     factor. Iteration stops after ``num_iter`` sweeps (as pymdp), or earlier once no q(s_f)
-    moves by more than ``tol`` > 0. ``trace`` records F after each sweep. Dense models
-    whose joint state space is small run the parallel sweeps fused (one batched matmul per
-    sweep, :mod:`.fused`); the result is the same.
+    moves by more than ``tol`` > 0. ``trace`` records F after each sweep. A
+    :class:`DenseLikelihood` used again (keep the object) whose joint state space is small
+    runs the parallel sweeps fused (one batched matmul per sweep, :mod:`.fused`); the result
+    is the same, faster.
     """
     lik = as_likelihood(A, A_factor_list)
     log_prior = [np.log(np.maximum(np.asarray(p, dtype=np.float64), EPS)) for p in prior]
