@@ -4,7 +4,9 @@
   ball in play (the limit any physics service can reach from Python);
   ``raw_mujoco_nstep_steps_per_s`` the same steps batched inside MuJoCo (``nstep``).
 - ``physics_steps_per_s``: the physics core (rules, opponent, state messages) ticked at its
-  state rate, MuJoCo steps per wall second; ``physics_vs_raw`` their ratio.
+  state rate, MuJoCo steps per wall second; ``physics_vs_raw`` their ratio. Both are the
+  best of three interleaved rounds (the machine is shared; the best round is the least
+  disturbed one).
 - ``render_ms``, ``wavedec_ms``, ``fovea_sample_us``: the camera's pipeline per frame/sample.
 - ``bus_loop_latency_ms_p50/p99``: physics state -> baseline command -> physics, over a real
   router with physics and baseline as subprocesses, matched by the sim-time stamp t the
@@ -64,6 +66,23 @@ def bench_physics_core(cfg: Config, sim_seconds: float) -> float:
         core.tick(i * period)
     wall = time.perf_counter() - start
     return n_ticks * period / cfg.physics.timestep / wall
+
+
+def bench_physics(cfg: Config, steps: int, rounds: int = 3) -> dict[str, float]:
+    """Raw MuJoCo and the physics core, interleaved over rounds, best round of each.
+
+    On a shared machine a round can be slowed by anything else running; the best of
+    interleaved rounds compares the two under the same conditions.
+    """
+    best: dict[str, float] = {}
+    for _ in range(rounds):
+        figures = bench_raw_mujoco(cfg, steps // rounds)
+        figures["physics_steps_per_s"] = bench_physics_core(
+            cfg, steps // rounds * cfg.physics.timestep
+        )
+        for key, value in figures.items():
+            best[key] = max(best.get(key, 0.0), value)
+    return best
 
 
 def bench_camera(cfg: Config, frames: int, samples: int) -> dict[str, float]:
@@ -170,11 +189,7 @@ def run_bench(cfg: Config, quick: bool, config_args: list[str], progress: bool) 
     """Every figure of the benchmark, measured in one run."""
     steps = 20_000 if quick else 200_000
     sections = [
-        ("raw MuJoCo", lambda: bench_raw_mujoco(cfg, steps)),
-        (
-            "physics core",
-            lambda: {"physics_steps_per_s": bench_physics_core(cfg, steps * cfg.physics.timestep)},
-        ),
+        ("raw MuJoCo and the physics core", lambda: bench_physics(cfg, steps)),
         ("camera", lambda: bench_camera(cfg, 50 if quick else 500, 2000 if quick else 20000)),
         ("bus loop", lambda: bench_bus_loop(cfg, 3.0 if quick else 8.0, config_args)),
         ("vision recognition", lambda: _section("bench_vision", "bench_vision")(cfg, quick)),
