@@ -46,6 +46,17 @@ def router(cfg: Config) -> Iterator[str]:
         session.close()
 
 
+def run_aifpong(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
+    """Run `aifpong ARGS` to completion in the repository, capturing its text output."""
+    return subprocess.run(
+        [sys.executable, "-m", "aifpong.cli", *args],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
+
+
 class Children:
     """`aifpong` subprocesses in their own sessions; their groups are ended at the close
     (SIGTERM, then SIGKILL after a grace period), whatever the test did."""

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import psutil
 import pytest
-from conftest import Children, free_port  # tests/ is on sys.path (rootdir conftest)
+from conftest import Children, free_port, run_aifpong  # tests/ is on sys.path (rootdir conftest)
 
 from aifpong import cli
 from aifpong.monitor import GameTally, MonitorState, game_from_stats
@@ -27,16 +27,6 @@ from shared.messages import Info, PhysicsEvent, Stats
 
 ROOT = Path(__file__).resolve().parent.parent
 SUBCOMMANDS = ("router", "run", "up", "monitor", "echo", "hz", "sim", "bench")
-
-
-def aifpong(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, "-m", "aifpong.cli", *args],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-    )
 
 
 @pytest.fixture
@@ -72,27 +62,27 @@ def wait_line(stream, needle: str, timeout: float = 20.0) -> str:
 
 
 def test_help_lists_every_subcommand() -> None:
-    result = aifpong("--help")
+    result = run_aifpong("--help")
     assert result.returncode == 0
     for name in SUBCOMMANDS:
         assert f"    {name} " in result.stdout, name
 
 
 def test_version() -> None:
-    result = aifpong("--version")
+    result = run_aifpong("--version")
     assert result.returncode == 0
     assert result.stdout.strip() == "aifpong 0.1.0"
 
 
 def test_unknown_config_key_exits_2_naming_it() -> None:
-    result = aifpong("--set", "bus.no_such_key=1", "monitor", "--once")
+    result = run_aifpong("--set", "bus.no_such_key=1", "monitor", "--once")
     assert result.returncode == 2
     assert "bus.no_such_key" in result.stderr
     assert "Traceback" not in result.stderr
 
 
 def test_wrong_type_exits_2_naming_the_key_after_the_subcommand() -> None:
-    result = aifpong("echo", "x", "--set", 'bus.stats_period_s="fast"')
+    result = run_aifpong("echo", "x", "--set", 'bus.stats_period_s="fast"')
     assert result.returncode == 2
     assert "bus.stats_period_s" in result.stderr
 
@@ -100,7 +90,7 @@ def test_wrong_type_exits_2_naming_the_key_after_the_subcommand() -> None:
 def test_bad_config_file_exits_2_naming_the_key(tmp_path: Path) -> None:
     path = tmp_path / "bad.toml"
     path.write_text("[camera]\neye_rate_hz = -5.0\n")
-    result = aifpong("--config", str(path), "router")
+    result = run_aifpong("--config", str(path), "router")
     assert result.returncode == 2
     assert "camera.eye_rate_hz" in result.stderr
 
@@ -124,7 +114,7 @@ def test_services_are_discovered_from_their_node_files() -> None:
 
 
 def test_unknown_service_is_refused_listing_the_known_ones() -> None:
-    result = aifpong("run", "no_such_service")
+    result = run_aifpong("run", "no_such_service")
     assert result.returncode == 2
     assert "unknown service 'no_such_service'" in result.stderr
     for name in cli.known_services():
@@ -132,7 +122,7 @@ def test_unknown_service_is_refused_listing_the_known_ones() -> None:
 
 
 def test_up_refuses_an_unknown_service_before_starting_anything() -> None:
-    result = aifpong("up", "--services", "no_such_service", "--no-monitor", "--duration", "1")
+    result = run_aifpong("up", "--services", "no_such_service", "--no-monitor", "--duration", "1")
     assert result.returncode == 2
     assert "no_such_service" in result.stderr
     assert result.stdout == ""
@@ -151,7 +141,7 @@ def test_lazy_subcommands_are_not_imported_for_the_others() -> None:
 
 
 def test_no_router_is_a_message_not_a_traceback() -> None:
-    result = aifpong("echo", "x", "--connect", "tcp/127.0.0.1:1", "--duration", "1")
+    result = run_aifpong("echo", "x", "--connect", "tcp/127.0.0.1:1", "--duration", "1")
     assert result.returncode == 1
     assert "aifpong: zenoh:" in result.stderr
     assert "Traceback" not in result.stderr
@@ -223,7 +213,7 @@ def test_monitor_once_json_reports_stats_and_liveliness(
     publisher = threading.Thread(target=publish, daemon=True)
     publisher.start()
     try:
-        result = aifpong("monitor", "--once", "--json", "--connect", router, timeout=30)
+        result = run_aifpong("monitor", "--once", "--json", "--connect", router, timeout=30)
     finally:
         stop.set()
         publisher.join()

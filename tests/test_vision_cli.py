@@ -4,14 +4,12 @@
 from __future__ import annotations
 
 import json
-import os
 import struct
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import run_aifpong  # tests/ is on sys.path (rootdir conftest)
 from scipy.stats import chi2
 
 from aifpong import vision
@@ -68,18 +66,6 @@ def test_training_statistics_obey_the_rules(small_model) -> None:
     assert model.class_prior[far, 2] < 1e-11 and model.class_prior[near, 3] < 1e-11
 
 
-def _aifpong(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
-    env = {**os.environ, "MUJOCO_GL": "egl"}
-    return subprocess.run(
-        [sys.executable, "-m", "aifpong.cli", *args],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-        env=env,
-    )
-
-
 def _png_size(path: Path) -> tuple[int, int]:
     header = path.read_bytes()[:24]
     assert header[:8] == b"\x89PNG\r\n\x1a\n"
@@ -89,7 +75,7 @@ def _png_size(path: Path) -> tuple[int, int]:
 def test_vision_subcommands_end_to_end(tmp_path: Path) -> None:
     model_file = tmp_path / "m.npz"
     sets = ["--set", "vision.segment_frames=30"]
-    train = _aifpong(
+    train = run_aifpong(
         *sets, "vision", "train", "--frames", "30", "--seed", "3", "--test-frames", "4",
         "--out", str(model_file), "--json", "--no-progress",
     )  # fmt: skip
@@ -102,7 +88,7 @@ def test_vision_subcommands_end_to_end(tmp_path: Path) -> None:
     assert meta["format_version"] == vm.FORMAT_VERSION and meta["frames"] == 30
     assert meta["confusion_frames"] == 4
 
-    tm = _aifpong(
+    tm = run_aifpong(
         *sets, "vision", "test-models", "--model", str(model_file), "--frames", "3", "--json"
     )
     assert tm.returncode == 0, tm.stderr
@@ -115,7 +101,7 @@ def test_vision_subcommands_end_to_end(tmp_path: Path) -> None:
         }
     assert vm.WeakModels.load(model_file).confusion["level"].sum() == 3 * vm.N_CELLS
 
-    tg = _aifpong(
+    tg = run_aifpong(
         *sets, "vision", "test-gaussians", "--model", str(model_file), "--frames", "2", "--json"
     )
     assert tg.returncode == 0, tg.stderr
@@ -126,7 +112,7 @@ def test_vision_subcommands_end_to_end(tmp_path: Path) -> None:
         assert inside == sorted(inside) and inside[0] >= 0.0 and inside[-1] <= 1.0
 
     out = tmp_path / "figs"
-    fig = _aifpong(*sets, "vision", "figures", "--model", str(model_file), "--out", str(out))
+    fig = run_aifpong(*sets, "vision", "figures", "--model", str(model_file), "--out", str(out))
     assert fig.returncode == 0, fig.stderr
     for name in figures.FIGSIZE:
         (path,) = out.glob(f"{name}*.png")
