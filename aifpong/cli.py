@@ -21,8 +21,7 @@ import threading
 from collections.abc import Callable
 from pathlib import Path
 
-import zenoh
-
+from shared.bus import BusError
 from shared.config import Config, ConfigError, load_config
 
 log = logging.getLogger("aifpong.cli")
@@ -354,7 +353,7 @@ def main(argv: list[str] | None = None) -> int:
     except UsageError as exc:
         print(f"aifpong: {exc}", file=sys.stderr)
         return 2
-    except zenoh.ZError as exc:  # e.g. no router at the endpoints: say so, no traceback
+    except BusError as exc:  # e.g. no router at the endpoints: say so, no traceback
         print(f"aifpong: zenoh: {exc}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:

@@ -27,6 +27,9 @@ from shared.service import Core, Stamper, Subscription
 
 log = logging.getLogger("aifpong.bus")
 
+# What Zenoh raises when a session cannot open (no router at the endpoints, bad config).
+BusError = zenoh.ZError
+
 COMMAND_TOPICS = ("physics/cmd/paddle", "camera/cmd/eye")
 BAD_LOG_PERIOD_S = 5.0
 LATENCY_WINDOW = 2000
