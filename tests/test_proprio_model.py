@@ -75,28 +75,31 @@ def trajectory() -> tuple[np.ndarray, list[tuple[float, str]]]:
     return np.array(rows), events
 
 
-def _track(rows: np.ndarray, seed: int = 0) -> np.ndarray:
-    """Run GameBelief on noisy oracle evidence; return its ball position errors (N, 2)."""
+def _track(rows: np.ndarray, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Run GameBelief on noisy oracle evidence; return |position error|, |velocity error|."""
     rng = np.random.default_rng(seed)
     x0 = np.zeros(NX)
     x0[BX], x0[BY], x0[PY] = rows[0, 1], rows[0, 2], rows[0, 5]
     gb = GameBelief(SPEED, dt=DT, x0=x0)
-    err = np.empty((len(rows), 2))
+    err = np.empty((len(rows), 4))
     for i, r in enumerate(rows):
         belief = gb.step(r[5], r[1:3] + rng.normal(0.0, NOISE, 2), y_star=r[5], t=r[0])
-        err[i] = belief.mean[[BX, BY]] - r[1:3]
-    return np.hypot(err[:, 0], err[:, 1])
+        err[i] = belief.mean[:4] - r[1:5]  # bx, by, bvx, bvy
+    return np.hypot(err[:, 0], err[:, 1]), np.hypot(err[:, 2], err[:, 3])
 
 
 def test_filter_tracks_ball_of_real_physics(trajectory) -> None:
-    """RMSE in play under 5 mm (noise 2 mm per axis, 2.8 mm in the plane); wall and hit
+    """RMSE in play under 5 mm (noise 2 mm per axis, 2.8 mm in the plane: at these
+    precisions the belief follows the samples rather than smoothing them); wall and hit
     recovery: from 50 ms before each event on, the error is back under 8 mm for good
     within 30 ms of the event (the physics stamps a wall event when vy has turned, while
-    the belief mirrors when it crosses the wall line: the spike comes a tick before)."""
+    the belief mirrors when it crosses the wall line: the spike comes a tick before). The
+    believed velocity is within 0.2 m/s of the truth within 0.15 s of a serve, bounce or hit
+    (a serve or hit changes it by up to 4 m/s, which the flow does not foresee)."""
     rows, events = trajectory
     kinds = {k for _, k in events}
     assert {"serve", "wall", "hit", "point"} <= kinds, "the recording should hold each event"
-    err = _track(rows)
+    err, verr = _track(rows)
     in_play = rows[:, 6] > 0
     rmse = float(np.sqrt(np.mean(err[in_play] ** 2)))
     t = rows[:, 0]
@@ -107,10 +110,17 @@ def test_filter_tracks_ball_of_real_physics(trajectory) -> None:
         window = (t >= te - 0.05) & (t < te + 0.3) & in_play
         late = np.flatnonzero(window & (err >= 0.008))
         recoveries.append(max(0.0, round(float(t[late[-1]] - te + DT), 3)) if late.size else 0.0)
+    velocity_recoveries = []  # the believed velocity within 0.2 m/s of the truth again
+    for te, kind in events:
+        if kind in ("serve", "wall", "hit"):
+            bad = np.flatnonzero((t >= te) & (t < te + 0.4) & in_play & (verr >= 0.2))
+            velocity_recoveries.append(round(float(t[bad[-1]] - te + DT), 3) if bad.size else 0.0)
     peak = float(err[in_play].max())
     print(f"\nball RMSE {rmse * 1e3:.2f} mm, peak {peak * 1e3:.1f} mm, recoveries {recoveries} s")
+    print(f"velocity recoveries (serve, wall, hit) {velocity_recoveries} s")
     assert rmse < 0.005
     assert max(recoveries) <= 0.03
+    assert max(velocity_recoveries) <= 0.15
 
 
 # --- (3) active inference control of a paddle plant ------------------------------------------
@@ -201,3 +211,19 @@ def test_missing_and_nan_evidence_widen_belief_and_keep_action_bounded() -> None
     assert ratio > 100
     assert recovered < 0.01
     assert abs(gb.gf.x[0, BVY]) < 2.0
+
+
+def test_evidence_precision_weighs_an_outlier() -> None:
+    """The same 10 cm outlier moves the belief less the lower its stated precision: by
+    more than 9 cm at the default (one step of the filter all but follows a precise
+    sample), under 1 cm at 10 / m^2."""
+    moved = []
+    for precision in (None, 1e2, 1e1):
+        gb = GameBelief(SPEED, dt=DT)
+        for _ in range(50):
+            gb.step(0.0, np.array([0.0, 0.0]), 0.0, ball_precision=precision)
+        b = gb.step(0.0, np.array([0.0, 0.1]), 0.0, ball_precision=precision)
+        moved.append(abs(float(b.mean[BY])))
+    print(f"\noutlier pull (default, 1e2, 1e1): {[round(m * 1e3, 1) for m in moved]} mm")
+    assert moved[0] > 0.09 and moved[0] > moved[1] > moved[2]
+    assert moved[2] < 0.01
