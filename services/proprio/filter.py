@@ -107,18 +107,17 @@ class GameBelief:
         )
         self._pz = pz
         self.missing_floor = missing_floor
-        self._pi_seen = self.gf.Pi_y.copy()
         self.blind_q = blind_q
         self._blind_s = 0.0  # time since the last ball evidence
         self.t = 0.0
         self.steps = 0
         self.bounces = 0  # believed wall bounces
 
-    def _pi_y(self, p_ball: float) -> Array:
-        """Pi_y = kron(R, diag(P_paddle, p_ball, p_ball))."""
+    def _pz_with_ball(self, p_ball: float) -> Array:
+        """Pi_z = diag(P_paddle, p_ball, p_ball)."""
         pz = self._pz.copy()
         pz[list(BALL_OBS)] = p_ball
-        return np.kron(self.gf.R, np.diag(pz))
+        return pz
 
     def _blind_precision(self) -> float:
         """Precision of the predicted ball sample tau seconds after the last evidence.
@@ -166,11 +165,11 @@ class GameBelief:
             y_star = float(self.gf.eta[0, 0])  # keep the last target
         self._blind_s = 0.0 if seen else self._blind_s + self.dt
         if not seen:
-            self.gf.Pi_y = self._pi_y(self._blind_precision())
+            self.gf.set_sensory_precision(self._pz_with_ball(self._blind_precision()))
         elif ball_precision is None or not ball_precision > 0.0:
-            self.gf.Pi_y = self._pi_seen
+            self.gf.set_sensory_precision(self._pz)
         else:
-            self.gf.Pi_y = self._pi_y(float(ball_precision))
+            self.gf.set_sensory_precision(self._pz_with_ball(float(ball_precision)))
         self.gf.step(y, eta=np.array([y_star]))
         self.bounces += self.model.reflect(self.gf.x)  # walls: mirrored at the bounce
         a = float(np.clip(self.gf.action()[0], -self.speed_limit, self.speed_limit))

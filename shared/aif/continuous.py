@@ -214,7 +214,7 @@ class GeneralizedFilter:
         self.S, self.R = temporal_precision(n, s)
         _, Rd = temporal_precision(d, s)
         # Generalised precisions: kron(R, Pi), block (i, j) = R_ij Pi for orders i, j.
-        self.Pi_y = np.kron(self.R, _as_precision(Pz, ny))
+        self.set_sensory_precision(Pz)
         self.Pi_x = np.kron(self.R, _as_precision(Pw, nx))
         self.Pi_v = np.kron(Rd, _as_precision(Pv, nv))
         self.eta = np.zeros((d, nv))
@@ -272,6 +272,11 @@ class GeneralizedFilter:
         self.dy_da = dy_da
         self.a = np.zeros(dy_da.shape[1])
         self.Pi_a = _as_precision(Pa, dy_da.shape[1])
+
+    def set_sensory_precision(self, Pz: float | Array) -> None:
+        """Pi_y = kron(R, Pi_z): change the sensory precision between steps (e.g. a sense
+        that is missing this step, or evidence that comes with its own precision)."""
+        self.Pi_y = np.kron(self.R, _as_precision(Pz, self.ny))
 
     def set_eta(self, eta: Array) -> None:
         """Prior mean of the causes: eta (nv,) at order 0, or generalised (d, nv)."""
