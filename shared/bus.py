@@ -14,7 +14,7 @@ import logging
 import os
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -71,6 +71,20 @@ def open_session(
 ) -> zenoh.Session:
     """A client (or peer) session; open it after any fork, close it explicitly."""
     return zenoh.open(zenoh_config(cfg, mode=mode, connect=connect))
+
+
+@contextlib.contextmanager
+def connected_bus(
+    cfg: BusConfig, service: str, connect: list[str] | None = None, prefix: str | None = None
+) -> Iterator[Bus]:
+    """A Bus on a fresh client session, both closed on exit (the common open/close pair)."""
+    session = open_session(cfg, connect=connect)
+    bus = Bus(session, cfg.prefix if prefix is None else prefix, service)
+    try:
+        yield bus
+    finally:
+        bus.close()
+        session.close()
 
 
 # --- per-topic statistics --------------------------------------------------------------
@@ -478,9 +492,7 @@ def run_service(
     """
     import signal
 
-    session = open_session(cfg.bus, connect=connect)
-    bus = Bus(session, cfg.bus.prefix, core.name)
-    try:
+    with connected_bus(cfg.bus, core.name, connect=connect) as bus:
         node = Node(core, bus, stats_period_s=cfg.bus.stats_period_s, own_clock=own_clock)
         if stop_event is not None:
             node.stop_event = stop_event
@@ -492,6 +504,3 @@ def run_service(
                 signal.signal(signum, lambda *_: node.stop())
         log.info("%s running at %.1f Hz on %s", core.name, core.rate_hz, cfg.bus.prefix)
         node.run(duration_s)
-    finally:
-        bus.close()
-        session.close()

@@ -25,7 +25,7 @@ from services.baseline.core import (
 )
 from services.physics import node as physics_node
 from shared import world
-from shared.bus import Bus, open_session
+from shared.bus import connected_bus
 from shared.messages import PaddleCmd, PhysicsState
 from shared.service import Subscription
 
@@ -157,10 +157,8 @@ def test_unknown_agent_is_refused(cfg):
 
 def test_node_closes_the_loop_with_the_physics(cfg, router):
     """Physics and tracker nodes over a real router: states carry fresh commands back."""
-    session = open_session(cfg.bus, connect=[router])
-    bus = Bus(session, cfg.bus.prefix, "probe")
-    inbox = bus.subscribe("physics/state", Subscription(PhysicsState, latest=False))
-    try:
+    with connected_bus(cfg.bus, "probe", connect=[router]) as bus:
+        inbox = bus.subscribe("physics/state", Subscription(PhysicsState, latest=False))
         threads = [
             threading.Thread(target=physics_node.main, args=(cfg, [router], 2.0)),
             threading.Thread(target=baseline_node.main, args=(cfg, [router], 2.0)),
@@ -171,9 +169,6 @@ def test_node_closes_the_loop_with_the_physics(cfg, router):
             thread.join(timeout=20)
         time.sleep(0.05)
         received = [m for m, _ in bus.receive(inbox)]
-    finally:
-        bus.close()
-        session.close()
     late = [m for m in received if 1.0 < m.t < 1.9]
     assert late and all(m.cmd_fresh for m in late)
     # Commands answer recent states: never one from the future, never stale (the timeout),

@@ -21,7 +21,7 @@ from conftest import Children, free_port, run_aifpong  # tests/ is on sys.path (
 from aifpong import cli
 from aifpong.monitor import GameTally, MonitorState, game_from_stats
 from aifpong.up import Child, Supervisor
-from shared.bus import Bus, open_session
+from shared.bus import Bus, connected_bus, open_session
 from shared.config import Config, load_config
 from shared.messages import Info, PhysicsEvent, Stats
 
@@ -32,13 +32,8 @@ SUBCOMMANDS = ("router", "run", "up", "monitor", "echo", "hz", "sim", "bench")
 @pytest.fixture
 def bus(cfg: Config, router: str) -> Iterator[Bus]:
     """A Bus of this test over the router fixture."""
-    session = open_session(cfg.bus, connect=[router])
-    bus = Bus(session, cfg.bus.prefix, "test")
-    try:
+    with connected_bus(cfg.bus, "test", connect=[router]) as bus:
         yield bus
-    finally:
-        bus.close()
-        session.close()
 
 
 def wait_line(stream, needle: str, timeout: float = 20.0) -> str:

@@ -16,7 +16,7 @@ from services.physics import node as physics_node
 from services.physics.core import PhysicsCore, draw_serve, opponent_velocity
 from shared import geometry as geo
 from shared import world
-from shared.bus import Bus, open_session
+from shared.bus import connected_bus
 from shared.config import Config
 from shared.messages import PaddleCmd, PhysicsEvent, PhysicsState
 from shared.service import Subscription
@@ -284,19 +284,14 @@ def test_stats_report_the_game(cfg):
 
 
 def test_node_keeps_real_time(cfg, router):
-    session = open_session(cfg.bus, connect=[router])
-    bus = Bus(session, cfg.bus.prefix, "probe")
-    inbox = bus.subscribe("physics/state", Subscription(PhysicsState, latest=False))
-    try:
+    with connected_bus(cfg.bus, "probe", connect=[router]) as bus:
+        inbox = bus.subscribe("physics/state", Subscription(PhysicsState, latest=False))
         started = time.time()
         thread = threading.Thread(target=physics_node.main, args=(cfg, [router], 1.5))
         thread.start()
         thread.join(timeout=20)
         elapsed = time.time() - started
         received = bus.receive(inbox)
-    finally:
-        bus.close()
-        session.close()
     assert not thread.is_alive()
     assert len(received) > 100
     last = received[-1][0]
