@@ -139,7 +139,8 @@ class Inbox:
     """Raw samples of one subscription, filled by the Zenoh callback thread.
 
     latest=True keeps one sample (a ring of one: only the newest matters); overwritten
-    samples count as drops. latest=False keeps up to queue_size in order.
+    samples count as drops. latest=False keeps up to queue_size in order. ``arrivals``
+    counts every sample Zenoh delivered here, read or not.
     """
 
     def __init__(
@@ -154,11 +155,13 @@ class Inbox:
         self._items: collections.deque = collections.deque(
             maxlen=1 if sub.latest else sub.queue_size
         )
+        self.arrivals = 0
 
     def on_sample(self, sample: zenoh.Sample) -> None:
         """Zenoh callback: store (payload, receive wall time, publisher timestamp)."""
         if len(self._items) == self._items.maxlen:
             self.stats.drops += 1
+        self.arrivals += 1
         self._items.append((sample.payload.to_bytes(), time.time(), sample.timestamp))
         if self._wake is not None:
             self._wake.set()

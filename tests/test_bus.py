@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 
 import pytest
 
-from shared.bus import Bus, Node, RateLoop, SimClock, open_session
+from shared.bus import Bus, Inbox, Node, RateLoop, SimClock, open_session
 from shared.config import Config
 from shared.messages import Info, PaddleCmd, PhysicsEvent, Stats
 from shared.service import Subscription
@@ -36,38 +36,49 @@ def wait_for(predicate, timeout: float = 3.0) -> bool:
     return predicate()
 
 
+def publish_until_arrived(inbox: Inbox, publish: Callable[[], object]) -> None:
+    """Publish once and wait until the message has arrived in the inbox.
+
+    Our topics use Zenoh's DROP congestion control, so a burst on a loaded machine may lose
+    messages before they reach the router; pacing by arrival makes these tests about our
+    bus (validation, counting, latest-only delivery), not about the transport's queue.
+    """
+    before = inbox.arrivals
+    publish()
+    assert wait_for(lambda: inbox.arrivals > before), "a paced message never arrived"
+
+
 def test_publish_subscribe_validates_and_counts(buses: tuple[Bus, Bus]) -> None:
     alpha, beta = buses
-    inbox = beta.subscribe("physics/cmd/paddle", Subscription(PaddleCmd, latest=False))
+    topic = "physics/cmd/paddle"
+    inbox = beta.subscribe(topic, Subscription(PaddleCmd, latest=False))
     time.sleep(0.2)
     for i in range(5):
-        alpha.publish("physics/cmd/paddle", PaddleCmd(t=0.01 * i, vy=0.1 * i))
-    alpha.put_raw("physics/cmd/paddle", b"\xc1 not msgpack")
-    alpha.put_raw("physics/cmd/paddle", Info(body={}).__class__.__name__.encode())
-    got: list = []
-    assert wait_for(lambda: got.extend(beta.receive(inbox)) or len(got) >= 5)
-    time.sleep(0.1)
-    got.extend(beta.receive(inbox))
+        msg = PaddleCmd(t=0.01 * i, vy=0.1 * i)
+        publish_until_arrived(inbox, lambda m=msg: alpha.publish(topic, m))
+    publish_until_arrived(inbox, lambda: alpha.put_raw(topic, b"\xc1 not msgpack"))
+    publish_until_arrived(inbox, lambda: alpha.put_raw(topic, b"Info"))
+    got = beta.receive(inbox)
     assert [msg.seq for msg, _ in got] == [1, 2, 3, 4, 5]
     assert all(msg.sender == "alpha" for msg, _ in got)
-    stats = beta.stats["physics/cmd/paddle"]
+    stats = beta.stats[topic]
     assert stats.bad == 2 and stats.count == 7
     assert stats.latencies_ms and all(0 <= lat < 1000 for lat in stats.latencies_ms)
 
 
 def test_latest_delivery_keeps_only_the_newest_and_counts_drops(buses: tuple[Bus, Bus]) -> None:
     alpha, beta = buses
-    inbox = beta.subscribe("physics/cmd/paddle", Subscription(PaddleCmd, latest=True))
+    topic = "physics/cmd/paddle"
+    inbox = beta.subscribe(topic, Subscription(PaddleCmd, latest=True))
     time.sleep(0.2)
     for i in range(20):
-        alpha.publish("physics/cmd/paddle", PaddleCmd(t=float(i), vy=0.0))
-    assert wait_for(lambda: beta.stats["physics/cmd/paddle"].drops >= 1)
-    time.sleep(0.2)
+        msg = PaddleCmd(t=float(i), vy=0.0)
+        publish_until_arrived(inbox, lambda m=msg: alpha.publish(topic, m))
     got = beta.receive(inbox)
     assert len(got) == 1 and got[0][0].t == 19.0
-    # Every arrival but the last was overwritten (the DROP congestion policy may lose one
-    # or two of a 20-message burst before they arrive at all).
-    assert 15 <= beta.stats["physics/cmd/paddle"].drops <= 19
+    # Every arrival but the last was overwritten before anyone read it.
+    assert beta.stats[topic].drops == 19
+    assert beta.receive(inbox) == []
 
 
 def test_wrong_schema_on_a_topic_is_dropped(buses: tuple[Bus, Bus]) -> None:
