@@ -137,7 +137,7 @@ class FrameSource:
 
 def random_pose(cfg: Config, rng: np.random.Generator) -> tuple[np.ndarray, ...]:
     """Ball uniform over the field inside the goal lines, paddles uniform over their travel."""
-    from services.baseline.core import BALL_HALF_Y, PADDLE_HALF_Y
+    from shared.world import BALL_HALF_Y, PADDLE_HALF_Y
 
     p = cfg.physics
     ball = np.array([rng.uniform(-p.goal_x, p.goal_x), rng.uniform(-BALL_HALF_Y, BALL_HALF_Y)])

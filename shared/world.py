@@ -27,6 +27,10 @@ PADDLE_HALF_LENGTH = 0.15  # along y
 PADDLE_HALF_THICKNESS = 0.02  # along x
 WALL_HALF_THICKNESS = 0.05
 Z = 0.05  # height of the ball's and paddles' centres above the table
+# The ball centre's reachable band: |y| <= BALL_HALF_Y (the side walls' contact line).
+BALL_HALF_Y = geo.FIELD_HALF_Y - BALL_RADIUS
+# The paddle centre's travel: |y| <= PADDLE_HALF_Y (its joint range).
+PADDLE_HALF_Y = geo.FIELD_HALF_Y - PADDLE_HALF_LENGTH
 
 # Segmentation classes (the vision models' z): index = class id.
 CLASSES = ("background", "ball", "player", "opponent")
@@ -37,6 +41,16 @@ CLASSES = ("background", "ball", "player", "opponent")
 # restitution to about 0.98 (wall and paddle, still or moving; tests/test_physics.py measures
 # it). Steps much above 2 ms make this stiffness erratic (about +-5 % at 4 ms).
 CONTACT = 'solref="-20000 -2" solimp="0.99 0.99 0.001" condim="1" margin="0"'
+
+
+def fold(y: float, half: float = BALL_HALF_Y) -> float:
+    """Position after specular reflections between walls at -h and +h.
+
+    The unfolded line y is mapped back by u = (y + h) mod 4h; y' = u - h if u <= 2h,
+    else 3h - u (a triangle wave of period 4h).
+    """
+    u = (y + half) % (4.0 * half)
+    return u - half if u <= 2.0 * half else 3.0 * half - u
 
 
 @dataclass(frozen=True)
@@ -51,7 +65,7 @@ class Grey:
 
 def mjcf(physics: PhysicsConfig, opponent: OpponentConfig, grey: Grey = Grey()) -> str:
     """The world's MJCF text for the given physics and opponent parameters."""
-    y_limit = geo.FIELD_HALF_Y - PADDLE_HALF_LENGTH
+    y_limit = PADDLE_HALF_Y
     half_x = physics.player_x_range / 2
     wall_y = geo.FIELD_HALF_Y + WALL_HALF_THICKNESS
     wall_len = geo.FIELD_HALF_X * 2

@@ -14,11 +14,9 @@ from conftest import make_state  # tests/ is on sys.path (rootdir conftest)
 
 from services.baseline import node as baseline_node
 from services.baseline.core import (
-    BALL_HALF_Y,
     BaselineCore,
     RandomPolicy,
     crossing_y,
-    fold,
     intercept_target,
     player_line_x,
     tracker_velocity,
@@ -29,7 +27,7 @@ from shared.bus import connected_bus
 from shared.messages import PaddleCmd, PhysicsState
 from shared.service import Subscription
 
-H = BALL_HALF_Y  # 0.725: the ball centre's band between the walls
+H = world.BALL_HALF_Y  # 0.725: the ball centre's band between the walls
 
 
 def state(ball, player_y=0.0, t=1.25) -> PhysicsState:
@@ -41,11 +39,11 @@ def state(ball, player_y=0.0, t=1.25) -> PhysicsState:
 
 def test_fold_is_identity_inside_and_mirrors_outside():
     for y in (-H, -0.3, 0.0, 0.4, H):
-        assert fold(y, H) == pytest.approx(y, abs=1e-12)
-    assert fold(H + 0.1, H) == pytest.approx(H - 0.1)  # one bounce off the top wall
-    assert fold(-H - 0.2, H) == pytest.approx(-H + 0.2)  # one bounce off the bottom wall
-    assert fold(H + 2 * H + 0.1, H) == pytest.approx(-H + 0.1)  # top, then bottom
-    assert fold(y := 0.3 + 4 * H, H) == pytest.approx(0.3) and y > 0  # a full period
+        assert world.fold(y, H) == pytest.approx(y, abs=1e-12)
+    assert world.fold(H + 0.1, H) == pytest.approx(H - 0.1)  # one bounce off the top wall
+    assert world.fold(-H - 0.2, H) == pytest.approx(-H + 0.2)  # one bounce off the bottom wall
+    assert world.fold(H + 2 * H + 0.1, H) == pytest.approx(-H + 0.1)  # top, then bottom
+    assert world.fold(y := 0.3 + 4 * H, H) == pytest.approx(0.3) and y > 0  # a full period
 
 
 def test_crossing_with_no_bounce():

@@ -10,7 +10,8 @@ import pytest
 
 from services.physics.core import PhysicsCore
 from services.proprio.filter import GameBelief
-from services.proprio.model import BALL_HALF_Y, BVY, BX, BY, NV, NX, PY, GameModel
+from services.proprio.model import BVY, BX, BY, NV, NX, PY, GameModel
+from shared import world
 from shared.aif.continuous import numerical_jacobian
 from shared.config import load_config
 
@@ -44,10 +45,10 @@ def test_reflect_mirrors_the_generalised_ball_state_at_a_wall() -> None:
     inside the field, or already moving in, nothing changes."""
     m = GameModel()
     x = np.arange(3 * NX, dtype=float).reshape(3, NX) * 0.01
-    x[0, BY], x[0, BVY] = BALL_HALF_Y + 0.01, 1.2
+    x[0, BY], x[0, BVY] = world.BALL_HALF_Y + 0.01, 1.2
     before = x.copy()
     assert m.reflect(x)
-    assert x[0, BY] == pytest.approx(BALL_HALF_Y - 0.01)
+    assert x[0, BY] == pytest.approx(world.BALL_HALF_Y - 0.01)
     np.testing.assert_array_equal(x[1:, BY], -before[1:, BY])
     np.testing.assert_array_equal(x[:, BVY], -before[:, BVY])
     others = [i for i in range(NX) if i not in (BY, BVY)]
@@ -55,8 +56,9 @@ def test_reflect_mirrors_the_generalised_ball_state_at_a_wall() -> None:
     assert not m.reflect(x)  # now moving in: left alone
     x[0, BY], x[0, BVY] = -0.3, -1.0
     assert not m.reflect(x)
-    x[0, BY] = -BALL_HALF_Y - 0.02
-    assert m.reflect(x) and x[0, BY] == pytest.approx(-BALL_HALF_Y + 0.02) and x[0, BVY] == 1.0
+    x[0, BY] = -world.BALL_HALF_Y - 0.02
+    assert m.reflect(x) and x[0, BY] == pytest.approx(-world.BALL_HALF_Y + 0.02)
+    assert x[0, BVY] == 1.0
 
 
 # --- (2) tracking the real world ------------------------------------------------------------

@@ -13,7 +13,6 @@ from typing import Any
 
 import numpy as np
 
-from shared import geometry as geo
 from shared import world
 from shared.config import Config
 from shared.messages import Message, PaddleCmd, PhysicsState
@@ -23,27 +22,12 @@ STATE_TOPIC = "physics/state"
 CMD_TOPIC = "physics/cmd/paddle"
 AGENTS = ("random", "tracker", "intercept")
 
-# The ball centre's reachable band: |y| <= FIELD_HALF_Y - BALL_RADIUS (walls' contact line).
-BALL_HALF_Y = geo.FIELD_HALF_Y - world.BALL_RADIUS
-# The paddle centre's travel: |y| <= FIELD_HALF_Y - PADDLE_HALF_LENGTH (its joint range).
-PADDLE_HALF_Y = geo.FIELD_HALF_Y - world.PADDLE_HALF_LENGTH
-
 
 # --- pure prediction ----------------------------------------------------------------------
 
 
-def fold(y: float, half: float) -> float:
-    """Position after specular reflections between walls at -h and +h.
-
-    The unfolded line y is mapped back by u = (y + h) mod 4h; y' = u - h if u <= 2h,
-    else 3h - u (a triangle wave of period 4h).
-    """
-    u = (y + half) % (4.0 * half)
-    return u - half if u <= 2.0 * half else 3.0 * half - u
-
-
 def crossing_y(
-    x: float, y: float, vx: float, vy: float, line_x: float, half: float = BALL_HALF_Y
+    x: float, y: float, vx: float, vy: float, line_x: float, half: float = world.BALL_HALF_Y
 ) -> float | None:
     """Where the ball's centre crosses x = line_x moving toward -x, walls folded.
 
@@ -55,7 +39,7 @@ def crossing_y(
     if vx >= 0.0 or x < line_x:
         return None
     tau = (line_x - x) / vx
-    return fold(y + vy * tau, half)
+    return world.fold(y + vy * tau, half)
 
 
 def player_line_x(player_x: float) -> float:
@@ -88,7 +72,7 @@ def intercept_target(state: PhysicsState) -> float:
     target = crossing_y(x, y, vx, vy, player_line_x(float(state.player[0])))
     if target is None:
         return 0.0
-    return min(max(target, -PADDLE_HALF_Y), PADDLE_HALF_Y)
+    return min(max(target, -world.PADDLE_HALF_Y), world.PADDLE_HALF_Y)
 
 
 def intercept_velocity(state: PhysicsState, gain: float, limit: float) -> float:

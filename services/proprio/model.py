@@ -36,7 +36,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from shared import geometry as geo
 from shared import world
 
 Array = np.ndarray
@@ -46,8 +45,6 @@ BX, BY, BVX, BVY, PY, PVY, OY, OVY = range(NX)
 # Observation channels, in g's order.
 OBS_PADDLE, OBS_BX, OBS_BY = range(NY)
 BALL_OBS = (OBS_BX, OBS_BY)
-# The ball centre's wall line: |by| = h at contact with a side wall.
-BALL_HALF_Y = geo.FIELD_HALF_Y - world.BALL_RADIUS
 
 
 @dataclass(frozen=True)
@@ -59,7 +56,7 @@ class GameModel:
     opponent's toward the centre.
     """
 
-    wall_h: float = BALL_HALF_Y
+    wall_h: float = world.BALL_HALF_Y
     lam: float = 20.0
     kappa: float = 8.0
     lam_o: float = 10.0
