@@ -101,6 +101,10 @@ class Message:
     def fields(self) -> dict[str, Any]:
         return {name: getattr(self, name) for name, _ in layout(type(self)).specs}
 
+    def check_together(self) -> None:
+        """Rules between fields (run after every field passed its own spec); raise
+        MessageError naming the fields. Most schemas have none."""
+
 
 REGISTRY: dict[str, type[Message]] = {}
 
@@ -220,6 +224,12 @@ class Fovea(Message):
     coeffs: np.ndarray = spec(Array("f4", (None, 3), max_elements=15))
     frame_t: float = spec(Num())
 
+    def check_together(self) -> None:
+        if len(self.cells) != len(self.coeffs):
+            raise MessageError(
+                f"{self.SCHEMA}: {len(self.cells)} cells but {len(self.coeffs)} triplets"
+            )
+
 
 @schema
 @dataclass(kw_only=True)
@@ -244,6 +254,44 @@ class Pyramid(Message):
     detail3: np.ndarray = spec(Array("f4", (3, 16, 32)))
     detail4: np.ndarray = spec(Array("f4", (3, 8, 16)))
     detail5: np.ndarray = spec(Array("f4", (3, 4, 8)))
+
+
+TARGET_SOURCES = ("tracking", "intero")
+MAX_PREDICTIONS = 16
+
+
+@schema
+@dataclass(kw_only=True)
+class ProprioBelief(Message):
+    """Level 3's belief at sim time t: the state of the game and where the ball will be.
+
+    ``mean`` and ``cov`` are the order-0 posterior moments of x = [bx, by, bvx, bvy, py,
+    pvy, oy, ovy] (m, m/s); ``y_star`` the paddle target in force and where it came from;
+    ``free_energy`` F of the step; ``action`` the paddle velocity sent; ``evidence_age_s``
+    the time since the last ball evidence. ``pred_t`` (sim times, s), ``pred_mean`` (m)
+    and ``pred_cov`` (m^2) predict the ball position at level 2's next fixation times:
+    its empirical prior over the ball cell.
+    """
+
+    SCHEMA: ClassVar[str] = "proprio.belief"
+    mean: np.ndarray = spec(Array("f8", (8,)))
+    cov: np.ndarray = spec(Array("f8", (8, 8)))
+    y_star: float = spec(Num())
+    target_source: str = spec(Str(TARGET_SOURCES))
+    free_energy: float = spec(Num())
+    action: float = spec(Num(-100.0, 100.0))
+    ball_seen: bool = spec(Bool())
+    evidence_age_s: float = spec(Num(0.0))
+    pred_t: np.ndarray = spec(Array("f8", (None,), max_elements=MAX_PREDICTIONS))
+    pred_mean: np.ndarray = spec(Array("f8", (None, 2), max_elements=2 * MAX_PREDICTIONS))
+    pred_cov: np.ndarray = spec(Array("f8", (None, 2, 2), max_elements=4 * MAX_PREDICTIONS))
+
+    def check_together(self) -> None:
+        k = len(self.pred_t)
+        if len(self.pred_mean) != k or len(self.pred_cov) != k:
+            raise MessageError(f"{self.SCHEMA}: pred_t, pred_mean and pred_cov lengths differ")
+        if np.any(np.diagonal(self.cov) < 0) or np.any(np.diagonal(self.pred_cov, 0, 1, 2) < 0):
+            raise MessageError(f"{self.SCHEMA}: a negative variance in cov or pred_cov")
 
 
 @schema
@@ -350,6 +398,7 @@ def validate(msg: Message) -> None:
     """Check every field of msg against its spec; raise MessageError naming the field."""
     for name, kind in layout(type(msg)).specs:
         _check(f"{msg.SCHEMA}.{name}", kind, getattr(msg, name))
+    msg.check_together()
 
 
 def _check(where: str, kind: Any, value: Any) -> None:

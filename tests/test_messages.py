@@ -13,6 +13,23 @@ from hypothesis import strategies as st
 from shared import messages as m
 
 
+def proprio_belief(k: int = 3) -> m.ProprioBelief:
+    return m.ProprioBelief(
+        t=2.5,
+        mean=np.arange(8.0),
+        cov=np.eye(8) * 1e-4,
+        y_star=0.1,
+        target_source="tracking",
+        free_energy=-12.5,
+        action=0.3,
+        ball_seen=True,
+        evidence_age_s=0.0,
+        pred_t=2.5 + 0.04 * np.arange(1, k + 1),
+        pred_mean=np.zeros((k, 2)),
+        pred_cov=np.tile(np.eye(2) * 1e-3, (k, 1, 1)),
+    )
+
+
 def sample_messages() -> list[m.Message]:
     vec4 = np.array([0.1, -0.2, 1.0, -1.5])
     return [
@@ -44,6 +61,7 @@ def sample_messages() -> list[m.Message]:
             frame_t=0.48,
         ),
         m.Frame(t=0.1, image=np.zeros((128, 256), np.uint8), eye=np.zeros(2), acuity=1),
+        proprio_belief(),
         m.Stats(
             t=3.0,
             service="physics",
@@ -148,6 +166,25 @@ def test_array_with_lying_shape_or_huge_size_is_refused() -> None:
         m.decode(_repack(body))
     with pytest.raises(m.MessageError, match="exceeds"):
         m.decode(b"\x00" * (m.MAX_PAYLOAD_BYTES + 1))
+
+
+def test_fields_that_must_agree_are_checked_together() -> None:
+    fovea = next(msg for msg in sample_messages() if isinstance(msg, m.Fovea))
+    fovea.coeffs = np.ones((3, 3), dtype=np.float32)
+    with pytest.raises(m.MessageError, match="2 cells but 3 triplets"):
+        m.encode(fovea)
+    short = proprio_belief()
+    short.pred_mean = np.zeros((2, 2))
+    with pytest.raises(m.MessageError, match="lengths differ"):
+        m.encode(short)
+    negative = proprio_belief()
+    negative.pred_cov[1, 0, 0] = -1e-6
+    with pytest.raises(m.MessageError, match="negative variance"):
+        m.encode(negative)
+    too_many = proprio_belief(k=m.MAX_PREDICTIONS + 1)
+    with pytest.raises(m.MessageError, match="exceed"):
+        m.encode(too_many)
+    assert m.decode(m.encode(proprio_belief(k=0)), m.ProprioBelief).pred_cov.shape == (0, 2, 2)
 
 
 def test_encode_refuses_invalid_messages() -> None:
