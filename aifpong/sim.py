@@ -15,8 +15,11 @@ and reproducible (DESIGN.md section 5). The scheduler mirrors the bus:
   subscribes to is decoded once at once). ``latest`` inboxes keep only the newest payload
   (older ones count as drops), queues keep every payload in order up to their bound.
 
-``aifpong sim`` plays a baseline agent against the world for a number of serves and reports
-hits, misses and the score; the same seed gives the same result.
+``aifpong sim`` plays an agent against the world for a number of serves and reports hits,
+misses and the score; the same seed gives the same result. The agent is a baseline
+(random, tracker, intercept) or ``aif``: the active inference levels named by ``--levels``
+(today level 3, ``proprio``, with the oracle as its vision), which also reports
+``ball_rmse_m``, level 3's believed ball position against the truth.
 """
 
 from __future__ import annotations
@@ -25,13 +28,16 @@ import argparse
 import collections
 import dataclasses
 import json
+import math
 import sys
 import time
 from collections.abc import Callable, Sequence
 from typing import Any
 
+import numpy as np
+
 from shared.config import Config, ConfigError, load_config
-from shared.messages import Message, MessageError, decode, encode
+from shared.messages import Message, MessageError, PhysicsState, ProprioBelief, decode, encode
 from shared.service import Core, Stamper, Subscription
 
 # Relative tolerance for "this core is due now": due times are k / rate, computed exactly
@@ -172,35 +178,106 @@ class Lockstep:
 # --- a match between the world and a baseline --------------------------------------------
 
 
+AIF_AGENT = "aif"
+# The agent levels that exist, bottom-up; `--levels` picks among them.
+LEVELS = ("proprio",)
+VISIONS = ("oracle",)
+
+
 def with_seed(cfg: Config, seed: int) -> Config:
-    """cfg with physics.seed = seed and baseline.seed = seed + 1 (mod 2^31)."""
+    """cfg with physics.seed = seed, baseline.seed = seed + 1 and proprio.oracle_seed =
+    seed + 2 (mod 2^31)."""
     if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed <= SEED_MAX:
         raise ConfigError(f"seed {seed!r} must be an integer in [0, {SEED_MAX}]")
     return dataclasses.replace(
         cfg,
         physics=dataclasses.replace(cfg.physics, seed=seed),
         baseline=dataclasses.replace(cfg.baseline, seed=(seed + 1) % (SEED_MAX + 1)),
+        proprio=dataclasses.replace(cfg.proprio, oracle_seed=(seed + 2) % (SEED_MAX + 1)),
     )
 
 
+def parse_levels(text: str | None) -> tuple[str, ...]:
+    """``proprio,sensory`` -> the named levels in bottom-up order; None: every level."""
+    if text is None:
+        return LEVELS
+    names = [n.strip() for n in text.split(",") if n.strip()]
+    unknown = [n for n in names if n not in LEVELS]
+    if unknown or not names:
+        raise ConfigError(
+            f"--levels {text!r}: unknown or empty ({', '.join(unknown) or 'none given'}); "
+            f"levels that exist: {', '.join(LEVELS)}"
+        )
+    if "proprio" not in names:
+        raise ConfigError("--levels must include proprio: it is the level that moves the paddle")
+    return tuple(n for n in LEVELS if n in names)
+
+
+class BallError:
+    """A tap: level 3's believed ball position against the world's, at the same sim time.
+
+    RMSE = sqrt(mean over beliefs of |(bx, by)_believed - (bx, by)_true|^2), over every
+    belief and over those while the ball is in play.
+    """
+
+    def __init__(self) -> None:
+        self.truth: tuple[float, np.ndarray, bool] | None = None
+        self.sq = [0.0, 0.0]  # all, in play
+        self.n = [0, 0]
+
+    def __call__(self, topic: str, msg: Message) -> None:
+        if isinstance(msg, PhysicsState):
+            self.truth = (msg.t, msg.ball[:2].copy(), msg.in_play)
+        elif isinstance(msg, ProprioBelief) and self.truth is not None:
+            t, ball, in_play = self.truth
+            if abs(msg.t - t) > DUE_TOLERANCE * max(1.0, abs(t)):
+                return
+            err = float(np.sum((msg.mean[:2] - ball) ** 2))
+            for i in (0, 1) if in_play else (0,):
+                self.sq[i] += err
+                self.n[i] += 1
+
+    def rmse(self, in_play: bool = False) -> float | None:
+        i = int(in_play)
+        return math.sqrt(self.sq[i] / self.n[i]) if self.n[i] else None
+
+
+def agent_cores(cfg: Config, agent: str, levels: Sequence[str]) -> list[Core]:
+    """The cores that play for the player: one baseline, or the active inference levels."""
+    if agent != AIF_AGENT:
+        from services.baseline.core import BaselineCore
+
+        return [BaselineCore(cfg, agent)]
+    from services.proprio.core import ProprioCore
+
+    makers = {"proprio": ProprioCore}
+    return [makers[name](cfg) for name in levels]
+
+
 def simulate(
-    cfg: Config, agent: str, serves: int, seed: int, progress: bool = False
+    cfg: Config,
+    agent: str,
+    serves: int,
+    seed: int,
+    progress: bool = False,
+    levels: Sequence[str] = LEVELS,
 ) -> dict[str, Any]:
-    """Play ``serves`` complete rallies of a baseline agent against the world.
+    """Play ``serves`` complete rallies of an agent against the world.
 
     Returns hits (player returns), misses (balls past the player's goal line), hit_rate =
     hits / (hits + misses) (None without either), the score, mean player hits per rally,
-    timeouts, sim and wall seconds. Same seed, same result (wall_seconds apart).
+    timeouts, sim and wall seconds; for ``aif`` also the levels, the evidence and
+    ball_rmse_m. Same seed, same result (wall_seconds apart).
     """
-    from services.baseline.core import BaselineCore
     from services.physics.core import PhysicsCore
 
     if serves < 1:
         raise ValueError("serves must be at least 1")
     cfg = with_seed(cfg, seed)
     physics = PhysicsCore(cfg)
-    baseline = BaselineCore(cfg, agent)
-    sched = Lockstep([physics, baseline])
+    players = agent_cores(cfg, agent, levels)
+    ball_error = BallError()
+    sched = Lockstep([physics, *players], taps=[ball_error] if agent == AIF_AGENT else [])
     p = cfg.physics
     t_max = serves * (p.rally_timeout_s + p.serve_delay_s + RALLY_SLACK_S)
     start = time.perf_counter()
@@ -209,7 +286,16 @@ def simulate(
             sched.step()
             advance(physics.rallies_done)
     wall = time.perf_counter() - start
-    return _summary(physics, agent, seed, serves, wall, sched)
+    result = _summary(physics, agent, seed, serves, wall, sched)
+    if agent == AIF_AGENT:
+        result.update(
+            levels=list(levels),
+            evidence=cfg.proprio.evidence,
+            ball_rmse_m=ball_error.rmse(),
+            ball_rmse_in_play_m=ball_error.rmse(in_play=True),
+            agent_stats={core.name: core.extra_stats() for core in players},
+        )
+    return result
 
 
 def _summary(
@@ -274,7 +360,23 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     from services.baseline.core import AGENTS
 
     parser.add_argument(
-        "--agent", choices=AGENTS, default=None, help="baseline player (default: baseline.agent)"
+        "--agent",
+        choices=(*AGENTS, AIF_AGENT),
+        default=None,
+        help="a baseline player, or aif: the active inference levels (default: baseline.agent)",
+    )
+    parser.add_argument(
+        "--levels",
+        default=None,
+        metavar="LIST",
+        help=f"comma-separated levels for --agent aif (default: all: {','.join(LEVELS)})",
+    )
+    parser.add_argument(
+        "--vision",
+        choices=VISIONS,
+        default=None,
+        help="level 3's ball evidence (default: proprio.evidence); oracle = the true position, "
+        "degraded by proprio.oracle_noise_m / oracle_rate_hz / oracle_dropout",
     )
     parser.add_argument("--serves", type=_positive_int, default=200, help="rallies to play")
     parser.add_argument("--seed", type=int, default=0, help="physics seed (baseline: seed + 1)")
@@ -305,12 +407,17 @@ def run(args: argparse.Namespace) -> int:
         cfg = _config_of(args)
         seed = args.seed
         with_seed(cfg, seed)  # refuse a bad seed before anything runs
+        levels = parse_levels(args.levels)
+        if args.vision is not None:
+            cfg = dataclasses.replace(
+                cfg, proprio=dataclasses.replace(cfg.proprio, evidence=args.vision)
+            )
     except ConfigError as exc:
         print(f"aifpong sim: {exc}", file=sys.stderr)
         return 2
     agent = args.agent or cfg.baseline.agent
     progress = sys.stderr.isatty() if args.progress is None else args.progress
-    result = simulate(cfg, agent, args.serves, seed, progress=progress)
+    result = simulate(cfg, agent, args.serves, seed, progress=progress, levels=levels)
     if args.json:
         print(json.dumps(result))
     else:
@@ -346,11 +453,23 @@ def _print_table(result: dict[str, Any]) -> None:
         ("mean hits per rally", f"{result['mean_hits_per_rally'] or 0.0:.2f}"),
         ("timeouts", str(result["timeouts"])),
         ("sim seconds", f"{result['sim_seconds']:.1f}"),
+        *_aif_rows(result),
         ("wall seconds", f"{result['wall_seconds']:.2f}"),
     ]
     for name, value in rows:
         table.add_row(name, value)
     Console().print(table)
+
+
+def _aif_rows(result: dict[str, Any]) -> list[tuple[str, str]]:
+    if result["agent"] != AIF_AGENT:
+        return []
+    rmse = result["ball_rmse_m"]
+    return [
+        ("levels", ",".join(result["levels"])),
+        ("evidence", result["evidence"]),
+        ("ball RMSE (level 3)", "-" if rmse is None else f"{rmse * 100:.2f} cm"),
+    ]
 
 
 def _positive_int(text: str) -> int:

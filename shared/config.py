@@ -87,6 +87,29 @@ class BaselineConfig:
 
 
 @dataclass(frozen=True)
+class ProprioConfig:
+    rate_hz: float = rng(1.0, 1000.0)
+    evidence: str = rng(choices=("oracle",))
+    oracle_noise_m: float = rng(0.0, 1.0)
+    oracle_rate_hz: float = rng(0.0, 1000.0)
+    oracle_dropout: float = rng(0.0, 0.99)
+    oracle_seed: int = rng(0, 2**31 - 1)
+    ball_sd_m: float = rng(1e-5, 1.0)
+    paddle_sd_m: float = rng(1e-5, 1.0)
+    embedding_order: int = rng(1, 6)
+    cause_order: int = rng(1, 4)
+    smoothness_s: float = rng(1e-4, 1.0)
+    state_precision: list = rng()
+    target_precision: float = rng(1e-6, 1e12)
+    action_precision: float = rng(0.0, 1e6)
+    paddle_relaxation: float = rng(0.1, 1e4)
+    target_gain: float = rng(0.1, 1e4)
+    blind_q: float = rng(0.0, 1e6)
+    missing_floor: float = rng(1e-12, 1.0)
+    prediction_horizons_s: list = rng()
+
+
+@dataclass(frozen=True)
 class UpConfig:
     services: list = rng()
     restart_backoff_s: float = rng(0.05, 60.0)
@@ -123,6 +146,7 @@ class Config:
     baseline: BaselineConfig
     up: UpConfig
     vision: VisionConfig
+    proprio: ProprioConfig
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -192,6 +216,25 @@ def _check_consistency(cfg: Config) -> None:
         raise ConfigError("config key 'physics.state_rate_hz' exceeds the physics step rate")
     if not cfg.bus.prefix or "*" in cfg.bus.prefix or cfg.bus.prefix.endswith("/"):
         raise ConfigError("config key 'bus.prefix' must be a non-empty key without '*' or '/'")
+    _check_proprio(cfg.proprio)
+
+
+def _positive_numbers(key: str, values: list, length: int | None, hi: float) -> None:
+    """Each item a finite number in (0, hi]; exactly ``length`` of them when given."""
+    if length is not None and len(values) != length:
+        raise ConfigError(f"config key '{key}' needs {length} numbers, got {len(values)}")
+    for v in values:
+        if isinstance(v, bool) or not isinstance(v, int | float) or not 0.0 < v <= hi:
+            raise ConfigError(f"config key '{key}': {v!r} is not a number in (0, {hi}]")
+
+
+def _check_proprio(p: ProprioConfig) -> None:
+    _positive_numbers("proprio.state_precision", p.state_precision, 8, 1e12)
+    _positive_numbers("proprio.prediction_horizons_s", p.prediction_horizons_s, None, 10.0)
+    if len(p.prediction_horizons_s) > 16:
+        raise ConfigError("config key 'proprio.prediction_horizons_s' holds more than 16 times")
+    if p.oracle_rate_hz > p.rate_hz:
+        raise ConfigError("config key 'proprio.oracle_rate_hz' exceeds proprio.rate_hz")
 
 
 def parse_override(text: str) -> tuple[list[str], Any]:

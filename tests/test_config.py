@@ -21,6 +21,7 @@ def test_defaults_load_and_every_section_is_present() -> None:
         "baseline",
         "up",
         "vision",
+        "proprio",
     }
 
 
@@ -46,6 +47,12 @@ def test_user_file_and_overrides_layer_in_order(tmp_path: Path) -> None:
         ("bus.multicast_scouting=1", "bus.multicast_scouting", "true or false"),
         ("nosuch.key=1", "nosuch", "unknown"),
         ("physics.serve_speed_min=5.0", "physics.serve_speed_min", "exceeds"),
+        ("proprio.evidence='telepathy'", "proprio.evidence", "not one of"),
+        ("proprio.state_precision=[1.0, 2.0]", "proprio.state_precision", "needs 8"),
+        ("proprio.state_precision=[1,1,1,1,1,1,1,-1]", "proprio.state_precision", "not a number"),
+        ("proprio.prediction_horizons_s=['soon']", "proprio.prediction_horizons_s", "not a number"),
+        ("proprio.oracle_rate_hz=500.0", "proprio.oracle_rate_hz", "exceeds"),
+        ("proprio.oracle_dropout=1.0", "proprio.oracle_dropout", "above its maximum"),
     ],
 )
 def test_bad_values_are_refused_naming_the_key(override: str, key: str, words: str) -> None:

@@ -1,0 +1,243 @@
+"""Level 3 as a core: believe the game from physics states, move the paddle, predict the ball.
+
+Each tick that finds a new ``physics/state``:
+
+1. the filter (:class:`GameBelief`) advances by whole steps of dt = 1 / rate_hz of sim time
+   up to the state's t (a state lost on the bus becomes a step without evidence, so the
+   belief's clock never drifts from the world's);
+2. its sensations are the paddle's y (proprioception) and the ball evidence, here the
+   oracle (:class:`OracleEvidence`: the true position degraded by rate, noise and dropout
+   to emulate vision), each with its precision;
+3. the target y* is the believed ball y, clipped to the paddle's travel (tracking; level 4's
+   target arrives with it);
+4. it publishes the action a = -dF/da as ``physics/cmd/paddle`` and the belief with ball
+   predictions for level 2 (:func:`predict_ball`) as ``proprio/belief``, both stamped with
+   the t of the state used.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from shared import world
+from shared.config import Config
+from shared.messages import Message, PaddleCmd, PhysicsState, ProprioBelief
+from shared.service import Output, Subscription
+
+from .filter import BeliefState, GameBelief
+from .model import BVX, BX, BY, GameModel
+
+STATE_TOPIC = "physics/state"
+CMD_TOPIC = "physics/cmd/paddle"
+BELIEF_TOPIC = "proprio/belief"
+# A gap of more steps than this (a restart, a paused world) is not replayed step by step:
+# the belief jumps its clock to the state and takes it as one step.
+MAX_CATCHUP_STEPS = 10
+# Due times are k / rate; a state stamped a hair before one still counts as on time.
+TIME_EPS = 1e-9
+
+Array = np.ndarray
+
+
+class OracleEvidence:
+    """The true ball position as evidence, degraded to emulate vision (seeded, pure).
+
+    A sample is due every 1 / rate_hz of sim time (rate 0: at every call); a due sample is
+    lost with probability ``dropout``, else returned with N(0, noise^2) added per axis. Its
+    precision is 1 / (noise^2 + floor^2): the noise the oracle adds plus the sensing floor
+    the model always assumes.
+    """
+
+    def __init__(self, rate_hz: float, noise_m: float, dropout: float, floor_m: float, seed: int):
+        self.rate_hz, self.noise_m, self.dropout = rate_hz, noise_m, dropout
+        self.precision = 1.0 / (noise_m**2 + floor_m**2)
+        self.rng = np.random.default_rng(seed)
+        self.next_due = -math.inf
+        self.samples = self.dropped = 0
+
+    def __call__(self, t: float, ball_xy: Array) -> Array | None:
+        """Evidence of the ball position at sim time t, or None (not due, or lost)."""
+        if t + TIME_EPS < self.next_due:
+            return None
+        if self.rate_hz > 0:
+            self.next_due = (math.floor(t * self.rate_hz + TIME_EPS) + 1) / self.rate_hz
+        # Both draws every time, so the noise sequence does not depend on the dropout.
+        lost = self.rng.random() < self.dropout
+        noise = self.rng.normal(0.0, self.noise_m, 2) if self.noise_m > 0 else np.zeros(2)
+        if lost:
+            self.dropped += 1
+            return None
+        self.samples += 1
+        return np.asarray(ball_xy, dtype=float) + noise
+
+
+def predict_ball(
+    mean: Array, cov: Array, horizons: Array, q: float, half: float = world.BALL_HALF_Y
+) -> tuple[Array, Array]:
+    """Ball position moments tau seconds ahead under the ballistic flow, walls folded.
+
+    mean, cov: (4,), (4, 4) over [bx, by, bvx, bvy]. With F_tau = [I, tau I] (2 x 4):
+    m_tau = F_tau mean, y folded between the walls (:func:`shared.world.fold`);
+    C_tau = F_tau cov F_tau' + q tau^3 / 3 I (a random acceleration of intensity q);
+    after an odd number of reflections the y axis is mirrored, so cov(x, y) changes sign.
+    Returns (k, 2) means and (k, 2, 2) covariances for the k horizons.
+    """
+    taus = np.asarray(horizons, dtype=float)
+    k = len(taus)
+    F = np.zeros((k, 2, 4))
+    F[:, 0, 0] = F[:, 1, 1] = 1.0
+    F[:, 0, 2] = F[:, 1, 3] = taus
+    means = F @ mean
+    covs = F @ cov @ F.transpose(0, 2, 1) + (q * taus**3 / 3.0)[:, None, None] * np.eye(2)
+    for i in range(k):
+        y = means[i, 1]
+        means[i, 1] = world.fold(y, half)
+        if (y + half) % (4.0 * half) > 2.0 * half:  # odd number of reflections
+            covs[i, 0, 1] = covs[i, 1, 0] = -covs[i, 0, 1]
+    return means, covs
+
+
+def _finite(result: BeliefState) -> bool:
+    return bool(
+        np.isfinite(result.mean).all()
+        and np.isfinite(result.cov).all()
+        and math.isfinite(result.free_energy)
+    )
+
+
+def belief_from_config(cfg: Config) -> GameBelief:
+    """Level 3's filter with the precisions, orders and gains of ``cfg.proprio``."""
+    p = cfg.proprio
+    return GameBelief(
+        speed_limit=cfg.physics.paddle_speed,
+        dt=1.0 / p.rate_hz,
+        model=GameModel(lam=p.paddle_relaxation, kappa=p.target_gain),
+        n=p.embedding_order,
+        d=p.cause_order,
+        s=p.smoothness_s,
+        p_paddle=1.0 / p.paddle_sd_m**2,
+        p_ball=1.0 / p.ball_sd_m**2,
+        pw=np.asarray(p.state_precision, dtype=float),
+        pv=p.target_precision,
+        pa=p.action_precision,
+        missing_floor=p.missing_floor,
+        blind_q=p.blind_q,
+    )
+
+
+class ProprioCore:
+    """Level 3: the game believed in continuous time, the paddle moved by active inference."""
+
+    name = "proprio"
+
+    def __init__(self, cfg: Config) -> None:
+        p = cfg.proprio
+        self.cfg, self._full_cfg = p, cfg
+        self.rate_hz = p.rate_hz
+        self.dt = 1.0 / p.rate_hz
+        # wake: answer each state as it arrives (as the lockstep run does), not up to a
+        # period later.
+        self.subscriptions = {STATE_TOPIC: Subscription(PhysicsState, latest=True, wake=True)}
+        self.belief = belief_from_config(cfg)
+        self.oracle = OracleEvidence(
+            p.oracle_rate_hz, p.oracle_noise_m, p.oracle_dropout, p.ball_sd_m, p.oracle_seed
+        )
+        self.horizons = np.asarray(p.prediction_horizons_s, dtype=float)
+        self.state: PhysicsState | None = None
+        self.belief_t: float | None = None  # sim time the belief stands at
+        self.last_evidence_t: float | None = None
+        self.steps = self.blind_steps = self.clock_jumps = self.resets = 0
+
+    def handle(self, topic: str, msg: Message) -> None:
+        if topic == STATE_TOPIC and isinstance(msg, PhysicsState):
+            self.state = msg
+
+    def tick(self, t: float) -> list[Output]:
+        """Step the belief up to the newest state; nothing new (or not yet dt on): nothing."""
+        state = self.state
+        if state is None:
+            return []
+        steps = self._steps_to(state.t)
+        if steps == 0:
+            return []
+        for _ in range(steps - 1):  # states lost on the way: steps without any evidence
+            self._step(math.nan, None, None, self.belief_t + self.dt)
+        result = self._step(
+            float(state.player[1]), self.oracle(state.t, state.ball[:2]), state.t, state.t
+        )
+        if not _finite(result):
+            # A diverged belief must not reach the wire or the paddle: start afresh, hold still.
+            self.resets += 1
+            self.belief = belief_from_config(self._full_cfg)
+            return [(CMD_TOPIC, PaddleCmd(t=state.t, vy=0.0))]
+        return [
+            (CMD_TOPIC, PaddleCmd(t=state.t, vy=result.action)),
+            (BELIEF_TOPIC, self._belief_message(state.t, result)),
+        ]
+
+    def _steps_to(self, t: float) -> int:
+        """Whole filter steps from the belief's time to t (0: not yet one dt on)."""
+        if self.belief_t is None:
+            return 1
+        steps = math.floor((t - self.belief_t) / self.dt + 1e-6)
+        if steps > MAX_CATCHUP_STEPS:
+            self.clock_jumps += 1
+            return 1
+        return max(steps, 0)
+
+    def _step(
+        self, paddle_y: float, ball_xy: Array | None, evidence_t: float | None, t: float
+    ) -> BeliefState:
+        """One filter step at sim time t with the given senses (NaN / None: not sensed)."""
+        if ball_xy is not None:
+            self.last_evidence_t = evidence_t
+        else:
+            self.blind_steps += 1
+        y_star = self.tracking_target()
+        result = self.belief.step(
+            paddle_y, ball_xy, y_star, t=t, ball_precision=self.oracle.precision
+        )
+        self.belief_t = t
+        self.steps += 1
+        return result
+
+    def tracking_target(self) -> float:
+        """y* = the believed ball y, within the paddle's travel (no level 4 yet)."""
+        y = float(self.belief.gf.x[0, BY])
+        return min(max(y, -world.PADDLE_HALF_Y), world.PADDLE_HALF_Y)
+
+    def _belief_message(self, t: float, result: BeliefState) -> ProprioBelief:
+        ball = slice(BX, BVX + 2)  # bx, by, bvx, bvy
+        pred_mean, pred_cov = predict_ball(
+            result.mean[ball], result.cov[ball, ball], self.horizons, self.cfg.blind_q
+        )
+        age = 0.0 if self.last_evidence_t is None else max(t - self.last_evidence_t, 0.0)
+        return ProprioBelief(
+            t=t,
+            mean=result.mean,
+            cov=result.cov,
+            y_star=result.y_star,
+            target_source="tracking",
+            free_energy=result.free_energy,
+            action=result.action,
+            ball_seen=result.ball_seen,
+            evidence_age_s=age,
+            pred_t=t + self.horizons,
+            pred_mean=pred_mean,
+            pred_cov=pred_cov,
+        )
+
+    def extra_stats(self) -> dict[str, Any]:
+        return {
+            "steps": self.steps,
+            "blind_steps": self.blind_steps,
+            "clock_jumps": self.clock_jumps,
+            "resets": self.resets,
+            "evidence": self.cfg.evidence,
+            "oracle_samples": self.oracle.samples,
+            "oracle_dropped": self.oracle.dropped,
+            "believed_bounces": self.belief.bounces,
+        }

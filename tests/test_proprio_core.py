@@ -1,0 +1,225 @@
+"""Level 3's core: the oracle's statistics, the ball predictions, the tick contract, and the
+core closing the loop with the real physics under the lockstep scheduler."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+from conftest import make_state  # tests/ is on sys.path (rootdir conftest)
+
+from aifpong.sim import Lockstep, simulate
+from services.physics.core import PhysicsCore
+from services.proprio.core import (
+    BELIEF_TOPIC,
+    CMD_TOPIC,
+    MAX_CATCHUP_STEPS,
+    OracleEvidence,
+    ProprioCore,
+    predict_ball,
+)
+from shared import world
+from shared.config import Config
+from shared.messages import Message, PaddleCmd, PhysicsState, ProprioBelief, decode, encode
+
+
+def with_proprio(cfg: Config, **changes) -> Config:
+    return dataclasses.replace(cfg, proprio=dataclasses.replace(cfg.proprio, **changes))
+
+
+# --- the oracle ----------------------------------------------------------------------------
+
+
+def test_oracle_rate_dropout_and_noise_have_the_asked_statistics() -> None:
+    """Called at 100 Hz for 200 s with rate 25 Hz, dropout 0.2, noise 5 cm: a sample every
+    4th call, 20 % of them lost (+-2 %), the noise's standard deviation 5 cm (+-5 %), zero
+    mean; its precision 1 / (noise^2 + floor^2); the same seed gives the same samples."""
+
+    def run(seed: int) -> tuple[OracleEvidence, list]:
+        oracle = OracleEvidence(25.0, 0.05, 0.2, 0.002, seed)
+        return oracle, [oracle(k / 100.0, np.array([0.3, -0.2])) for k in range(20000)]
+
+    oracle, out = run(7)
+    due = out[::4]
+    assert all(o is None for i, o in enumerate(out) if i % 4)  # never between due times
+    got = np.array([o for o in due if o is not None])
+    assert len(got) == oracle.samples and oracle.samples + oracle.dropped == len(due)
+    assert oracle.dropped / len(due) == pytest.approx(0.2, abs=0.02)
+    err = got - np.array([0.3, -0.2])
+    assert np.std(err, axis=0) == pytest.approx([0.05, 0.05], rel=0.05)
+    assert np.abs(err.mean(axis=0)).max() < 0.003
+    assert oracle.precision == pytest.approx(1.0 / (0.05**2 + 0.002**2))
+    _, again = run(7)
+    assert all(
+        (a is None and b is None) or np.array_equal(a, b) for a, b in zip(out, again, strict=True)
+    )
+
+
+def test_oracle_at_rate_zero_answers_every_call_exactly() -> None:
+    oracle = OracleEvidence(0.0, 0.0, 0.0, 0.002, 0)
+    ball = np.array([0.1, 0.2])
+    assert all(np.array_equal(oracle(0.01 * k, ball), ball) for k in range(50))
+
+
+# --- the ball predictions ----------------------------------------------------------------------
+
+
+def monte_carlo(mean, cov, tau, n=200_000, seed=0):
+    """Draw the ball state, move it ballistically, fold y between the walls."""
+    rng = np.random.default_rng(seed)
+    s = rng.multivariate_normal(mean, cov, n)
+    x = s[:, 0] + tau * s[:, 2]
+    y = np.array([world.fold(v) for v in s[:, 1] + tau * s[:, 3]])
+    return np.array([x.mean(), y.mean()]), np.cov(np.stack([x, y]))
+
+
+@pytest.mark.parametrize(
+    ("mean", "tau"),
+    [
+        ([0.2, 0.1, -1.5, 0.8], 0.12),  # stays inside: no wall
+        ([0.2, 0.5, -1.5, 1.5], 0.3),  # one bounce off the top wall: y mirrored
+        ([0.0, -0.3, 1.0, -1.7], 0.8),  # two bounces: orientation restored
+    ],
+)
+def test_ball_prediction_matches_monte_carlo(mean, tau) -> None:
+    """Against 200,000 draws moved and folded: means within 2 mm, covariances within 5 %
+    of the largest entry (the signs of cov(x, y) included: mirrored after one bounce)."""
+    mean = np.array(mean)
+    A = np.array([[3, 1, 1, 2], [1, 2, -1, 1], [1, -1, 4, 0], [2, 1, 0, 5]]) * 1e-5
+    cov = A @ A.T * 1e4 + np.diag([1e-5, 1e-5, 4e-4, 4e-4])
+    got_mean, got_cov = predict_ball(mean, cov, np.array([tau]), q=0.0)
+    want_mean, want_cov = monte_carlo(mean, cov, tau)
+    assert np.abs(got_mean[0] - want_mean).max() < 2e-3
+    assert np.abs(got_cov[0] - want_cov).max() < 0.05 * np.abs(want_cov).max()
+    assert np.sign(got_cov[0][0, 1]) == np.sign(want_cov[0, 1])
+
+
+def test_ball_prediction_widens_with_the_horizon_and_with_q() -> None:
+    mean, cov = np.array([0.0, 0.0, -1.0, 0.3]), np.diag([1e-6, 1e-6, 1e-2, 1e-2])
+    taus = np.array([0.04, 0.08, 0.12, 0.16])
+    _, quiet = predict_ball(mean, cov, taus, q=0.0)
+    _, noisy = predict_ball(mean, cov, taus, q=1.0)
+    var = quiet[:, 1, 1]
+    assert np.all(np.diff(var) > 0)
+    assert var == pytest.approx(1e-6 + 1e-2 * taus**2)
+    assert noisy[:, 1, 1] - var == pytest.approx(taus**3 / 3)
+
+
+# --- the tick contract -----------------------------------------------------------------------
+
+
+def outputs_of(core: ProprioCore, state: PhysicsState) -> dict[str, Message]:
+    core.handle("physics/state", decode(encode(state), PhysicsState))
+    return {topic: decode(encode(msg)) for topic, msg in core.tick(state.t)}
+
+
+def test_one_command_and_belief_per_new_state_stamped_with_its_time(cfg: Config) -> None:
+    core = ProprioCore(cfg)
+    assert core.tick(0.0) == []  # nothing known yet: nothing said
+    out = outputs_of(core, make_state(0.01, (0.5, 0.2, -1.0, 0.5)))
+    assert set(out) == {CMD_TOPIC, BELIEF_TOPIC}
+    cmd, belief = out[CMD_TOPIC], out[BELIEF_TOPIC]
+    assert isinstance(cmd, PaddleCmd) and isinstance(belief, ProprioBelief)
+    assert cmd.t == belief.t == 0.01 and cmd.vy == belief.action
+    assert abs(cmd.vy) <= cfg.physics.paddle_speed
+    assert belief.pred_t == pytest.approx(0.01 + np.array(cfg.proprio.prediction_horizons_s))
+    assert core.tick(0.01) == []  # the same state again: nothing new to say
+
+
+def test_a_lost_state_becomes_a_blind_step_and_a_long_gap_a_clock_jump(cfg: Config) -> None:
+    core = ProprioCore(cfg)
+    for k in range(1, 6):
+        outputs_of(core, make_state(0.01 * k, (0.5 - 0.01 * k, 0.0, -1.0, 0.0)))
+    assert core.steps == 5 and core.blind_steps == 0
+    outputs_of(core, make_state(0.08, (0.42, 0.0, -1.0, 0.0)))  # 0.06, 0.07 never came
+    assert core.steps == 8 and core.blind_steps == 2 and core.belief_t == pytest.approx(0.08)
+    outputs_of(core, make_state(0.08 + 0.01 * (MAX_CATCHUP_STEPS + 5), (0.0, 0.0, 0.0, 0.0)))
+    assert core.clock_jumps == 1 and core.steps == 9
+
+
+def test_a_slower_filter_rate_skips_states_between_its_steps(cfg: Config) -> None:
+    core = ProprioCore(with_proprio(cfg, rate_hz=50.0))
+    said = [
+        bool(outputs_of(core, make_state(0.01 * k, (0.0, 0.0, 0.0, 0.0)))) for k in range(1, 11)
+    ]
+    assert said == [True, False] * 5 and core.steps == 5
+
+
+# --- the closed loop with the real world ---------------------------------------------------------
+
+
+def play(cfg: Config, seconds: float, evidence=None) -> tuple[list, list]:
+    """Physics + proprio in lockstep; (states, beliefs) as published."""
+    cfg = dataclasses.replace(cfg, physics=dataclasses.replace(cfg.physics, seed=3))
+    physics, proprio = PhysicsCore(cfg), ProprioCore(cfg)
+    if evidence is not None:
+        proprio.oracle = evidence
+    states, beliefs = [], []
+
+    def tap(topic: str, msg: Message) -> None:
+        if isinstance(msg, PhysicsState):
+            states.append(msg)
+        elif isinstance(msg, ProprioBelief):
+            beliefs.append(msg)
+
+    sched = Lockstep([physics, proprio], taps=[tap])
+    sched.run(lambda: False, seconds)
+    return states, beliefs
+
+
+class GapOracle:
+    """The oracle, silent between t0 and t1: evidence absent for seconds."""
+
+    def __init__(self, t0: float, t1: float) -> None:
+        self.t0, self.t1 = t0, t1
+        self.precision = 1.0 / 0.002**2
+        self.samples = self.dropped = 0
+
+    def __call__(self, t: float, ball_xy):
+        if self.t0 <= t < self.t1:
+            self.dropped += 1
+            return None
+        self.samples += 1
+        return np.asarray(ball_xy, dtype=float)
+
+
+def test_absent_evidence_for_seconds_widens_the_belief_and_never_drives_the_paddle_wild(
+    cfg: Config,
+) -> None:
+    """Blind from 2 s to 5 s of play: the ball's believed variance grows (to a spread
+    wider than the field), the command stays within the speed limit, the paddle stays
+    within its travel and goes where the belief predicts (after 0.3 s, within the lag of a
+    proportional follower of y*); 0.3 s after the evidence returns the belief is back
+    within 1 cm of the ball."""
+    states, beliefs = play(cfg, 6.0, GapOracle(2.0, 5.0))
+    by_t = {round(s.t, 6): s for s in states}
+    blind = [b for b in beliefs if 2.0 <= b.t < 5.0]
+    var = np.array([b.cov[1, 1] for b in blind])
+    assert not any(b.ball_seen for b in blind)
+    # It grows until the floor of the blind precision holds it (a spread wider than the field).
+    assert np.all(np.diff(var) >= -1e-12 * var[1:]) and var[-1] > 1e4 * beliefs[150].cov[1, 1]
+    assert var[-1] > (2 * world.BALL_HALF_Y) ** 2
+    assert max(abs(b.action) for b in beliefs) <= cfg.physics.paddle_speed
+    paddle = np.array([by_t[round(b.t, 6)].player[1] for b in blind])
+    assert np.abs(paddle).max() <= world.PADDLE_HALF_Y + 1e-3
+    steady = [b for b in blind if b.t >= 2.3]
+    lag = [abs(by_t[round(b.t, 6)].player[1] - b.y_star) for b in steady]
+    # A proportional follower lags a target moving at speed u by u / kappa.
+    speed = np.abs(np.diff([b.y_star for b in steady])).max() * cfg.proprio.rate_hz
+    assert max(lag) < speed / cfg.proprio.target_gain + 0.01
+    after = [b for b in beliefs if b.t >= 5.3]
+    err = [np.hypot(*(b.mean[:2] - by_t[round(b.t, 6)].ball[:2])) for b in after]
+    assert max(err) < 0.01
+
+
+def test_aif_agent_plays_reproducibly_in_the_lockstep_runner(cfg: Config) -> None:
+    """10 serves: most balls returned (over 60 %, the tracker's regime), level 3's ball
+    belief within 5 mm in play, and the same seed giving the same game."""
+    a = simulate(cfg, "aif", serves=10, seed=5)
+    b = simulate(cfg, "aif", serves=10, seed=5)
+    assert a["hit_rate"] > 0.6
+    assert a["ball_rmse_in_play_m"] < 0.005
+    assert a["agent_stats"]["proprio"]["resets"] == 0
+    for key in ("hits", "misses", "score", "steps", "ball_rmse_m"):
+        assert a[key] == b[key], key
