@@ -43,14 +43,21 @@ CLASSES = ("background", "ball", "player", "opponent")
 CONTACT = 'solref="-20000 -2" solimp="0.99 0.99 0.001" condim="1" margin="0"'
 
 
-def fold(y: float, half: float = BALL_HALF_Y) -> float:
-    """Position after specular reflections between walls at -h and +h.
+def fold(y: float | np.ndarray, half: float = BALL_HALF_Y) -> float | np.ndarray:
+    """Position after specular reflections between walls at -h and +h (scalar or array).
 
     The unfolded line y is mapped back by u = (y + h) mod 4h; y' = u - h if u <= 2h,
     else 3h - u (a triangle wave of period 4h).
     """
-    u = (y + half) % (4.0 * half)
-    return u - half if u <= 2.0 * half else 3.0 * half - u
+    u = np.mod(y + half, 4.0 * half)
+    out = np.where(u <= 2.0 * half, u - half, 3.0 * half - u)
+    return float(out) if out.ndim == 0 else out
+
+
+def mirrored(y: float | np.ndarray, half: float = BALL_HALF_Y) -> bool | np.ndarray:
+    """Whether reaching the unfolded y took an odd number of reflections (the y axis is
+    then mirrored): (y + h) mod 4h > 2h, the falling half of :func:`fold`'s wave."""
+    return np.mod(y + half, 4.0 * half) > 2.0 * half
 
 
 @dataclass(frozen=True)

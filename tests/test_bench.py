@@ -24,6 +24,7 @@ REQUIRED = {
     "pymdp_infer_us",
     "pymdp_efe_us",
     "gf_step_us",
+    "proprio_step_us",
 }
 
 

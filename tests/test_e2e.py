@@ -17,6 +17,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import psutil
 import pytest
 from conftest import Children, free_port  # tests/ is on sys.path (rootdir conftest)
@@ -219,3 +220,32 @@ def test_up_restarts_a_killed_service(cfg: Config, children: Children) -> None:
     assert physics["pid"] != victim
     assert summary["services"]["camera"]["restarts"] == 0
     _assert_no_leftovers(port)
+
+
+def test_level_three_plays_over_the_router(cfg: Config, router: str, children: Children) -> None:
+    """physics + proprio as subprocesses: level 3 alone returns balls, its belief comes at the
+    state rate and holds the ball within a centimetre, and its commands reach the world fresh."""
+    names = ("physics", "proprio")
+    procs = [children.start(*GAME, "run", name, "--connect", router) for name in names]
+    with own_bus(cfg, router) as bus:
+        taps = {t: bus.tap(t) for t in ("physics/state", "physics/event", "proprio/belief")}
+        wait_alive(bus, names, procs)
+        for tap in taps.values():
+            tap.drain()
+        start = time.monotonic()
+        got: dict[str, list] = {topic: [] for topic in taps}
+        while time.monotonic() - start < MEASURE_S:
+            time.sleep(0.05)
+            for topic, tap in taps.items():
+                got[topic].extend(tap.drain())
+        elapsed = time.monotonic() - start
+    decoded = {topic: [_decode(item[1]) for item in items] for topic, items in got.items()}
+    assert all(m is not None for msgs in decoded.values() for m in msgs)
+    beliefs, states = decoded["proprio/belief"], decoded["physics/state"]
+    assert len(beliefs) / elapsed > 0.8 * cfg.proprio.rate_hz
+    hits = [e for e in decoded["physics/event"] if e.kind == "hit" and e.side == "player"]
+    assert hits, "level 3 never returned the ball"
+    assert sum(s.cmd_fresh for s in states) > 0.9 * len(states)
+    truth = {s.t: s.ball[:2] for s in states}
+    errors = [np.hypot(*(b.mean[:2] - truth[b.t])) for b in beliefs if b.t in truth]
+    assert len(errors) > 0.8 * len(beliefs) and np.median(errors) < 0.01

@@ -70,7 +70,7 @@ def monte_carlo(mean, cov, tau, n=200_000, seed=0):
     rng = np.random.default_rng(seed)
     s = rng.multivariate_normal(mean, cov, n)
     x = s[:, 0] + tau * s[:, 2]
-    y = np.array([world.fold(v) for v in s[:, 1] + tau * s[:, 3]])
+    y = world.fold(s[:, 1] + tau * s[:, 3])
     return np.array([x.mean(), y.mean()]), np.cov(np.stack([x, y]))
 
 

@@ -92,11 +92,10 @@ def predict_ball(
     F[:, 0, 2] = F[:, 1, 3] = taus
     means = F @ mean
     covs = F @ cov @ F.transpose(0, 2, 1) + (q * taus**3 / 3.0)[:, None, None] * np.eye(2)
-    for i in range(k):
-        y = means[i, 1]
-        means[i, 1] = world.fold(y, half)
-        if (y + half) % (4.0 * half) > 2.0 * half:  # odd number of reflections
-            covs[i, 0, 1] = covs[i, 1, 0] = -covs[i, 0, 1]
+    flip = world.mirrored(means[:, 1], half)
+    means[:, 1] = world.fold(means[:, 1], half)
+    covs[flip, 0, 1] *= -1.0
+    covs[flip, 1, 0] *= -1.0
     return means, covs
 
 
