@@ -6,6 +6,9 @@
   and d = 2 (causes), analytic Jacobians. Target < 300 us.
 - ``gf_step_numeric_us``: the same step with finite-difference Jacobians.
 - ``gf_action_us``: one :meth:`GeneralizedFilter.action` (one action, on the paddle).
+- ``proprio_filter_step_us``: one level-3 :meth:`GameBelief.step` (services/proprio: its
+  model, the filter step, the walls, action and the order-0 covariance block it reports)
+  on a ball moving across the table, every sample seen.
 - ``bmr_us``: :func:`bmr_log_evidence` over 512 candidate means in 2-D (a shared reduced
   covariance); ``bmr_shifted_us`` DESIGN's shifted-mean special case, same candidates.
 """
@@ -74,6 +77,20 @@ def level3_like_filter(numeric: bool = False) -> GeneralizedFilter:
     )
 
 
+def _proprio_step() -> Callable[[], object]:
+    """One GameBelief step per call, the ball sweeping back and forth in x (seen)."""
+    from services.proprio.filter import GameBelief  # level 3's service code: imported late
+
+    belief, i = GameBelief(0.8), [0]
+
+    def step() -> None:
+        i[0] += 1
+        bx = 0.5 * np.sin(i[0] * 0.01)
+        belief.step(0.0, np.array([bx, 0.1]), 0.0)
+
+    return step
+
+
 def bench_continuous(quick: bool) -> dict[str, float]:
     """The figures above; quick uses fewer repeats."""
     repeats, inner = (5, 100) if quick else (20, 300)
@@ -91,6 +108,7 @@ def bench_continuous(quick: bool) -> dict[str, float]:
     filt = level3_like_filter()
     filt.step(ys[0])
     out["gf_action_us"] = _median_us(filt.action, repeats, inner)
+    out["proprio_filter_step_us"] = _median_us(_proprio_step(), repeats, inner)
     qE, qC = np.array([0.1, -0.2]), np.eye(2) * 0.02
     pE, pC = np.zeros(2), np.eye(2) * 0.5
     cands = rng.uniform(-1, 1, (512, 2))

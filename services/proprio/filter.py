@@ -36,6 +36,8 @@ Array = np.ndarray
 # velocities change at hits, which the flow does not foresee (walls are mirrored, not
 # flowed); the paddles' motion follows their attractors loosely.
 DEFAULT_PW = np.array([1e4, 1e4, 1.0, 1.0, 1e4, 1e2, 1e2, 1.0])
+# The ball channels as an index array, built once (a list per step costs a conversion).
+_BALL_IDX = np.array(BALL_OBS)
 
 
 @dataclass(frozen=True)
@@ -116,7 +118,7 @@ class GameBelief:
     def _pz_with_ball(self, p_ball: float) -> Array:
         """Pi_z = diag(P_paddle, p_ball, p_ball)."""
         pz = self._pz.copy()
-        pz[list(BALL_OBS)] = p_ball
+        pz[_BALL_IDX] = p_ball
         return pz
 
     def _blind_precision(self) -> float:
@@ -136,7 +138,8 @@ class GameBelief:
         """g at the state predicted one step ahead, x + dt x', walls mirrored (the sample
         when blind)."""
         x = self.gf.x
-        ahead = np.stack([x[0] + self.dt * x[1], x[1]])
+        ahead = x[:2].copy()  # [x + dt x', x']
+        ahead[0] += self.dt * x[1]
         self.model.reflect(ahead)
         return self.model.g(ahead[0], self.gf.v[0])
 
@@ -158,7 +161,7 @@ class GameBelief:
         seen = ball is not None and ball.shape == (2,) and bool(np.all(np.isfinite(ball)))
         y = predicted.copy()
         if seen:
-            y[list(BALL_OBS)] = ball
+            y[_BALL_IDX] = ball
         if math.isfinite(paddle_y):  # a NaN body sense is replaced by the prediction too
             y[OBS_PADDLE] = paddle_y
         if not math.isfinite(y_star):
@@ -172,7 +175,9 @@ class GameBelief:
             self.gf.set_sensory_precision(self._pz_with_ball(float(ball_precision)))
         self.gf.step(y, eta=np.array([y_star]))
         self.bounces += self.model.reflect(self.gf.x)  # walls: mirrored at the bounce
-        a = float(np.clip(self.gf.action()[0], -self.speed_limit, self.speed_limit))
+        # Clipped with Python's min/max (a scalar: np.clip's dispatch costs more than it);
+        # as np.clip, an infinite a is clipped and a NaN passes through to be zeroed.
+        a = min(max(float(self.gf.action()[0]), -self.speed_limit), self.speed_limit)
         if not math.isfinite(a):
             a = 0.0
         self.gf.a[0] = a

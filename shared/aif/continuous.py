@@ -48,10 +48,12 @@ and a small prior precision Pi_a pulling a to 0; also integrated by local linear
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from math import factorial
 
 import numpy as np
+from scipy.linalg.lapack import dgesv as _dgesv
 
 Array = np.ndarray
 Flow = Callable[[Array, Array], Array]
@@ -97,17 +99,21 @@ def expm_small(A: Array) -> Array:
     """
     norm = float(np.abs(A).sum(axis=0).max())
     squarings = max(0, int(np.ceil(np.log2(norm)))) if norm > 1.0 else 0
-    A = A * (1.0 / 2.0**squarings)
     m = A.shape[0]
-    A2 = A @ A
-    A4 = A2 @ A2
+    # Powers [A, A^2, A^3] written into one buffer: the blocks below are then one product.
+    P = np.empty((3, m, m))
+    np.multiply(A, 1.0 / 2.0**squarings, out=P[0])
+    np.matmul(P[0], P[0], out=P[1])
+    np.matmul(P[1], P[0], out=P[2])
+    A4 = P[1] @ P[1]
     # All blocks B_j = sum_(i < 4) c_(4j+i) A^i at once: one contraction over [A, A2, A3].
-    B = np.tensordot(_TAYLOR_BLOCKS, np.stack((A, A2, A2 @ A)), axes=1)
+    B = (_TAYLOR_BLOCKS @ P.reshape(3, m * m)).reshape(5, m, m)
     B.reshape(5, m * m)[:, :: m + 1] += _TAYLOR[::4, None]
     # p(A) = B_0 + A^4 (B_1 + A^4 (B_2 + A^4 (B_3 + A^4 B_4))).
     E = B[4]
     for j in (3, 2, 1, 0):
-        E = B[j] + A4 @ E
+        E = A4 @ E
+        E += B[j]
     for _ in range(squarings):
         E = E @ E
     return E
@@ -124,11 +130,12 @@ def forced_increment(J: Array, forcing: Array, dt: float) -> Array:
     """
     m, k = forcing.shape
     A = np.zeros((m + k, m + k))
-    A[:m, :m] = J * dt
-    A[np.arange(m + 1, m + k), np.arange(m, m + k - 1)] = dt
+    np.multiply(J, dt, out=A[:m, :m])
+    # The clock's subdiagonal (e_k' = e_(k-1)), a strided view of the flat matrix.
+    A.reshape(-1)[(m + 1) * (m + k) + m :: m + k + 1] = dt
     F = forcing * dt
     c = max(1.0, float(np.abs(F).sum(axis=0).max()) / max(1.0, float(np.abs(A).sum(axis=0).max())))
-    A[:m, m:] = F / c
+    np.divide(F, c, out=A[:m, m:])
     return expm_small(A)[:m, m] * c
 
 
@@ -137,8 +144,13 @@ def local_linear_step(f: Array, J: Array, dt: float) -> Array:
 
     Computed as the top-right column of expm(dt [[J, f], [0, 0]]), which equals
     (expm(dt J) - I) J^-1 f where J is invertible and stays finite where it is singular
-    (it is the series dt sum_k (dt J)^k f / (k+1)!).
+    (it is the series dt sum_k (dt J)^k f / (k+1)!). A 1 x 1 system has the closed form
+    du = dt phi_1(dt J) f, phi_1(z) = (e^z - 1) / z (1 at z = 0): no exponential of a matrix.
     """
+    if J.size == 1:
+        z = dt * float(J.flat[0])
+        phi1 = math.expm1(z) / z if z != 0.0 else 1.0
+        return f * (dt * phi1)
     return forced_increment(J, f[:, None], dt)
 
 
@@ -214,6 +226,7 @@ class GeneralizedFilter:
         self.S, self.R = temporal_precision(n, s)
         _, Rd = temporal_precision(d, s)
         # Generalised precisions: kron(R, Pi), block (i, j) = R_ij Pi for orders i, j.
+        self._R_eye = np.kron(self.R, np.eye(ny))  # kron(R, I), for a diagonal Pi_z
         self.set_sensory_precision(Pz)
         self.Pi_x = np.kron(self.R, _as_precision(Pw, nx))
         self.Pi_v = np.kron(Rd, _as_precision(Pv, nv))
@@ -229,6 +242,7 @@ class GeneralizedFilter:
         self._setup_embedding()
         self._setup_action(dy_da, Pa)
         self._H = -np.eye(self.nu)
+        self._eye_u = np.eye(self.nu)
         self._cov: Array | None = None
         self.eps_y = np.zeros(n * ny)
         self.F = 0.0
@@ -247,6 +261,8 @@ class GeneralizedFilter:
         # Causes enter orders 0..min(n, d)-1 of the state and sensory equations.
         self._nd = min(n, d)
         self._forcing = np.zeros((self.nu, n))
+        self._jac_key: bytes | None = None
+        self._jac_blocks: tuple[Array, Array] = (np.zeros(0), np.zeros(0))
 
     def _setup_embedding(self) -> None:
         """Taylor embedding: y~(t) = E [y_t, y_(t-dt), ...], and y~(t - dt) = B y~(t)."""
@@ -276,7 +292,13 @@ class GeneralizedFilter:
     def set_sensory_precision(self, Pz: float | Array) -> None:
         """Pi_y = kron(R, Pi_z): change the sensory precision between steps (e.g. a sense
         that is missing this step, or evidence that comes with its own precision)."""
-        self.Pi_y = np.kron(self.R, _as_precision(Pz, self.ny))
+        Pz = np.asarray(Pz, dtype=float)
+        if Pz.ndim == 2:
+            self.Pi_y = np.kron(self.R, Pz)
+            return
+        # Diagonal Pi_z: kron(R, diag(p)) = kron(R, I) scaled column-wise by p tiled over
+        # the orders, the same products without rebuilding the Kronecker product each step.
+        self.Pi_y = self._R_eye * np.broadcast_to(Pz, (self.n, self.ny)).reshape(-1)
 
     def set_eta(self, eta: Array) -> None:
         """Prior mean of the causes: eta (nv,) at order 0, or generalised (d, nv)."""
@@ -291,8 +313,13 @@ class GeneralizedFilter:
     def cov(self) -> Array:
         """Conditional covariance Sigma = (-d2F/du2)^-1 of [x~, v~] at the last step."""
         if self._cov is None:
-            # Computed on demand: the step itself never needs it.
-            self._cov = np.linalg.inv(-self._H)
+            # Computed on demand: the step itself never needs it. LAPACK's gesv against the
+            # identity is what numpy.linalg.inv does, without its Python-level checks (a
+            # third of its time at this size); the same result to the last bit here.
+            *_, cov, info = _dgesv(-self._H, self._eye_u, overwrite_a=1, overwrite_b=0)
+            if info != 0:
+                raise np.linalg.LinAlgError("Singular matrix")
+            self._cov = cov
         return self._cov
 
     def cause_moments(self) -> tuple[Array, Array, Array, Array]:
@@ -327,11 +354,12 @@ class GeneralizedFilter:
         fv = df_dv(x, v) if df_dv else numerical_jacobian(self.f, x, v, 1)
         gx = dg_dx(x, v) if dg_dx else numerical_jacobian(self.g, x, v, 0)
         gv = dg_dv(x, v) if dg_dv else numerical_jacobian(self.g, x, v, 1)
+        # As float arrays: their bytes key the cache of the error Jacobians.
         return (
-            np.reshape(fx, (self.nx, self.nx)),
-            np.reshape(fv, (self.nx, self.nv)),
-            np.reshape(gx, (self.ny, self.nx)),
-            np.reshape(gv, (self.ny, self.nv)),
+            np.asarray(fx, dtype=float).reshape(self.nx, self.nx),
+            np.asarray(fv, dtype=float).reshape(self.nx, self.nv),
+            np.asarray(gx, dtype=float).reshape(self.ny, self.nx),
+            np.asarray(gv, dtype=float).reshape(self.ny, self.nv),
         )
 
     def _sensory_error(self, y: Array, gx: Array, gv: Array) -> Array:
@@ -344,8 +372,7 @@ class GeneralizedFilter:
 
     def _errors(self, y: Array) -> tuple[Array, Array, Array, Array, Array]:
         """Generalised errors eps_y, eps_x, eps_v and their Jacobians wrt u = [x~, v~]."""
-        n, nx, nv, ny, nd = self.n, self.nx, self.nv, self.ny, self._nd
-        x, v = self.x, self.v
+        x, v, nd = self.x, self.v, self._nd
         fx, fv, gx, gv = self._jacobians(x[0], v[0])
         eps_y = self._sensory_error(y, gx, gv)
         # Higher orders linearised at order 0: f~_i = f_x x^(i) + f_v v^(i).
@@ -356,6 +383,20 @@ class GeneralizedFilter:
         Dx[:-1] = x[1:]
         eps_x = (Dx - ft).ravel()
         eps_v = (v - self.eta).ravel()
+        Ey, Ex = self._error_jacobians(fx, fv, gx, gv)
+        return eps_y, eps_x, eps_v, Ey, Ex
+
+    def _error_jacobians(self, fx: Array, fv: Array, gx: Array, gv: Array) -> tuple[Array, Array]:
+        """d eps_y / du = -[I (x) g_x, I (x) g_v], d eps_x / du = [D - I (x) f_x, -I (x) f_v].
+
+        Cached: constant Jacobians (a linear model) give the same blocks every step, so
+        they are rebuilt only when f_x, f_v, g_x or g_v change. The cached arrays are
+        read-only by contract (nothing here writes into Ey or Ex).
+        """
+        key = b"".join(J.tobytes() for J in (fx, fv, gx, gv))
+        if key == self._jac_key:
+            return self._jac_blocks
+        n, nx, nv, ny, nd = self.n, self.nx, self.nv, self.ny, self._nd
         # Jacobians: block diagonal in the orders, plus D for eps_x.
         Ey = np.zeros((n * ny, self.nu))
         Ex = np.zeros((n * nx, self.nu))
@@ -367,7 +408,8 @@ class GeneralizedFilter:
             col = n * nx + i * nv
             Ey[i * ny : (i + 1) * ny, col : col + nv] = -gv
             Ex[i * nx : (i + 1) * nx, col : col + nv] = -fv
-        return eps_y, eps_x, eps_v, Ey, Ex
+        self._jac_key, self._jac_blocks = key, (Ey, Ex)
+        return Ey, Ex
 
     def step(self, y: Array, eta: Array | None = None) -> Array:
         """Integrate one sample y (ny,) over dt; return the posterior mean of x (nx,).
