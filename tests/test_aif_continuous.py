@@ -172,6 +172,21 @@ def test_local_linearisation_is_exact_for_a_linear_flow() -> None:
             np.testing.assert_allclose(local_linear_step(f0, J, dt), closed, atol=1e-10)
 
 
+def test_sensed_orders_mask_the_generalised_precision() -> None:
+    """orders = (n, 1): channel 1 keeps only its order-0 precision R_00 Pz; channel 0 and
+    every other entry of kron(R, Pz) unchanged; orders = (n, n) is no mask at all."""
+    A, C = np.array([[0.0, 1.0], [0.0, -1.0]]), np.eye(2)
+    filt = linear_filter(A, C, np.array([4.0, 9.0]), np.ones(2), s=0.5)
+    full = np.kron(filt.R, np.diag([4.0, 9.0]))
+    filt.set_sensory_precision(np.array([4.0, 9.0]), orders=np.array([3, 1]))
+    masked = filt.Pi_y
+    sensed = np.array([True, True, True, False, True, False])  # order-major: (order, channel)
+    assert np.array_equal(masked[np.ix_(sensed, sensed)], full[np.ix_(sensed, sensed)])
+    assert not masked[~sensed].any() and not masked[:, ~sensed].any()
+    filt.set_sensory_precision(np.array([4.0, 9.0]), orders=np.array([3, 3]))
+    assert np.array_equal(filt.Pi_y, full)
+
+
 def test_numerical_jacobians_follow_the_analytic_ones() -> None:
     def f(x, v):
         return np.array([x[1], -np.sin(x[0]) - 0.3 * x[1] + v[0]])

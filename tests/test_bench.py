@@ -25,6 +25,7 @@ REQUIRED = {
     "pymdp_efe_us",
     "gf_step_us",
     "proprio_step_us",
+    "proprio_filter_step_us",
 }
 
 

@@ -213,6 +213,23 @@ def test_absent_evidence_for_seconds_widens_the_belief_and_never_drives_the_padd
     assert max(err) < 0.01
 
 
+def test_emulated_vision_never_diverges_and_the_belief_stays_near_the_ball(cfg: Config) -> None:
+    """Evidence at 25 Hz with 4.7 cm noise (half a level-3 cell) and 20 % dropout, 30 s of
+    play: every belief finite and inside a few metres of the table, the ball
+    RMSE in play under 12 cm. (A blind step once took the constructor's 2 mm precision
+    after a 4.7 cm sample, which pinned the belief to the noise until it blew up.)"""
+    emulated = with_proprio(cfg, oracle_rate_hz=25.0, oracle_noise_m=0.047, oracle_dropout=0.2)
+    states, beliefs = play(emulated, 30.0)
+    by_t = {round(s.t, 6): s for s in states}
+    assert all(np.isfinite(b.mean).all() and np.abs(b.mean[:2]).max() < 5.0 for b in beliefs)
+    err = [
+        np.sum((b.mean[:2] - by_t[round(b.t, 6)].ball[:2]) ** 2)
+        for b in beliefs
+        if by_t[round(b.t, 6)].in_play
+    ]
+    assert len(err) > 1000 and np.sqrt(np.mean(err)) < 0.12
+
+
 def test_aif_agent_plays_reproducibly_in_the_lockstep_runner(cfg: Config) -> None:
     """10 serves: most balls returned (over 60 %, the tracker's regime), level 3's ball
     belief within 5 mm in play, and the same seed giving the same game."""

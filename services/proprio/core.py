@@ -124,6 +124,7 @@ def belief_from_config(cfg: Config) -> GameBelief:
         pa=p.action_precision,
         missing_floor=p.missing_floor,
         blind_q=p.blind_q,
+        ball_orders=p.ball_evidence_orders,
     )
 
 
@@ -164,10 +165,13 @@ class ProprioCore:
             return []
         for _ in range(steps - 1):  # states lost on the way: steps without any evidence
             self._step(math.nan, None, None, self.belief_t + self.dt)
-        result = self._step(
-            float(state.player[1]), self.oracle(state.t, state.ball[:2]), state.t, state.t
-        )
-        if not _finite(result):
+        try:
+            result = self._step(
+                float(state.player[1]), self.oracle(state.t, state.ball[:2]), state.t, state.t
+            )
+        except np.linalg.LinAlgError:  # a singular curvature: treated as a diverged belief
+            result = None
+        if result is None or not _finite(result):
             # A diverged belief must not reach the wire or the paddle: start afresh, hold still.
             self.resets += 1
             self.belief = belief_from_config(self._full_cfg)

@@ -72,12 +72,14 @@ class GameBelief:
         missing_floor: float = 1e-6,
         blind_q: float = 1.0,
         x0: Array | None = None,
+        ball_orders: int | None = None,
     ) -> None:
         """speed_limit: |a| bound (m/s); dt: the step (s); n, d, s: embedding orders and
         smoothness, s = dt / 2 by default (white sampled noise; see shared/aif/README);
         p_paddle, p_ball: sensory precisions (1/m^2; 1e6 is a 1 mm standard deviation);
         pw: Pi_w per state (DEFAULT_PW); pv: precision of y* around its prior; pa: Pi_a;
-        missing_floor, blind_q: see :meth:`_blind_precision`; x0: initial order-0 mean.
+        missing_floor, blind_q: see :meth:`_blind_precision`; x0: initial order-0 mean;
+        ball_orders: orders of motion of the ball evidence that are sensed (None: all n).
         """
         self.model = model or GameModel()
         self.speed_limit = float(speed_limit)
@@ -108,6 +110,11 @@ class GameBelief:
             Pa=pa,
         )
         self._pz = pz
+        # Orders sensed per channel: the paddle's whole motion is felt; the ball evidence is
+        # a position snapshot, sensed at its first ``ball_orders`` orders.
+        k = n if ball_orders is None else min(max(int(ball_orders), 1), n)
+        self._orders = np.array([n, k, k])
+        self._last_p_ball = p_ball  # the precision of the newest ball evidence
         self.missing_floor = missing_floor
         self.blind_q = blind_q
         self._blind_s = 0.0  # time since the last ball evidence
@@ -124,15 +131,18 @@ class GameBelief:
     def _blind_precision(self) -> float:
         """Precision of the predicted ball sample tau seconds after the last evidence.
 
-        1 / (1 / P_ball + q tau^3 / 3): the position variance a random acceleration of
-        intensity q (m^2/s^3) adds in tau, floored at P_ball * missing_floor. The belief's
+        1 / (1 / P + q tau^3 / 3): the position variance a random acceleration of
+        intensity q (m^2/s^3) adds in tau to that of the last evidence (precision P),
+        floored at P * missing_floor. Continuing from the evidence's own precision matters:
+        a blind step far more precise than the noisy sample before it would pin the belief
+        to that sample. The belief's
         ball covariance then widens with the gap instead of jumping once (the filter's
         Laplace covariance is instantaneous: it has no memory of how long the ball went
         unseen).
         """
-        tau = self._blind_s
-        var = 1.0 / self._pz[BALL_OBS[0]] + self.blind_q * tau**3 / 3.0
-        return max(1.0 / var, self._pz[BALL_OBS[0]] * self.missing_floor)
+        tau, p = self._blind_s, self._last_p_ball
+        var = 1.0 / p + self.blind_q * tau**3 / 3.0
+        return max(1.0 / var, p * self.missing_floor)
 
     def _prediction(self) -> Array:
         """g at the state predicted one step ahead, x + dt x', walls mirrored (the sample
@@ -167,12 +177,13 @@ class GameBelief:
         if not math.isfinite(y_star):
             y_star = float(self.gf.eta[0, 0])  # keep the last target
         self._blind_s = 0.0 if seen else self._blind_s + self.dt
-        if not seen:
-            self.gf.set_sensory_precision(self._pz_with_ball(self._blind_precision()))
-        elif ball_precision is None or not ball_precision > 0.0:
-            self.gf.set_sensory_precision(self._pz)
+        if seen:
+            valid = ball_precision is not None and ball_precision > 0.0
+            self._last_p_ball = float(ball_precision) if valid else self._pz[BALL_OBS[0]]
+            p_ball = self._last_p_ball
         else:
-            self.gf.set_sensory_precision(self._pz_with_ball(float(ball_precision)))
+            p_ball = self._blind_precision()
+        self.gf.set_sensory_precision(self._pz_with_ball(p_ball), orders=self._orders)
         self.gf.step(y, eta=np.array([y_star]))
         self.bounces += self.model.reflect(self.gf.x)  # walls: mirrored at the bounce
         # Clipped with Python's min/max (a scalar: np.clip's dispatch costs more than it);

@@ -227,6 +227,7 @@ class GeneralizedFilter:
         _, Rd = temporal_precision(d, s)
         # Generalised precisions: kron(R, Pi), block (i, j) = R_ij Pi for orders i, j.
         self._R_eye = np.kron(self.R, np.eye(ny))  # kron(R, I), for a diagonal Pi_z
+        self._masks: dict[tuple[int, ...], Array] = {}
         self.set_sensory_precision(Pz)
         self.Pi_x = np.kron(self.R, _as_precision(Pw, nx))
         self.Pi_v = np.kron(Rd, _as_precision(Pv, nv))
@@ -289,16 +290,34 @@ class GeneralizedFilter:
         self.a = np.zeros(dy_da.shape[1])
         self.Pi_a = _as_precision(Pa, dy_da.shape[1])
 
-    def set_sensory_precision(self, Pz: float | Array) -> None:
-        """Pi_y = kron(R, Pi_z): change the sensory precision between steps (e.g. a sense
-        that is missing this step, or evidence that comes with its own precision)."""
+    def set_sensory_precision(self, Pz: float | Array, orders: Array | None = None) -> None:
+        """Pi_y = M kron(R, Pi_z) M: change the sensory precision between steps (e.g. a
+        sense that is missing this step, or evidence that comes with its own precision).
+
+        orders (ny,) ints: how many orders of motion of each channel are sensed; M masks
+        the rest out (a snapshot of a position senses order 0 only: its finite-difference
+        velocity would be noise). None: every order of every channel.
+        """
         Pz = np.asarray(Pz, dtype=float)
         if Pz.ndim == 2:
-            self.Pi_y = np.kron(self.R, Pz)
-            return
-        # Diagonal Pi_z: kron(R, diag(p)) = kron(R, I) scaled column-wise by p tiled over
-        # the orders, the same products without rebuilding the Kronecker product each step.
-        self.Pi_y = self._R_eye * np.broadcast_to(Pz, (self.n, self.ny)).reshape(-1)
+            Pi_y = np.kron(self.R, Pz)
+        else:
+            # Diagonal Pi_z: kron(R, diag(p)) = kron(R, I) scaled column-wise by p tiled over
+            # the orders, the same products without rebuilding the Kronecker product each step.
+            Pi_y = self._R_eye * np.broadcast_to(Pz, (self.n, self.ny)).reshape(-1)
+        if orders is not None:
+            Pi_y = Pi_y * self._order_mask(orders)
+        self.Pi_y = Pi_y
+
+    def _order_mask(self, orders: Array) -> Array:
+        """M M' with M[i ny + c] = 1 if order i < orders[c] (order-major), cached."""
+        key = tuple(int(k) for k in np.broadcast_to(orders, (self.ny,)))
+        mask = self._masks.get(key)
+        if mask is None:
+            sensed = (np.arange(self.n)[:, None] < np.array(key)[None, :]).reshape(-1)
+            mask = np.outer(sensed, sensed).astype(float)
+            self._masks[key] = mask
+        return mask
 
     def set_eta(self, eta: Array) -> None:
         """Prior mean of the causes: eta (nv,) at order 0, or generalised (d, nv)."""
