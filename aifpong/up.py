@@ -154,6 +154,10 @@ def _connectable(endpoint: str) -> str:
     return endpoint
 
 
+# Services that command the player's paddle (physics/cmd/paddle): one at a time.
+PLAYERS = ("proprio", "baseline")
+
+
 def _service_names(args: argparse.Namespace, cfg: Config) -> list[str]:
     names = [n.strip() for n in args.services.split(",")] if args.services else cfg.up.services
     names = [n for n in names if n]
@@ -163,6 +167,11 @@ def _service_names(args: argparse.Namespace, cfg: Config) -> list[str]:
         raise UsageError(
             f"unknown service(s) {', '.join(unknown) or '(none given)'}; "
             f"known services: {', '.join(known) or '(none yet)'}"
+        )
+    players = [n for n in PLAYERS if n in names]
+    if len(players) > 1:
+        raise UsageError(
+            f"{' and '.join(players)} both command the player's paddle; start only one of them"
         )
     return list(dict.fromkeys(names))
 

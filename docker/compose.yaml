@@ -1,6 +1,9 @@
 # aif-pong in containers: a zenohd router and one container per service.
 #   docker compose -f docker/compose.yaml up --build
 # Watch from the host:  aifpong monitor --connect tcp/127.0.0.1:7447
+# The player is the active inference agent (proprio, today with the oracle as its vision);
+# a baseline plays instead with:  docker compose -f docker/compose.yaml --profile baseline up
+# (then stop proprio: only one agent may command the paddle).
 name: aifpong
 
 x-service: &service
@@ -35,6 +38,11 @@ services:
     <<: *service
     command: ["run", "camera", "--connect", "tcp/router:7447"]
 
+  proprio:
+    <<: *service
+    command: ["run", "proprio", "--connect", "tcp/router:7447"]
+
   baseline:
     <<: *service
     command: ["run", "baseline", "--connect", "tcp/router:7447"]
+    profiles: ["baseline"]

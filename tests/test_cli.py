@@ -123,6 +123,15 @@ def test_up_refuses_an_unknown_service_before_starting_anything() -> None:
     assert result.stdout == ""
 
 
+def test_up_refuses_two_players_for_one_paddle() -> None:
+    result = run_aifpong(
+        "up", "--services", "physics,proprio,baseline", "--no-monitor", "--duration", "1"
+    )
+    assert result.returncode == 2
+    assert "proprio and baseline both command" in result.stderr
+    assert result.stdout == ""
+
+
 def test_lazy_subcommands_are_not_imported_for_the_others() -> None:
     code = (
         "import sys; from aifpong import cli; cli.build_parser(['echo']); "

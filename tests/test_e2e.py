@@ -30,7 +30,7 @@ from shared.service import Subscription
 pytestmark = pytest.mark.e2e
 
 ROOT = Path(__file__).resolve().parent.parent
-SERVICES = ("physics", "camera", "baseline")
+SERVICES = ("physics", "camera", "proprio")  # up's default: the world, the eye, level 3
 START_TIMEOUT_S = 60.0
 MEASURE_S = 10.0
 # A slow opponent misses now and then, so the score moves within the measured window.
@@ -121,7 +121,7 @@ def test_services_play_over_the_router(cfg: Config, router: str, children: Child
     first, last = states[0], states[-1]
     assert (last.score_player + last.score_opponent) > (first.score_player + first.score_opponent)
     assert events["point"] >= 1, events
-    assert any(s.cmd_fresh for s in states), "physics never saw a fresh baseline command"
+    assert any(s.cmd_fresh for s in states), "physics never saw a fresh agent command"
     # Everything downstream carries the physics sim time (design: t travels in every message).
     assert abs(decoded["camera/fovea"][-1].t - last.t) < 0.5
 

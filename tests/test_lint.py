@@ -24,7 +24,9 @@ from shared.config import Config
 ROOT = Path(__file__).resolve().parent.parent
 DOCKER = ROOT / "docker"
 ROUTER_JSON5 = ROOT / "configs" / "zenoh" / "router.json5"
-NODE_SERVICES = ("physics", "camera", "baseline")
+NODE_SERVICES = ("physics", "camera", "proprio", "baseline")
+# Services that command the player's paddle: only one of them may start by default.
+PLAYERS = ("proprio", "baseline")
 
 
 def _ruff(*args: str) -> subprocess.CompletedProcess:
@@ -112,6 +114,12 @@ def test_compose_wires_every_service_to_the_router() -> None:
         command = services[name]["command"]
         assert command == ["run", name, "--connect", "tcp/router:7447"], name
         assert services[name]["environment"].get("MUJOCO_GL") == "egl", name
+
+
+def test_compose_starts_one_player_by_default() -> None:
+    services = _compose()["services"]
+    default = [name for name in PLAYERS if not services[name].get("profiles")]
+    assert default == ["proprio"]
 
 
 def test_compose_mounts_the_router_config_that_exists() -> None:
