@@ -15,6 +15,7 @@ from services.proprio.core import (
     BELIEF_TOPIC,
     CMD_TOPIC,
     MAX_CATCHUP_STEPS,
+    SANE_RANGE_M,
     OracleEvidence,
     ProprioCore,
     predict_ball,
@@ -228,6 +229,24 @@ def test_emulated_vision_never_diverges_and_the_belief_stays_near_the_ball(cfg: 
         if by_t[round(b.t, 6)].in_play
     ]
     assert len(err) > 1000 and np.sqrt(np.mean(err)) < 0.12
+
+
+def test_a_diverging_filter_is_reset_and_never_reaches_the_wire(cfg: Config) -> None:
+    """A smoothness far above dt / 2 on noisy 25 Hz evidence makes the filter diverge (the
+    known limit of shared/aif/README). Nothing insane is published: every belief within the
+    sanity bounds, every command within the speed limit; the resets are counted."""
+    bad = with_proprio(
+        cfg, smoothness_s=0.05, oracle_rate_hz=25.0, oracle_noise_m=0.047, oracle_dropout=0.2
+    )
+    physics, proprio = PhysicsCore(bad), ProprioCore(bad)
+    said: list = []
+    sched = Lockstep([physics, proprio], taps=[lambda topic, msg: said.append(msg)])
+    sched.run(lambda: False, 10.0)
+    beliefs = [m for m in said if isinstance(m, ProprioBelief)]
+    commands = [m for m in said if isinstance(m, PaddleCmd)]
+    assert proprio.resets > 0 and beliefs
+    assert max(np.abs(b.mean[:2]).max() for b in beliefs) < SANE_RANGE_M
+    assert max(abs(c.vy) for c in commands) <= cfg.physics.paddle_speed
 
 
 def test_aif_agent_plays_reproducibly_in_the_lockstep_runner(cfg: Config) -> None:

@@ -28,7 +28,10 @@ from shared.messages import Message, PaddleCmd, PhysicsState, ProprioBelief
 from shared.service import Output, Subscription
 
 from .filter import BeliefState, GameBelief
-from .model import BVX, BX, BY, GameModel
+from .model import BVX, BVY, BX, BY, OVY, OY, PVY, PY, GameModel
+
+POSITIONS = (BX, BY, PY, OY)
+VELOCITIES = (BVX, BVY, PVY, OVY)
 
 STATE_TOPIC = "physics/state"
 CMD_TOPIC = "physics/cmd/paddle"
@@ -36,6 +39,9 @@ BELIEF_TOPIC = "proprio/belief"
 # A gap of more steps than this (a restart, a paused world) is not replayed step by step:
 # the belief jumps its clock to the state and takes it as one step.
 MAX_CATCHUP_STEPS = 10
+# Beyond these the belief has diverged (the table is 3 m long; serves are 2 m/s at most).
+SANE_RANGE_M = 20.0
+SANE_SPEED_M_S = 50.0
 # Due times are k / rate; a state stamped a hair before one still counts as on time.
 TIME_EPS = 1e-9
 
@@ -99,11 +105,17 @@ def predict_ball(
     return means, covs
 
 
-def _finite(result: BeliefState) -> bool:
+def _sane(result: BeliefState) -> bool:
+    """A belief worth acting on: finite, positions within SANE_RANGE_M of the centre and
+    speeds under SANE_SPEED_M_S (a diverging filter passes through huge finite values
+    before it overflows)."""
+    mean = result.mean
     return bool(
-        np.isfinite(result.mean).all()
+        np.isfinite(mean).all()
         and np.isfinite(result.cov).all()
         and math.isfinite(result.free_energy)
+        and np.abs(mean[list(POSITIONS)]).max() < SANE_RANGE_M
+        and np.abs(mean[list(VELOCITIES)]).max() < SANE_SPEED_M_S
     )
 
 
@@ -171,7 +183,7 @@ class ProprioCore:
             )
         except np.linalg.LinAlgError:  # a singular curvature: treated as a diverged belief
             result = None
-        if result is None or not _finite(result):
+        if result is None or not _sane(result):
             # A diverged belief must not reach the wire or the paddle: start afresh, hold still.
             self.resets += 1
             self.belief = belief_from_config(self._full_cfg)
