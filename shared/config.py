@@ -103,6 +103,7 @@ class ProprioConfig:
     state_precision: list = rng()
     target_precision: float = rng(1e-6, 1e12)
     action_precision: float = rng(0.0, 1e6)
+    action_time_s: float = rng(1e-4, 10.0)
     paddle_relaxation: float = rng(0.1, 1e4)
     target_gain: float = rng(0.1, 1e4)
     blind_q: float = rng(0.0, 1e6)

@@ -42,6 +42,9 @@ MAX_CATCHUP_STEPS = 10
 # Beyond these the belief has diverged (the table is 3 m long; serves are 2 m/s at most).
 SANE_RANGE_M = 20.0
 SANE_SPEED_M_S = 50.0
+# The paddle counts as against its stop this close to the end of its travel (MuJoCo's joint
+# limit is soft: the paddle presses a few mm past it).
+STOP_MARGIN_M = 0.002
 # Due times are k / rate; a state stamped a hair before one still counts as on time.
 TIME_EPS = 1e-9
 
@@ -105,6 +108,17 @@ def predict_ball(
     return means, covs
 
 
+def stop_bounds(paddle_y: float) -> tuple[float, float]:
+    """Where a paddle velocity can act: not outward against a stop (|y| at the travel's
+    end, within STOP_MARGIN_M); everywhere otherwise (also when the paddle is not sensed)."""
+    lo, hi = -math.inf, math.inf
+    if paddle_y >= world.PADDLE_HALF_Y - STOP_MARGIN_M:
+        hi = 0.0
+    elif paddle_y <= -world.PADDLE_HALF_Y + STOP_MARGIN_M:
+        lo = 0.0
+    return lo, hi
+
+
 def _sane(result: BeliefState) -> bool:
     """A belief worth acting on: finite, positions within SANE_RANGE_M of the centre and
     speeds under SANE_SPEED_M_S (a diverging filter passes through huge finite values
@@ -137,6 +151,7 @@ def belief_from_config(cfg: Config) -> GameBelief:
         missing_floor=p.missing_floor,
         blind_q=p.blind_q,
         ball_orders=p.ball_evidence_orders,
+        action_dt=p.action_time_s,
     )
 
 
@@ -213,15 +228,22 @@ class ProprioCore:
             self.blind_steps += 1
         y_star = self.tracking_target()
         result = self.belief.step(
-            paddle_y, ball_xy, y_star, t=t, ball_precision=self.oracle.precision
+            paddle_y,
+            ball_xy,
+            y_star,
+            t=t,
+            ball_precision=self.oracle.precision,
+            action_bounds=stop_bounds(paddle_y),
         )
         self.belief_t = t
         self.steps += 1
         return result
 
     def tracking_target(self) -> float:
-        """y* = the believed ball y, within the paddle's travel (no level 4 yet)."""
-        y = float(self.belief.gf.x[0, BY])
+        """y* = the ball y believed for the coming step, by + dt bvy, within the paddle's
+        travel (the belief stands one step behind the sample it is about to take)."""
+        x = self.belief.gf.x[0]
+        y = float(x[BY] + self.dt * x[BVY])
         return min(max(y, -world.PADDLE_HALF_Y), world.PADDLE_HALF_Y)
 
     def _belief_message(self, t: float, result: BeliefState) -> ProprioBelief:

@@ -73,13 +73,16 @@ class GameBelief:
         blind_q: float = 1.0,
         x0: Array | None = None,
         ball_orders: int | None = None,
+        action_dt: float | None = None,
     ) -> None:
         """speed_limit: |a| bound (m/s); dt: the step (s); n, d, s: embedding orders and
         smoothness, s = dt / 2 by default (white sampled noise; see shared/aif/README);
         p_paddle, p_ball: sensory precisions (1/m^2; 1e6 is a 1 mm standard deviation);
         pw: Pi_w per state (DEFAULT_PW); pv: precision of y* around its prior; pa: Pi_a;
         missing_floor, blind_q: see :meth:`_blind_precision`; x0: initial order-0 mean;
-        ball_orders: orders of motion of the ball evidence that are sensed (None: all n).
+        ball_orders: orders of motion of the ball evidence that are sensed (None: all n);
+        action_dt: the reflex's integration interval per step (None: dt; see
+        :class:`GeneralizedFilter`).
         """
         self.model = model or GameModel()
         self.speed_limit = float(speed_limit)
@@ -108,6 +111,7 @@ class GameBelief:
             dg_dv=m.dg_dv,
             dy_da=effect,
             Pa=pa,
+            action_dt=action_dt,
         )
         self._pz = pz
         # Orders sensed per channel: the paddle's whole motion is felt; the ball evidence is
@@ -160,11 +164,15 @@ class GameBelief:
         y_star: float,
         t: float | None = None,
         ball_precision: float | None = None,
+        action_bounds: tuple[float, float] | None = None,
     ) -> BeliefState:
         """Integrate one sample; return the belief and the clipped action a.
 
         ball_precision: this evidence's own precision (1/m^2, e.g. moment-matched from
-        level 2's q(B)); None uses the constructor's p_ball.
+        level 2's q(B)); None uses the constructor's p_ball. action_bounds: (lo, hi) where
+        action can have an effect this step, within the speed limit (e.g. hi = 0 with the
+        paddle against its upper stop: pushing on would change nothing sensed, and an
+        integrating reflex would wind up against the stop).
         """
         predicted = self._prediction()
         ball = None if ball_xy is None else np.asarray(ball_xy, dtype=float)
@@ -188,7 +196,10 @@ class GameBelief:
         self.bounces += self.model.reflect(self.gf.x)  # walls: mirrored at the bounce
         # Clipped with Python's min/max (a scalar: np.clip's dispatch costs more than it);
         # as np.clip, an infinite a is clipped and a NaN passes through to be zeroed.
-        a = min(max(float(self.gf.action()[0]), -self.speed_limit), self.speed_limit)
+        lo, hi = -self.speed_limit, self.speed_limit
+        if action_bounds is not None:
+            lo, hi = max(lo, action_bounds[0]), min(hi, action_bounds[1])
+        a = min(max(float(self.gf.action()[0]), lo), hi)
         if not math.isfinite(a):
             a = 0.0
         self.gf.a[0] = a

@@ -212,12 +212,17 @@ class GeneralizedFilter:
         dg_dv: Jac = None,
         dy_da: Array | None = None,
         Pa: float | Array = 1e-2,
+        action_dt: float | None = None,
     ) -> None:
         """Set up the model; see the module docstring for the symbols.
 
         dy_da: the sensory effect of action, shape (n * ny, na) on generalised sensations
         (order-major, like y~.ravel()) or (ny, na) meaning order 0 only; None: no action.
         Pa: prior precision of action (scalar, diagonal or matrix).
+        action_dt: the interval over which :meth:`action` integrates da/dt each step (None:
+        dt). A longer one is a faster reflex: with a plant that answers within a step (a
+        velocity servo), action can settle where its predicted effect nulls eps_y instead of
+        creeping toward it at the rate dy~/da' Pi_y dy~/da.
         """
         self.f, self.g = f, g
         self.nx, self.nv, self.ny, self.n, self.d = nx, nv, ny, n, d
@@ -242,6 +247,7 @@ class GeneralizedFilter:
         self._setup_operators()
         self._setup_embedding()
         self._setup_action(dy_da, Pa)
+        self.action_dt = dt if action_dt is None else action_dt
         self._H = -np.eye(self.nu)
         self._eye_u = np.eye(self.nu)
         self._cov: Array | None = None
@@ -478,7 +484,7 @@ class GeneralizedFilter:
         """Update and return the action a by da/dt = -dy~/da' Pi_y eps_y - Pi_a a.
 
         Uses the sensory prediction error at the current posterior and the newest y~
-        (so call it after :meth:`step`); one local-linearisation step of dt with
+        (so call it after :meth:`step`); one local-linearisation step of action_dt with
         Jacobian -(dy~/da' Pi_y dy~/da + Pi_a), the sensations' assumed linear response.
         """
         if self.dy_da is None:
@@ -494,5 +500,5 @@ class GeneralizedFilter:
         GP = G.T @ self.Pi_y
         flow = -GP @ eps_y - self.Pi_a @ self.a
         J = -(GP @ G) - self.Pi_a
-        self.a = self.a + local_linear_step(flow, J, self.dt)
+        self.a = self.a + local_linear_step(flow, J, self.action_dt)
         return self.a.copy()
