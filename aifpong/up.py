@@ -319,6 +319,11 @@ class Run:
             services[child.name] = {
                 "alive": bool(view.get("alive")) and child.running,
                 "rate_hz": view.get("rate_hz"),
+                "out_hz": {
+                    topic: info.get("rate_hz")
+                    for topic, info in (view.get("topics") or {}).items()
+                    if info.get("dir") == "out" and not topic.endswith("/stats")
+                },
                 "restarts": child.restarts,
                 "exit_codes": list(child.exit_codes),
                 "pid": child.proc.pid if child.proc is not None else None,

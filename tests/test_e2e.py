@@ -187,6 +187,11 @@ def test_up_runs_for_its_duration_and_prints_a_summary(children: Children) -> No
         assert service["alive"] is True, name
         assert service["restarts"] == 0, (name, err[-2000:])
         assert service["rate_hz"] > 0, name
+    # What each service publishes, at its rate (the loop may tick more often than it says).
+    out = {name: service["out_hz"] for name, service in summary["services"].items()}
+    assert out["physics"]["physics/state"] > 0.8 * 100.0
+    assert out["proprio"]["proprio/belief"] > 0.8 * 100.0
+    assert out["proprio"]["physics/cmd/paddle"] > 0.8 * 100.0
     assert 0.1 < summary["cpu_cores"] <= psutil.cpu_count()
     assert summary["cpu_seconds"] == pytest.approx(
         summary["cpu_cores"] * summary["wall_s"], rel=1e-6
