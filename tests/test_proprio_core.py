@@ -139,6 +139,15 @@ def test_a_lost_state_becomes_a_blind_step_and_a_long_gap_a_clock_jump(cfg: Conf
     assert core.clock_jumps == 1 and core.steps == 9
 
 
+def test_a_state_a_little_early_still_gets_its_step(cfg: Config) -> None:
+    """Over the bus states come 8 or 12 ms apart at times (whole 2 ms physics steps on a
+    wall-clock schedule): each one is answered, and the belief's clock follows them."""
+    core = ProprioCore(cfg)
+    times = np.cumsum([0.01, 0.008, 0.012, 0.01, 0.008, 0.012])
+    said = [bool(outputs_of(core, make_state(t, (0.0, 0.0, 0.0, 0.0)))) for t in times]
+    assert all(said) and core.steps == 6 and core.belief_t == pytest.approx(times[-1])
+
+
 def test_a_slower_filter_rate_skips_states_between_its_steps(cfg: Config) -> None:
     core = ProprioCore(with_proprio(cfg, rate_hz=50.0))
     said = [

@@ -45,6 +45,8 @@ SANE_SPEED_M_S = 50.0
 # The paddle counts as against its stop this close to the end of its travel (MuJoCo's joint
 # limit is soft: the paddle presses a few mm past it).
 STOP_MARGIN_M = 0.002
+# A state this fraction of a filter step early still gets its step (see _steps_to).
+EARLY_FRACTION = 0.25
 # Due times are k / rate; a state stamped a hair before one still counts as on time.
 TIME_EPS = 1e-9
 
@@ -209,10 +211,15 @@ class ProprioCore:
         ]
 
     def _steps_to(self, t: float) -> int:
-        """Whole filter steps from the belief's time to t (0: not yet one dt on)."""
+        """Whole filter steps from the belief's time to t (0: not yet one dt on).
+
+        A state up to EARLY_FRACTION of a step early counts as on time: over the bus the
+        physics publishes on its wall-clock schedule in whole 2 ms steps, so states come
+        8 or 12 ms apart now and then, and a strict floor would skip every early one.
+        """
         if self.belief_t is None:
             return 1
-        steps = math.floor((t - self.belief_t) / self.dt + 1e-6)
+        steps = math.floor((t - self.belief_t) / self.dt + EARLY_FRACTION)
         if steps > MAX_CATCHUP_STEPS:
             self.clock_jumps += 1
             return 1
