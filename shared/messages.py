@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
@@ -290,7 +291,7 @@ class ProprioBelief(Message):
         k = len(self.pred_t)
         if len(self.pred_mean) != k or len(self.pred_cov) != k:
             raise MessageError(f"{self.SCHEMA}: pred_t, pred_mean and pred_cov lengths differ")
-        if np.any(np.diagonal(self.cov) < 0) or np.any(np.diagonal(self.pred_cov, 0, 1, 2) < 0):
+        if self.cov.diagonal().min() < 0 or (k and self.pred_cov[:, [0, 1], [0, 1]].min() < 0):
             raise MessageError(f"{self.SCHEMA}: a negative variance in cov or pred_cov")
 
 
@@ -397,51 +398,88 @@ def decode(payload: bytes, expected: type[Message] | None = None) -> Message:
 def validate(msg: Message) -> None:
     """Check every field of msg against its spec; raise MessageError naming the field."""
     for name, kind in layout(type(msg)).specs:
-        _check(f"{msg.SCHEMA}.{name}", kind, getattr(msg, name))
+        value = getattr(msg, name)
+        if type(kind) is Json:  # nested: it names the path inside the value itself
+            _check_json(f"{msg.SCHEMA}.{name}", value, [kind.max_items], depth=0)
+            continue
+        check = _CHECKS.get(type(kind))
+        if check is None:  # pragma: no cover - a programming error in a schema
+            raise TypeError(f"{msg.SCHEMA}.{name}: unknown spec {kind!r}")
+        problem = check(kind, value)
+        if problem is not None:
+            raise MessageError(f"{msg.SCHEMA}.{name}: {problem}")
     msg.check_together()
 
 
-def _check(where: str, kind: Any, value: Any) -> None:
-    if isinstance(kind, Num):
-        if isinstance(value, bool) or not isinstance(value, int | float | np.floating):
-            raise MessageError(f"{where}: expected a number, got {type(value).__name__}")
-        if not math.isfinite(value) or not kind.lo <= value <= kind.hi:
-            raise MessageError(f"{where}: {value!r} not finite in [{kind.lo}, {kind.hi}]")
-    elif isinstance(kind, Int):
-        if isinstance(value, bool) or not isinstance(value, int | np.integer):
-            raise MessageError(f"{where}: expected an integer, got {type(value).__name__}")
-        if not kind.lo <= value <= kind.hi:
-            raise MessageError(f"{where}: {value} outside [{kind.lo}, {kind.hi}]")
-    elif isinstance(kind, Bool):
-        if not isinstance(value, bool | np.bool_):
-            raise MessageError(f"{where}: expected a boolean, got {type(value).__name__}")
-    elif isinstance(kind, Str):
-        if not isinstance(value, str) or len(value) > kind.max_len:
-            raise MessageError(f"{where}: expected a string of at most {kind.max_len} chars")
-        if kind.choices is not None and value not in kind.choices:
-            raise MessageError(f"{where}: {value!r} not one of {kind.choices}")
-    elif isinstance(kind, Array):
-        _check_array(where, kind, value)
-    elif isinstance(kind, Json):
-        _check_json(where, value, [kind.max_items], depth=0)
-    else:  # pragma: no cover - a programming error in a schema
-        raise TypeError(f"{where}: unknown spec {kind!r}")
+# Each check returns None for a good value, else what is wrong with it (validate prefixes
+# the field's name only then: this runs on every message on every hot path).
 
 
-def _check_array(where: str, kind: Array, value: Any) -> None:
+def _check_num(kind: Num, value: Any) -> str | None:
+    if isinstance(value, bool) or not isinstance(value, int | float | np.floating):
+        return f"expected a number, got {type(value).__name__}"
+    if not math.isfinite(value) or not kind.lo <= value <= kind.hi:
+        return f"{value!r} not finite in [{kind.lo}, {kind.hi}]"
+    return None
+
+
+def _check_int(kind: Int, value: Any) -> str | None:
+    if isinstance(value, bool) or not isinstance(value, int | np.integer):
+        return f"expected an integer, got {type(value).__name__}"
+    if not kind.lo <= value <= kind.hi:
+        return f"{value} outside [{kind.lo}, {kind.hi}]"
+    return None
+
+
+def _check_bool(kind: Bool, value: Any) -> str | None:
+    if not isinstance(value, bool | np.bool_):
+        return f"expected a boolean, got {type(value).__name__}"
+    return None
+
+
+def _check_str(kind: Str, value: Any) -> str | None:
+    if not isinstance(value, str) or len(value) > kind.max_len:
+        return f"expected a string of at most {kind.max_len} chars"
+    if kind.choices is not None and value not in kind.choices:
+        return f"{value!r} not one of {kind.choices}"
+    return None
+
+
+_DTYPES: dict[str, np.dtype] = {}
+
+
+def _check_array(kind: Array, value: Any) -> str | None:
     if not isinstance(value, np.ndarray):
-        raise MessageError(f"{where}: expected an array, got {type(value).__name__}")
-    want = np.dtype(kind.dtype)
-    if (value.dtype.kind, value.dtype.itemsize) != (want.kind, want.itemsize):
-        raise MessageError(f"{where}: dtype {value.dtype} != {want}")
-    if value.ndim != len(kind.shape) or any(
-        want is not None and got != want for got, want in zip(value.shape, kind.shape, strict=True)
-    ):
-        raise MessageError(f"{where}: shape {value.shape} does not match {kind.shape}")
+        return f"expected an array, got {type(value).__name__}"
+    want = _DTYPES.get(kind.dtype)
+    if want is None:
+        want = _DTYPES[kind.dtype] = np.dtype(kind.dtype)
+    got = value.dtype
+    if got.kind != want.kind or got.itemsize != want.itemsize:
+        return f"dtype {got} != {want}"
+    shape = value.shape
+    if len(shape) != len(kind.shape):
+        return f"shape {shape} does not match {kind.shape}"
+    for have, need in zip(shape, kind.shape, strict=True):
+        if need is not None and have != need:
+            return f"shape {shape} does not match {kind.shape}"
     if value.size > kind.max_elements:
-        raise MessageError(f"{where}: {value.size} elements exceed {kind.max_elements}")
-    if kind.finite and value.dtype.kind == "f" and not np.isfinite(value).all():
-        raise MessageError(f"{where}: contains NaN or infinity")
+        return f"{value.size} elements exceed {kind.max_elements}"
+    # A finite sum means every element is finite; only a non-finite (or overflowing) sum
+    # needs the element-wise look.
+    finite_sum = not (kind.finite and got.kind == "f") or math.isfinite(value.sum())
+    if not finite_sum and not np.isfinite(value).all():
+        return "contains NaN or infinity"
+    return None
+
+
+_CHECKS: dict[type, Callable[[Any, Any], str | None]] = {
+    Num: _check_num,
+    Int: _check_int,
+    Bool: _check_bool,
+    Str: _check_str,
+    Array: _check_array,
+}
 
 
 def _check_json(where: str, value: Any, budget: list[int], depth: int) -> None:

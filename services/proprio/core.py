@@ -96,13 +96,17 @@ def predict_ball(
     after an odd number of reflections the y axis is mirrored, so cov(x, y) changes sign.
     Returns (k, 2) means and (k, 2, 2) covariances for the k horizons.
     """
-    taus = np.asarray(horizons, dtype=float)
-    k = len(taus)
-    F = np.zeros((k, 2, 4))
-    F[:, 0, 0] = F[:, 1, 1] = 1.0
-    F[:, 0, 2] = F[:, 1, 3] = taus
-    means = F @ mean
-    covs = F @ cov @ F.transpose(0, 2, 1) + (q * taus**3 / 3.0)[:, None, None] * np.eye(2)
+    tau = np.asarray(horizons, dtype=float)
+    c, drift = cov, q * tau**3 / 3.0
+    # The entries of F_tau cov F_tau' written out (one small array op each, not k matmuls).
+    means = np.empty((len(tau), 2))
+    means[:, 0] = mean[0] + tau * mean[2]
+    means[:, 1] = mean[1] + tau * mean[3]
+    covs = np.empty((len(tau), 2, 2))
+    covs[:, 0, 0] = c[0, 0] + tau * (c[0, 2] + c[2, 0]) + tau**2 * c[2, 2] + drift
+    covs[:, 1, 1] = c[1, 1] + tau * (c[1, 3] + c[3, 1]) + tau**2 * c[3, 3] + drift
+    covs[:, 0, 1] = c[0, 1] + tau * (c[0, 3] + c[2, 1]) + tau**2 * c[2, 3]
+    covs[:, 1, 0] = covs[:, 0, 1]
     flip = world.mirrored(means[:, 1], half)
     means[:, 1] = world.fold(means[:, 1], half)
     covs[flip, 0, 1] *= -1.0
