@@ -232,7 +232,8 @@ class GeneralizedFilter:
         _, Rd = temporal_precision(d, s)
         # Generalised precisions: kron(R, Pi), block (i, j) = R_ij Pi for orders i, j.
         self._R_eye = np.kron(self.R, np.eye(ny))  # kron(R, I), for a diagonal Pi_z
-        self._masks: dict[tuple[int, ...], Array] = {}
+        self._masks: dict[bytes, Array] = {}
+        self._tile = np.tile(np.arange(ny), n)  # channel of each generalised row: p[_tile]
         self.set_sensory_precision(Pz)
         self.Pi_x = np.kron(self.R, _as_precision(Pw, nx))
         self.Pi_v = np.kron(Rd, _as_precision(Pv, nv))
@@ -310,17 +311,18 @@ class GeneralizedFilter:
         else:
             # Diagonal Pi_z: kron(R, diag(p)) = kron(R, I) scaled column-wise by p tiled over
             # the orders, the same products without rebuilding the Kronecker product each step.
-            Pi_y = self._R_eye * np.broadcast_to(Pz, (self.n, self.ny)).reshape(-1)
+            Pi_y = self._R_eye * (Pz[self._tile] if Pz.ndim == 1 else Pz)
         if orders is not None:
             Pi_y = Pi_y * self._order_mask(orders)
         self.Pi_y = Pi_y
 
     def _order_mask(self, orders: Array) -> Array:
         """M M' with M[i ny + c] = 1 if order i < orders[c] (order-major), cached."""
-        key = tuple(int(k) for k in np.broadcast_to(orders, (self.ny,)))
+        orders = np.broadcast_to(np.asarray(orders, dtype=np.int64), (self.ny,))
+        key = orders.tobytes()
         mask = self._masks.get(key)
         if mask is None:
-            sensed = (np.arange(self.n)[:, None] < np.array(key)[None, :]).reshape(-1)
+            sensed = (np.arange(self.n)[:, None] < orders[None, :]).reshape(-1)
             mask = np.outer(sensed, sensed).astype(float)
             self._masks[key] = mask
         return mask
