@@ -268,3 +268,66 @@ def test_aif_agent_plays_reproducibly_in_the_lockstep_runner(cfg: Config) -> Non
     assert a["agent_stats"]["proprio"]["resets"] == 0
     for key in ("hits", "misses", "score", "steps", "ball_rmse_m"):
         assert a[key] == b[key], key
+
+
+# --- active inference control of the real paddle, shipped precisions ----------------------------
+
+
+class TargetPlayer:
+    """A core that moves the real paddle to y*(t) by level 3's action alone (nothing else
+    commands it): the shipped filter of cfg.proprio, fed the sensed paddle y."""
+
+    name = "target_player"
+
+    def __init__(self, cfg: Config, y_star) -> None:
+        from services.proprio.core import belief_from_config
+
+        self.rate_hz = cfg.proprio.rate_hz
+        self.subscriptions = ProprioCore(cfg).subscriptions
+        self.belief, self.y_star = belief_from_config(cfg), y_star
+        self.state: PhysicsState | None = None
+        self.trace: list[tuple[float, float, float]] = []  # t, y*, paddle y
+
+    def handle(self, topic: str, msg: Message) -> None:
+        self.state = msg
+
+    def tick(self, t: float) -> list:
+        if self.state is None or (self.trace and self.state.t <= self.trace[-1][0]):
+            return []
+        target, y = float(self.y_star(self.state.t)), float(self.state.player[1])
+        a = self.belief.step(y, None, target, t=self.state.t).action
+        self.trace.append((self.state.t, target, y))
+        return [(CMD_TOPIC, PaddleCmd(t=self.state.t, vy=a))]
+
+    def extra_stats(self) -> dict:
+        return {}
+
+
+def drive_real_paddle(cfg: Config, y_star, seconds: float) -> np.ndarray:
+    player = TargetPlayer(cfg, y_star)
+    Lockstep([PhysicsCore(cfg), player]).run(lambda: False, seconds)
+    return np.array(player.trace)
+
+
+def test_action_alone_brings_the_real_paddle_to_a_fixed_target_and_holds_it(cfg: Config) -> None:
+    """y* = 0.3 from rest at 0 (0.375 s at the 0.8 m/s limit): within 5 mm by 0.7 s, and
+    every sample after that within 5 mm for the remaining 2.3 s."""
+    trace = drive_real_paddle(cfg, lambda t: 0.3, 3.0)
+    t, y = trace[:, 0], trace[:, 2]
+    off = np.abs(y - 0.3)
+    assert off[t > 0.7].max() < 0.005
+
+
+def test_action_alone_follows_a_moving_target_with_bounded_lag(cfg: Config) -> None:
+    """y* = 0.3 sin(2 pi 0.25 t) (peak 0.47 m/s): after 1 s the best-aligning delay is
+    within 1.5 / kappa (a proportional follower of gain kappa lags by 1 / kappa: 0.1 s) and
+    the error within 1.2 times the follower's peak v / kappa."""
+    trace = drive_real_paddle(cfg, lambda t: 0.3 * np.sin(2 * np.pi * 0.25 * t), 6.0)
+    t, target, y = trace.T
+    steady = t > 1.0
+    lags = np.arange(0, 30)
+    mismatch = [np.mean((y[steady][k:] - target[steady][: steady.sum() - k]) ** 2) for k in lags]
+    dt = 1.0 / cfg.proprio.rate_hz
+    kappa, peak_speed = cfg.proprio.target_gain, 0.3 * 2 * np.pi * 0.25
+    assert lags[int(np.argmin(mismatch))] * dt <= 1.5 / kappa
+    assert np.abs(y - target)[steady].max() < 1.2 * peak_speed / kappa
