@@ -1,0 +1,221 @@
+"""Level 2's discrete half: where to look, a one-step MDP over the ball's cell.
+
+On the level-3 grid (16 x 32 cells of 8 x 8 px; DESIGN.md "Level 1+2 — sensory"):
+
+- hidden factors: B, the ball's cell (512, not controlled); L, the fixation cell (512,
+  controlled); h, the acuity (1..5, controlled);
+- outcomes: *where* = L (exact proprioception, so it drops out of the planning below) and
+  *what*, the class the foveal sample is recognised as (background, ball, player,
+  opponent), with
+
+      p(what | B, L, h) = R_h[ball]       if B lies in block_h(L)
+                        = R_h[c(L, h)]    otherwise,
+
+  block_h(L) the cells the acuity-h sample covers around L: L itself for h <= 3, the
+  aligned 2 x 2 (h = 4) or 4 x 4 (h = 5) block of level-3 cells that holds L (the level-h
+  cell under the eye); c(L, h) the class the block shows without the ball (a paddle's
+  where level 3 predicts one, else background); R_h[c] the measured recognition confusion
+  p(recognised | true c) of an acuity-h sample against its level-max(h, 3) cell;
+- policies: one saccade (L, h), 2560 of them, scored by the expected free energy
+
+      G(L, h) = KL[q(what | L, h) || C] + E_q(B)[H[p(what | B, L, h)]]       (risk + ambiguity)
+
+  with q(what | L, h) = m R_h[ball] + (1 - m) R_h[c], m = q(B in block_h(L)), and the
+  ambiguity m H[R_h[ball]] + (1 - m) H[R_h[c]]: both need only the block masses m, box sums
+  of q(B) (never the dense 4 x 512 x 512 x 5 likelihood);
+- after the fixation the soft outcome r (the recognised class distribution) updates q(B)
+  exactly: q(B) ∝ q(B) p(r | B, L, h), p(r | B) = r . p(what | B, L, h) (SPM's ln(O A)):
+  seeing the ball concentrates q(B) in the block, not seeing it empties the block
+  (inhibition of return).
+
+Everything here is pure numpy on (rows, cols) grids; the node and the oculomotor DEM live
+elsewhere.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.special import ndtr
+
+Array = np.ndarray
+
+BACKGROUND, BALL, PLAYER, OPPONENT = range(4)
+N_CLASSES = 4
+N_ACUITY = 5
+# Cells of the level-3 grid per block side at acuity h = 1..5.
+BLOCK_CELLS = (1, 1, 1, 2, 4)
+# Floor mixed into every confusion row: a recognition the held-out frames never showed is
+# unlikely, not impossible (a zero would let one sample veto the ball's cell for good).
+CONFUSION_FLOOR = 1e-3
+
+
+def confusion_rows(counts: Array, floor: float = CONFUSION_FLOOR) -> Array:
+    """R (5, 4, 4): row-normalised counts p(recognised | true) per acuity, floored.
+
+    R_h[c] = (1 - floor) counts_h[c] / sum(counts_h[c]) + floor / 4; a class never seen at
+    some acuity gets the uniform row.
+    """
+    counts = np.asarray(counts, dtype=float)
+    if counts.shape != (N_ACUITY, N_CLASSES, N_CLASSES) or np.any(counts < 0):
+        raise ValueError(f"confusion counts of shape {counts.shape}, expected (5, 4, 4) >= 0")
+    total = counts.sum(axis=2, keepdims=True)
+    rows = np.where(total > 0, counts / np.where(total > 0, total, 1.0), 1.0 / N_CLASSES)
+    return (1.0 - floor) * rows + floor / N_CLASSES
+
+
+def entropy(p: Array) -> Array:
+    """H[p] = -sum p ln p over the last axis."""
+    return -np.sum(p * np.log(p), axis=-1)
+
+
+@dataclass(frozen=True)
+class SaccadeModel:
+    """The generative model's constants: grid, confusions, preferences (see module doc).
+
+    R: (5, 4, 4) confusion rows; ln_C: (4,) log preferences over *what* (normalised here);
+    rows, cols: the grid (16 x 32 for the level-3 grid; smaller in tests).
+    """
+
+    R: Array
+    ln_C: Array
+    rows: int = 16
+    cols: int = 32
+
+    @staticmethod
+    def preferring_ball(R: Array, ball_nats: float, **grid: int) -> SaccadeModel:
+        """C with ln C(ball) - ln C(other) = ball_nats ("follow the ball")."""
+        ln_c = np.zeros(N_CLASSES)
+        ln_c[BALL] = ball_nats
+        return SaccadeModel(R=R, ln_C=ln_c - np.logaddexp.reduce(ln_c), **grid)
+
+    @property
+    def n_cells(self) -> int:
+        return self.rows * self.cols
+
+    # -- blocks -----------------------------------------------------------------------------
+    def block_masses(self, q: Array) -> Array:
+        """m[h-1, L] = q(B in block_h(L)) for every acuity and fixation: (5, rows * cols)."""
+        grid = np.asarray(q, dtype=float).reshape(self.rows, self.cols)
+        return np.stack([self._block_sum(grid, size).ravel() for size in BLOCK_CELLS])
+
+    def _block_sum(self, grid: Array, size: int) -> Array:
+        """Each cell's aligned size x size block total, broadcast back to the cells."""
+        if size == 1:
+            return grid
+        r, c = self.rows // size, self.cols // size
+        sums = grid[: r * size, : c * size].reshape(r, size, c, size).sum(axis=(1, 3))
+        out = np.repeat(np.repeat(sums, size, axis=0), size, axis=1)
+        if out.shape != grid.shape:  # a grid not divisible by the block: edge blocks
+            raise ValueError(f"grid {grid.shape} is not a multiple of {size} x {size} blocks")
+        return out
+
+    def in_block(self, B: int, L: int, h: int) -> bool:
+        """Whether cell B lies in block_h(L) (the definition the box sums implement)."""
+        size = BLOCK_CELLS[h - 1]
+        (rb, cb), (rl, cl) = divmod(B, self.cols), divmod(L, self.cols)
+        return rb // size == rl // size and cb // size == cl // size
+
+    # -- outcomes ---------------------------------------------------------------------------
+    def outside_rows(self, background: Array | None = None) -> Array:
+        """R_h[c(L, h)] (5, rows * cols, 4): what each block shows without the ball.
+
+        background: (5, rows * cols) class index per acuity and fixation (a paddle class
+        where one is predicted in the block); None: background everywhere.
+        """
+        if background is None:
+            return np.broadcast_to(self.R[:, BACKGROUND][:, None, :], (N_ACUITY, self.n_cells, 4))
+        return self.R[np.arange(N_ACUITY)[:, None], background]
+
+    def expected_free_energy(self, q: Array, background: Array | None = None) -> Array:
+        """G[h-1, L] = risk + ambiguity for every saccade (L, h), by block masses."""
+        m = self.block_masses(q)[..., None]  # (5, n, 1)
+        inside = self.R[:, BALL][:, None, :]  # (5, 1, 4)
+        outside = self.outside_rows(background)  # (5, n, 4)
+        q_what = m * inside + (1.0 - m) * outside
+        risk = np.sum(q_what * (np.log(q_what) - self.ln_C), axis=-1)
+        ambiguity = m[..., 0] * entropy(inside) + (1.0 - m[..., 0]) * entropy(outside)
+        return risk + ambiguity
+
+    def update(
+        self, q: Array, L: int, h: int, recognised: Array, background: Array | None = None
+    ) -> Array:
+        """q(B | r) ∝ q(B) (r . p(what | B, L, h)): the exact posterior after one fixation."""
+        q = np.asarray(q, dtype=float).ravel()
+        r = np.asarray(recognised, dtype=float)
+        inside = self._block_mask(L, h)
+        out_row = self.outside_rows(background)[h - 1, L]
+        lik = np.where(inside, r @ self.R[h - 1, BALL], r @ out_row)
+        post = q * lik
+        total = post.sum()
+        if not total > 0 or not np.isfinite(total):
+            return q  # an outcome the model calls impossible everywhere: keep the prior
+        return post / total
+
+    def _block_mask(self, L: int, h: int) -> Array:
+        size = BLOCK_CELLS[h - 1]
+        rows, cols = np.divmod(np.arange(self.n_cells), self.cols)
+        rl, cl = divmod(L, self.cols)
+        return (rows // size == rl // size) & (cols // size == cl // size)
+
+
+# --- priors over the ball's cell -------------------------------------------------------------
+
+
+def gaussian_cell_prior(
+    mean: Array,
+    cov: Array,
+    x_edges: Array,
+    y_edges: Array,
+    floor: float = 1e-6,
+    sub: int = 4,
+) -> Array:
+    """p(B) = integral over cell B of N(z; mean, cov), mixed with a uniform floor; rows run
+    along y (row 0 at y_edges[0]), columns along x.
+
+    Exact in y given x, and exact for a diagonal cov: each column is cut into ``sub``
+    slices, p(B) = sum over slices s of P(x in s) P(y in [y0, y1] | x = x_s), with
+    y | x ~ N(mu_y + (C_xy / C_xx)(x - mu_x), C_yy - C_xy^2 / C_xx) and x_s the slice's
+    midpoint (the only approximation, zero when C_xy = 0).
+    """
+    x_edges, y_edges = np.asarray(x_edges, float), np.asarray(y_edges, float)
+    cxx, cxy, cyy = float(cov[0][0]), float(cov[0][1]), float(cov[1][1])
+    sx = np.sqrt(cxx)
+    cuts = (x_edges[:-1, None] + np.diff(x_edges)[:, None] * np.linspace(0, 1, sub + 1)).ravel()
+    cuts = np.unique(cuts)  # slice edges along x, (cols * sub + 1,)
+    p_slice = np.diff(ndtr((cuts - mean[0]) / sx))  # P(x in slice)
+    mid = 0.5 * (cuts[:-1] + cuts[1:])
+    mu_y = mean[1] + cxy / cxx * (mid - mean[0])  # (slices,)
+    sy = np.sqrt(max(cyy - cxy**2 / cxx, 1e-18))
+    p_y = np.diff(ndtr((y_edges[:, None] - mu_y[None, :]) / sy), axis=0)  # (rows, slices)
+    cols = len(x_edges) - 1
+    cells = (p_y * p_slice[None, :]).reshape(len(y_edges) - 1, cols, sub).sum(axis=2).ravel()
+    total = cells.sum()
+    cells = cells / total if total > 0 else np.full(cells.size, 1.0 / cells.size)
+    return (1.0 - floor) * cells + floor / cells.size
+
+
+def diffuse(q: Array, rows: int, cols: int, stay: float = 0.6, floor: float = 1e-6) -> Array:
+    """The level's own transition when level 3 says nothing: q'(B) = stay q(B) + (1 - stay)
+    x the mean of its 4-neighbours (edges reflect), mixed with a uniform floor."""
+    grid = np.asarray(q, dtype=float).reshape(rows, cols)
+    padded = np.pad(grid, 1, mode="edge")
+    neighbours = (padded[:-2, 1:-1] + padded[2:, 1:-1] + padded[1:-1, :-2] + padded[1:-1, 2:]) / 4.0
+    out = (stay * grid + (1.0 - stay) * neighbours).ravel()
+    out = out / out.sum()
+    return (1.0 - floor) * out + floor / out.size
+
+
+def choose(G: Array, alpha: float | None = None, rng: np.random.Generator | None = None):
+    """(L, h) of the chosen saccade: argmin G (alpha None), else sampled from
+    softmax(-alpha G) over all 5 x n policies."""
+    flat = np.asarray(G, dtype=float).ravel()
+    if alpha is None:
+        index = int(np.argmin(flat))
+    else:
+        logits = -alpha * (flat - flat.min())
+        p = np.exp(logits)
+        index = int((rng or np.random.default_rng()).choice(flat.size, p=p / p.sum()))
+    h0, L = divmod(index, G.shape[1])
+    return L, h0 + 1

@@ -1,0 +1,193 @@
+"""Level 2's saccade MDP: the structured EFE and update against dense brute force, the
+choices it makes (sharp prior, flat prior, after a negative finding), and its priors."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.stats import norm
+
+from services.sensory.mdp import (
+    BALL,
+    BLOCK_CELLS,
+    N_ACUITY,
+    N_CLASSES,
+    PLAYER,
+    SaccadeModel,
+    choose,
+    confusion_rows,
+    diffuse,
+    entropy,
+    gaussian_cell_prior,
+)
+
+
+def synthetic_confusion() -> np.ndarray:
+    """Counts shaped like the measured ones (aifpong vision test-models): a fine sample
+    judged against its level-3 cell often misses a ball elsewhere in the cell (h = 1, 2),
+    h = 3 sees it well, coarse samples see it in their wide block a little less surely."""
+    ball_recall = [0.70, 0.75, 0.98, 0.96, 0.95]
+    counts = np.zeros((N_ACUITY, N_CLASSES, N_CLASSES))
+    for h, recall in enumerate(ball_recall):
+        counts[h] = np.diag([9900.0, 0.0, 9800.0, 9800.0])
+        counts[h, 0, 1] = 5.0  # a rare false ball on background
+        counts[h, 1] = [1000 * (1 - recall), 1000 * recall, 0.0, 0.0]
+        counts[h, 2, 0] = counts[h, 3, 0] = 200.0
+    return counts
+
+
+def model(rows: int = 16, cols: int = 32, ball_nats: float = 3.0) -> SaccadeModel:
+    return SaccadeModel.preferring_ball(
+        confusion_rows(synthetic_confusion()), ball_nats, rows=rows, cols=cols
+    )
+
+
+def dense_what(m: SaccadeModel, background: np.ndarray) -> np.ndarray:
+    """The dense A[what, B, L, h] the structured code must never build (small grids only)."""
+    n = m.n_cells
+    A = np.empty((N_CLASSES, n, n, N_ACUITY))
+    for h in range(1, N_ACUITY + 1):
+        for L in range(n):
+            for B in range(n):
+                row = BALL if m.in_block(B, L, h) else background[h - 1, L]
+                A[:, B, L, h - 1] = m.R[h - 1, row]
+    return A
+
+
+def random_problem(seed: int):
+    rng = np.random.default_rng(seed)
+    m = model(rows=4, cols=8)
+    q = rng.dirichlet(np.full(m.n_cells, 0.3))
+    background = np.where(rng.random((N_ACUITY, m.n_cells)) < 0.2, PLAYER, 0)
+    return m, q, background, dense_what(m, background)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_expected_free_energy_by_blocks_equals_dense_brute_force(seed: int) -> None:
+    """On a 4 x 8 grid, for every (L, h): G = KL[q(o) || C] + sum_B q(B) H[A[:, B, L, h]]
+    from the dense A, against the block-mass evaluation, to 1e-12."""
+    m, q, background, A = random_problem(seed)
+    got = m.expected_free_energy(q, background)
+    want = np.empty_like(got)
+    for h in range(N_ACUITY):
+        for L in range(m.n_cells):
+            a = A[:, :, L, h]
+            qo = a @ q
+            risk = float(qo @ (np.log(qo) - m.ln_C))
+            ambiguity = float(q @ entropy(a.T))
+            want[h, L] = risk + ambiguity
+    assert got.shape == (N_ACUITY, m.n_cells)
+    assert np.abs(got - want).max() < 1e-12
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_update_is_exact_bayes_on_the_dense_likelihood(seed: int) -> None:
+    m, q, background, A = random_problem(seed)
+    rng = np.random.default_rng(seed + 10)
+    for L, h in [(5, 1), (12, 3), (9, 4), (30, 5)]:
+        r = rng.dirichlet(np.ones(N_CLASSES))
+        want = q * (r @ A[:, :, L, h - 1])
+        want /= want.sum()
+        assert np.abs(m.update(q, L, h, r, background) - want).max() < 1e-14
+
+
+def test_blocks_are_the_aligned_cells_under_the_eye() -> None:
+    m = model()
+    L = 3 * 32 + 5  # row 3, col 5
+    assert m.in_block(L, L, 1) and not m.in_block(L + 1, L, 3)
+    assert m.in_block(2 * 32 + 4, L, 4)  # rows 2-3, cols 4-5: the level-4 cell
+    assert not m.in_block(3 * 32 + 6, L, 4)
+    assert m.in_block(4, L, 5) and m.in_block(3 * 32 + 7, L, 5) and not m.in_block(8, L, 5)
+    masses = m.block_masses(np.full(m.n_cells, 1.0 / m.n_cells))
+    for h, size in enumerate(BLOCK_CELLS):
+        assert masses[h] == pytest.approx(np.full(m.n_cells, size**2 / m.n_cells))
+
+
+# --- what it chooses ---------------------------------------------------------------------------
+
+
+def test_a_sharp_prior_is_looked_at_with_a_fine_acuity() -> None:
+    """q(B) nearly certain of one cell: the saccade goes to that cell at acuity <= 3."""
+    m = model()
+    ball = 7 * 32 + 20
+    q = np.full(m.n_cells, 1e-4 / m.n_cells)
+    q[ball] += 1 - 1e-4
+    L, h = choose(m.expected_free_energy(q))
+    assert ball == L and h <= 3
+
+
+def test_a_flat_prior_is_looked_at_with_the_coarsest_acuity_first() -> None:
+    m = model()
+    q = np.full(m.n_cells, 1.0 / m.n_cells)
+    _, h = choose(m.expected_free_energy(q))
+    assert h == 5
+
+
+def test_after_a_negative_finding_the_same_block_is_not_looked_at_again_soon() -> None:
+    """Ball spread over an 8 x 8 region (four level-5 blocks); three fixations that all
+    see background: none returns to a block already searched at the same acuity, and each
+    one at least halves its block's mass."""
+    m = model()
+    q = np.full(m.n_cells, 1e-6)
+    rows, cols = np.divmod(np.arange(m.n_cells), 32)
+    region = (rows >= 4) & (rows < 12) & (cols >= 8) & (cols < 16)
+    q[region] = 1.0
+    q /= q.sum()
+    seen_background = np.array([1.0, 0.0, 0.0, 0.0])
+    searched: list[tuple[int, int]] = []
+    for _ in range(3):
+        L, h = choose(m.expected_free_energy(q))
+        for L0, h0 in searched:
+            assert not (m.in_block(L, L0, h0) and h0 == h), (L, h, searched)
+        before = m.block_masses(q)[h - 1, L]
+        q = m.update(q, L, h, seen_background)
+        assert m.block_masses(q)[h - 1, L] < 0.5 * before
+        searched.append((L, h))
+
+
+def test_sampled_choice_follows_the_policy_posterior() -> None:
+    G = np.array([[0.0, 1.0], [2.0, 3.0], [9.0, 9.0], [9.0, 9.0], [9.0, 9.0]])
+    rng = np.random.default_rng(0)
+    picks = [choose(G, alpha=1.0, rng=rng) for _ in range(4000)]
+    share = np.mean([p == (0, 1) for p in picks])
+    p = np.exp(-G.ravel())
+    assert share == pytest.approx(p[0] / p.sum(), abs=0.03)
+
+
+# --- priors ---------------------------------------------------------------------------------------
+
+
+def test_gaussian_cell_prior_integrates_the_gaussian_over_each_cell() -> None:
+    """Diagonal covariance: each cell's mass equals the product of 1-D normal CDF
+    differences (exact here); a correlated one matches a fine midpoint rule to 2e-3."""
+    x_edges, y_edges = np.linspace(-1.5, 1.5, 33), np.linspace(-0.75, 0.75, 17)
+    mean, sd = np.array([0.31, -0.12]), np.array([0.08, 0.05])
+    got = gaussian_cell_prior(mean, np.diag(sd**2), x_edges, y_edges, floor=0.0)
+    px = np.diff(norm.cdf(x_edges, mean[0], sd[0]))
+    py = np.diff(norm.cdf(y_edges, mean[1], sd[1]))
+    want = np.outer(py, px).ravel()
+    want /= want.sum()
+    assert got.sum() == pytest.approx(1.0)
+    assert np.abs(got - want).max() < 1e-12
+    cov = np.array([[0.08**2, 0.7 * 0.08 * 0.05], [0.7 * 0.08 * 0.05, 0.05**2]])
+    fine = midpoint_cells(mean, cov, x_edges, y_edges, sub=40)
+    assert np.abs(gaussian_cell_prior(mean, cov, x_edges, y_edges, floor=0.0) - fine).max() < 2e-3
+
+
+def midpoint_cells(mean, cov, x_edges, y_edges, sub):
+    """The reference: the density at sub x sub points per cell, summed and normalised."""
+    xs = (x_edges[:-1, None] + np.diff(x_edges)[:, None] * (np.arange(sub) + 0.5) / sub).ravel()
+    ys = (y_edges[:-1, None] + np.diff(y_edges)[:, None] * (np.arange(sub) + 0.5) / sub).ravel()
+    X, Y = np.meshgrid(xs, ys)
+    d = np.stack([X - mean[0], Y - mean[1]], axis=-1)
+    dens = np.exp(-0.5 * np.einsum("...i,ij,...j->...", d, np.linalg.inv(cov), d))
+    cells = dens.reshape(len(y_edges) - 1, sub, len(x_edges) - 1, sub).sum(axis=(1, 3)).ravel()
+    return cells / cells.sum()
+
+
+def test_diffusion_keeps_the_mass_and_spreads_it() -> None:
+    q = np.zeros(16 * 32)
+    q[5 * 32 + 10] = 1.0
+    out = diffuse(q, 16, 32)
+    assert out.sum() == pytest.approx(1.0)
+    assert out[5 * 32 + 10] < 1.0 and out[5 * 32 + 11] > 0.09 and out[6 * 32 + 10] > 0.09
