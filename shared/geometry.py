@@ -128,6 +128,16 @@ def cell_pixel_block(cell: Cell) -> tuple[slice, slice]:
     )
 
 
+def grid_edges_world(k: int) -> tuple[np.ndarray, np.ndarray]:
+    """World edges of level k's cells: x_edges (cols + 1,) increasing with the column,
+    y_edges (rows + 1,) in row order (decreasing: row 0 lies at y = +FIELD_HALF_Y)."""
+    rows, cols = level_shape(k)
+    size = 1 << k
+    x_edges, _ = pixel_to_world(0.0, np.arange(cols + 1) * size)
+    _, y_edges = pixel_to_world(np.arange(rows + 1) * size, 0.0)
+    return np.asarray(x_edges, dtype=float), np.asarray(y_edges, dtype=float)
+
+
 def cell_centre_world(cell: Cell):
     """World (x, y) of a cell's centre."""
     size = 1 << cell.k

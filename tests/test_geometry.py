@@ -100,3 +100,13 @@ def test_corners_of_normalised_space_hit_corner_cells() -> None:
         assert tuple(map(int, geo.norm_to_cell(1.0, -1.0, k))) == (rows - 1, cols - 1)
         assert tuple(map(int, geo.norm_to_cell(1.0, 1.0, k))) == (0, cols - 1)
         assert tuple(map(int, geo.norm_to_cell(-1.0, -1.0, k))) == (rows - 1, 0)
+
+
+def test_grid_edges_bound_the_cells_in_row_and_column_order() -> None:
+    x_edges, y_edges = geo.grid_edges_world(3)
+    assert x_edges.shape == (33,) and y_edges.shape == (17,)
+    assert x_edges[0] == pytest.approx(-geo.FIELD_HALF_X) and x_edges[-1] == pytest.approx(1.5)
+    assert y_edges[0] == pytest.approx(geo.FIELD_HALF_Y) and y_edges[-1] == pytest.approx(-0.75)
+    cx, cy = geo.cell_centre_world(geo.Cell(3, 5, 20))
+    assert cx == pytest.approx((x_edges[20] + x_edges[21]) / 2)
+    assert cy == pytest.approx((y_edges[5] + y_edges[6]) / 2)

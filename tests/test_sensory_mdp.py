@@ -8,18 +8,24 @@ import pytest
 from scipy.stats import norm
 
 from services.sensory.mdp import (
+    BACKGROUND,
     BALL,
     BLOCK_CELLS,
     N_ACUITY,
     N_CLASSES,
+    OPPONENT,
     PLAYER,
     SaccadeModel,
+    acuity_confusion,
     choose,
     confusion_rows,
     diffuse,
     entropy,
     gaussian_cell_prior,
+    paddle_classes,
 )
+from shared import geometry as geo
+from shared import world
 
 
 def synthetic_confusion() -> np.ndarray:
@@ -191,3 +197,31 @@ def test_diffusion_keeps_the_mass_and_spreads_it() -> None:
     out = diffuse(q, 16, 32)
     assert out.sum() == pytest.approx(1.0)
     assert out[5 * 32 + 10] < 1.0 and out[5 * 32 + 11] > 0.09 and out[6 * 32 + 10] > 0.09
+
+
+def test_acuity_confusion_takes_the_level_three_cell_for_fine_samples() -> None:
+    c = np.zeros((5, 5, 4, 4))
+    for h in range(5):
+        for j in range(5):
+            c[h, j] = 10 * h + j
+    got = acuity_confusion(c)
+    assert [got[h, 0, 0] for h in range(5)] == [2.0, 12.0, 22.0, 33.0, 44.0]
+    with pytest.raises(ValueError, match="expected"):
+        acuity_confusion(np.zeros((5, 4, 4)))
+
+
+def test_paddle_classes_mark_the_blocks_a_paddle_overlaps() -> None:
+    """The player paddle at x = -1.3 spans columns 1-2 of the level-3 grid (x in
+    [-1.32, -1.28]): rows around its y at acuity 1, their level-5 block at acuity 5."""
+    m = model()
+    x_edges, y_edges = geo.grid_edges_world(3)
+    paddle = (PLAYER, -1.3, 0.0, world.PADDLE_HALF_THICKNESS, world.PADDLE_HALF_LENGTH)
+    opponent = (OPPONENT, 1.3, 0.5, world.PADDLE_HALF_THICKNESS, world.PADDLE_HALF_LENGTH)
+    classes = paddle_classes(m, x_edges, y_edges, [paddle, opponent])
+    fine = classes[0].reshape(16, 32)
+    assert set(np.flatnonzero(fine[:, 1] == PLAYER)) == set(range(6, 10))  # y in [-0.15, 0.15]
+    assert (fine[:, 1:3] == PLAYER).sum() == 8 and (fine[:, 0] == BACKGROUND).all()
+    assert (fine[:, 3:29] == BACKGROUND).all()
+    coarse = classes[4].reshape(16, 32)
+    assert (coarse[4:12, 0:4] == PLAYER).all() and (coarse[:, 4:28] == BACKGROUND).all()
+    assert (fine[:, 29:31] == OPPONENT).sum() > 0

@@ -65,6 +65,17 @@ def confusion_rows(counts: Array, floor: float = CONFUSION_FLOOR) -> Array:
     return (1.0 - floor) * rows + floor / N_CLASSES
 
 
+def acuity_confusion(confusion_acuity: Array) -> Array:
+    """Counts (5, 4, 4) for this grid from the vision model's confusion_acuity[h-1, j-1]
+    (acuity-h samples against their level-j cell, shared/vision): j = max(h, 3), the
+    level-3 cell for h <= 3 (what this MDP's one-cell blocks mean) and the level-h cell,
+    the aligned block, for h = 4, 5."""
+    c = np.asarray(confusion_acuity, dtype=float)
+    if c.shape != (N_ACUITY, N_ACUITY, N_CLASSES, N_CLASSES):
+        raise ValueError(f"confusion_acuity of shape {c.shape}, expected (5, 5, 4, 4)")
+    return np.stack([c[h - 1, max(h, 3) - 1] for h in range(1, N_ACUITY + 1)])
+
+
 def entropy(p: Array) -> Array:
     """H[p] = -sum p ln p over the last axis."""
     return -np.sum(p * np.log(p), axis=-1)
@@ -183,17 +194,42 @@ def gaussian_cell_prior(
     cxx, cxy, cyy = float(cov[0][0]), float(cov[0][1]), float(cov[1][1])
     sx = np.sqrt(cxx)
     cuts = (x_edges[:-1, None] + np.diff(x_edges)[:, None] * np.linspace(0, 1, sub + 1)).ravel()
-    cuts = np.unique(cuts)  # slice edges along x, (cols * sub + 1,)
-    p_slice = np.diff(ndtr((cuts - mean[0]) / sx))  # P(x in slice)
+    # Slice edges along x, (cols * sub + 1,), in the columns' order.
+    cuts = np.concatenate([cuts.reshape(-1, sub + 1)[:, :-1].ravel(), x_edges[-1:]])
+    p_slice = np.abs(np.diff(ndtr((cuts - mean[0]) / sx)))  # P(x in slice)
     mid = 0.5 * (cuts[:-1] + cuts[1:])
     mu_y = mean[1] + cxy / cxx * (mid - mean[0])  # (slices,)
     sy = np.sqrt(max(cyy - cxy**2 / cxx, 1e-18))
-    p_y = np.diff(ndtr((y_edges[:, None] - mu_y[None, :]) / sy), axis=0)  # (rows, slices)
+    # abs: the edges may run either way (image rows run down the y axis).
+    p_y = np.abs(np.diff(ndtr((y_edges[:, None] - mu_y[None, :]) / sy), axis=0))
     cols = len(x_edges) - 1
     cells = (p_y * p_slice[None, :]).reshape(len(y_edges) - 1, cols, sub).sum(axis=2).ravel()
     total = cells.sum()
     cells = cells / total if total > 0 else np.full(cells.size, 1.0 / cells.size)
     return (1.0 - floor) * cells + floor / cells.size
+
+
+def paddle_classes(
+    model: SaccadeModel,
+    x_edges: Array,
+    y_edges: Array,
+    paddles: list[tuple[int, float, float, float, float]],
+) -> Array:
+    """c(L, h) (5, rows * cols): PLAYER / OPPONENT where a predicted paddle rectangle
+    overlaps block_h(L), else BACKGROUND (a later paddle wins where two overlap).
+
+    paddles: (class, x centre, y centre, half thickness, half length) in the edges' units.
+    """
+    classes = np.full((N_ACUITY, model.n_cells), BACKGROUND)
+    lo_x, hi_x = np.minimum(x_edges[:-1], x_edges[1:]), np.maximum(x_edges[:-1], x_edges[1:])
+    lo_y, hi_y = np.minimum(y_edges[:-1], y_edges[1:]), np.maximum(y_edges[:-1], y_edges[1:])
+    for cls, x, y, hx, hy in paddles:
+        cols = (hi_x > x - hx) & (lo_x < x + hx)
+        rows = (hi_y > y - hy) & (lo_y < y + hy)
+        touched = np.outer(rows, cols).astype(float).ravel()  # cells the paddle overlaps
+        hit = model.block_masses(touched) > 0  # blocks holding any such cell
+        classes[hit] = cls
+    return classes
 
 
 def diffuse(q: Array, rows: int, cols: int, stay: float = 0.6, floor: float = 1e-6) -> Array:
