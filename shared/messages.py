@@ -257,6 +257,42 @@ class Pyramid(Message):
     detail5: np.ndarray = spec(Array("f4", (3, 4, 8)))
 
 
+@schema
+@dataclass(kw_only=True)
+class SensoryBelief(Message):
+    """Level 2's belief after a fixation (sim time t: the newest sample it used).
+
+    ``q_ball`` is q(B) over the level-3 grid (16 x 32, row 0 at y = +0.75); ``fixation``
+    (flat cell index) and ``acuity`` the saccade (L, h) chosen for the next fixation,
+    ``target`` its normalised eye target and ``eye`` the believed eye position; ``what``
+    the recognised class distribution of the fixation just ended (background, ball,
+    player, opponent) and ``where_cell`` / ``where_p`` the BMR posterior's mode over the
+    cells the eye may have landed on; ``g_best`` the lowest expected free energies;
+    ``fixation_t`` when the fixation just ended began. ``ball_mean`` (m) and ``ball_cov``
+    (m^2) are q(B) moment-matched to a Gaussian: level 3's ball evidence.
+    """
+
+    SCHEMA: ClassVar[str] = "sensory.belief"
+    q_ball: np.ndarray = spec(Array("f4", (16, 32)))
+    fixation: int = spec(Int(0, 511))
+    acuity: int = spec(Int(1, 5))
+    target: np.ndarray = spec(Array("f8", (2,)))
+    eye: np.ndarray = spec(Array("f8", (2,)))
+    what: np.ndarray = spec(Array("f8", (4,)))
+    where_cell: int = spec(Int(0, 511))
+    where_p: float = spec(Num(0.0, 1.0))
+    g_best: np.ndarray = spec(Array("f8", (None,), max_elements=16))
+    fixation_t: float = spec(Num())
+    ball_mean: np.ndarray = spec(Array("f8", (2,)))
+    ball_cov: np.ndarray = spec(Array("f8", (2, 2)))
+
+    def check_together(self) -> None:
+        if self.ball_cov[0, 0] < 0 or self.ball_cov[1, 1] < 0:
+            raise MessageError(f"{self.SCHEMA}: a negative variance in ball_cov")
+        if self.q_ball.min() < 0:
+            raise MessageError(f"{self.SCHEMA}: q_ball has a negative probability")
+
+
 TARGET_SOURCES = ("tracking", "intero")
 MAX_PREDICTIONS = 16
 
