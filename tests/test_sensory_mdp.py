@@ -22,6 +22,7 @@ from services.sensory.mdp import (
     diffuse,
     entropy,
     gaussian_cell_prior,
+    moments,
     paddle_classes,
 )
 from shared import geometry as geo
@@ -225,3 +226,19 @@ def test_paddle_classes_mark_the_blocks_a_paddle_overlaps() -> None:
     coarse = classes[4].reshape(16, 32)
     assert (coarse[4:12, 0:4] == PLAYER).all() and (coarse[:, 4:28] == BACKGROUND).all()
     assert (fine[:, 29:31] == OPPONENT).sum() > 0
+
+
+def test_moments_of_a_cell_prior_recover_the_gaussian() -> None:
+    """A Gaussian well inside the field, integrated over the cells and moment-matched back:
+    the mean within 1 mm; the covariance is the Gaussian's plus w^2 / 6 per axis (w the cell
+    side: grouping into cells adds w^2 / 12, Sheppard's correction, and the uniform
+    position within a cell adds another w^2 / 12), to 2 %."""
+    x_edges, y_edges = geo.grid_edges_world(3)
+    mean = np.array([0.4, -0.2])
+    cov = np.array([[0.02, 0.006], [0.006, 0.01]])
+    q = gaussian_cell_prior(mean, cov, x_edges, y_edges, floor=0.0)
+    got_mean, got_cov = moments(q, x_edges, y_edges)
+    assert np.abs(got_mean - mean).max() < 1e-3
+    w = np.diff(x_edges)[0]
+    want = cov + np.eye(2) * w**2 / 6
+    assert np.abs(got_cov - want).max() < 0.02 * np.abs(want).max()
