@@ -1,0 +1,94 @@
+"""Level 2 benchmark: ``saccade_ms``, the sim time a typical saccade of the oculomotor DEM
+takes, from the target change until the eye is within half a level-3 cell of it.
+
+The eye is the camera's own plant (services.camera.core.advance_eye: velocity command,
+norm speed limit camera.eye_speed, command timeout), stepped at camera.eye_rate_hz and
+driven by :class:`services.sensory.oculomotor.EyeBelief`; the figure is the mean over
+:data:`TYPICAL_SACCADES`, saccades of a few cells between level-3 cell centres as level 2
+makes them when following the ball. It is sim time, so it does not depend on the machine.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from shared.geometry import Cell, cell_centre_norm, level_shape
+
+Array = np.ndarray
+Plant = Callable[[Array, Array, float], Array]
+
+GRID_LEVEL = 3  # the sensory level's grid (16 x 32 cells)
+# (start cell, target cell) as (row, col) on the level-3 grid: 4 and 8 cells along x,
+# 4 cells along y, two diagonals (one backwards), all within 0.25..0.56 normalised units.
+TYPICAL_SACCADES: tuple[tuple[tuple[int, int], tuple[int, int]], ...] = (
+    ((8, 16), (8, 20)),
+    ((8, 16), (8, 24)),
+    ((6, 12), (10, 12)),
+    ((8, 16), (11, 22)),
+    ((9, 20), (7, 15)),
+)
+
+
+def half_cell() -> Array:
+    """Half a level-3 cell in normalised units, (x, y): (1 / n_cols, 1 / n_rows)."""
+    rows, cols = level_shape(GRID_LEVEL)
+    return np.array([1.0 / cols, 1.0 / rows])
+
+
+def cell_norm(rc: tuple[int, int]) -> Array:
+    """Normalised centre of level-3 cell (row, col)."""
+    return np.array(cell_centre_norm(Cell(GRID_LEVEL, *rc)), dtype=float)
+
+
+def camera_plant(speed: float, timeout: float = math.inf) -> Plant:
+    """plant(e, a, dt) -> e: the camera core's eye plant, one tick under command a."""
+    from services.camera.core import EyeState, advance_eye
+    from shared.messages import EyeCmd
+
+    clock = [0.0]
+
+    def plant(e: Array, a: Array, dt: float) -> Array:
+        t = clock[0]
+        eye = EyeState(np.asarray(e, dtype=float), np.zeros(2), 1, t)
+        cmd = EyeCmd(t=t, vx=float(a[0]), vy=float(a[1]), acuity=1)
+        clock[0] = t + dt
+        return advance_eye(eye, cmd, t + dt, speed, timeout).e
+
+    return plant
+
+
+def saccade_times_ms(
+    saccades=TYPICAL_SACCADES, speed: float = 20.0, rate_hz: float = 250.0, **belief: Any
+) -> list[tuple[float, float]]:
+    """(landing time (ms), overshoot (normalised units)) of each (start, target) saccade.
+
+    The belief first fixates the start for 0.1 s (the eye at rest, the DEM settled on it),
+    then the target changes; belief: keyword arguments of EyeBelief.
+    """
+    from services.sensory.oculomotor import EyeBelief, saccade_time
+
+    out = []
+    for start_rc, target_rc in saccades:
+        start, target = cell_norm(start_rc), cell_norm(target_rc)
+        eye = EyeBelief(speed_limit=speed, dt=1.0 / rate_hz, x0=start, **belief)
+        for _ in range(round(0.1 * rate_hz)):
+            eye.step(start, start)
+        landed, overshoot = saccade_time(eye, camera_plant(speed), start, target, half_cell())
+        out.append((landed * 1e3, overshoot))
+    return out
+
+
+def saccade_ms(speed: float = 20.0, rate_hz: float = 250.0, **belief: Any) -> float:
+    """Mean landing time (ms of sim time) over the typical saccades."""
+    return float(np.mean([t for t, _ in saccade_times_ms(speed=speed, rate_hz=rate_hz, **belief)]))
+
+
+def bench_sensory(cfg, quick: bool) -> dict[str, Any]:
+    """{"saccade_ms": ...} under the config's eye speed and rate (quick changes nothing:
+    the figure is sim time and deterministic)."""
+    cam = cfg.camera
+    return {"saccade_ms": saccade_ms(speed=cam.eye_speed, rate_hz=cam.eye_rate_hz)}
