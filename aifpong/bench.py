@@ -196,6 +196,7 @@ def run_bench(cfg: Config, quick: bool, config_args: list[str], progress: bool) 
         ("discrete engine vs pymdp", lambda: _section("bench_discrete", "bench_discrete")(quick)),
         ("generalised filter", lambda: _section("bench_continuous", "bench_continuous")(quick)),
         ("level 3 (proprio)", lambda: _section("bench_proprio", "bench_proprio")(cfg, quick)),
+        ("levels 1+2 (sensory)", lambda: _section("bench_sensory", "bench_sensory")(cfg, quick)),
     ]
     out: dict[str, Any] = {}
     for label, fn in sections:

@@ -1,5 +1,12 @@
-"""Level 2 benchmark: ``saccade_ms``, the sim time a typical saccade of the oculomotor DEM
-takes, from the target change until the eye is within half a level-3 cell of it.
+"""Level 2 benchmark.
+
+``sensory_step_ms``: one decision of the saccade MDP, wall time: the prior from a level-3
+prediction integrated over the 512 cells, the paddles' classes of every block, G over all
+2560 (L, h), the choice, the exact update by a soft outcome and q(B)'s moments (the
+confusions are a fixed stand-in: the cost does not depend on their values).
+
+``saccade_ms``: the sim time a typical saccade of the oculomotor DEM takes, from the
+target change until the eye is within half a level-3 cell of it.
 
 The eye is the camera's own plant (services.camera.core.advance_eye: velocity command,
 norm speed limit camera.eye_speed, command timeout), stepped at camera.eye_rate_hz and
@@ -87,8 +94,43 @@ def saccade_ms(speed: float = 20.0, rate_hz: float = 250.0, **belief: Any) -> fl
     return float(np.mean([t for t, _ in saccade_times_ms(speed=speed, rate_hz=rate_hz, **belief)]))
 
 
+def sensory_step_ms(repeats: int) -> float:
+    """Median wall time (ms) of one MDP decision (see the module docstring)."""
+    import time
+
+    from services.sensory import mdp
+    from shared import geometry as geo
+    from shared import world
+
+    counts = np.tile(np.eye(mdp.N_CLASSES) * 100.0 + 1.0, (mdp.N_ACUITY, 1, 1))
+    model = mdp.SaccadeModel.preferring_ball(mdp.confusion_rows(counts), 3.0)
+    x_edges, y_edges = geo.grid_edges_world(GRID_LEVEL)
+    half = (world.PADDLE_HALF_THICKNESS, world.PADDLE_HALF_LENGTH)
+    paddles = [(mdp.PLAYER, -1.3, 0.1, *half), (mdp.OPPONENT, 1.3, -0.2, *half)]
+    mean, cov = np.array([0.2, 0.1]), np.array([[0.01, 0.002], [0.002, 0.005]])
+    seen = np.array([0.1, 0.8, 0.05, 0.05])
+
+    def decide() -> None:
+        prior = mdp.gaussian_cell_prior(mean, cov, x_edges, y_edges)
+        background = mdp.paddle_classes(model, x_edges, y_edges, paddles)
+        L, h = mdp.choose(model.expected_free_energy(prior, background))
+        mdp.moments(model.update(prior, L, h, seen, background), x_edges, y_edges)
+
+    for _ in range(10):
+        decide()
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        decide()
+        times.append(time.perf_counter() - start)
+    return float(np.median(times)) * 1e3
+
+
 def bench_sensory(cfg, quick: bool) -> dict[str, Any]:
-    """{"saccade_ms": ...} under the config's eye speed and rate (quick changes nothing:
-    the figure is sim time and deterministic)."""
+    """{"sensory_step_ms", "saccade_ms"}; saccade_ms under the config's eye speed and rate
+    (sim time, deterministic: quick changes nothing there)."""
     cam = cfg.camera
-    return {"saccade_ms": saccade_ms(speed=cam.eye_speed, rate_hz=cam.eye_rate_hz)}
+    return {
+        "sensory_step_ms": sensory_step_ms(50 if quick else 500),
+        "saccade_ms": saccade_ms(speed=cam.eye_speed, rate_hz=cam.eye_rate_hz),
+    }

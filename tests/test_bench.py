@@ -26,6 +26,8 @@ REQUIRED = {
     "gf_step_us",
     "proprio_step_us",
     "proprio_filter_step_us",
+    "sensory_step_ms",
+    "saccade_ms",
 }
 
 
