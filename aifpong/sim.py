@@ -37,7 +37,15 @@ from typing import Any
 import numpy as np
 
 from shared.config import Config, ConfigError, load_config
-from shared.messages import Message, MessageError, PhysicsState, ProprioBelief, decode, encode
+from shared.messages import (
+    Message,
+    MessageError,
+    PhysicsState,
+    ProprioBelief,
+    SensoryBelief,
+    decode,
+    encode,
+)
 from shared.service import Core, Stamper, Subscription
 
 # Relative tolerance for "this core is due now": due times are k / rate, computed exactly
@@ -180,8 +188,8 @@ class Lockstep:
 
 AIF_AGENT = "aif"
 # The agent levels that exist, bottom-up; `--levels` picks among them.
-LEVELS = ("proprio",)
-VISIONS = ("oracle",)
+LEVELS = ("sensory", "proprio")
+VISIONS = ("oracle", "fovea")
 
 
 def with_seed(cfg: Config, seed: int) -> Config:
@@ -197,10 +205,11 @@ def with_seed(cfg: Config, seed: int) -> Config:
     )
 
 
-def parse_levels(text: str | None) -> tuple[str, ...]:
-    """``proprio,sensory`` -> the named levels in bottom-up order; None: every level."""
+def parse_levels(text: str | None, evidence: str = "oracle") -> tuple[str, ...]:
+    """``sensory,proprio`` -> the named levels in bottom-up order. None: every level the
+    evidence needs (oracle: proprio; fovea: sensory and proprio)."""
     if text is None:
-        return LEVELS
+        return ("sensory", "proprio") if evidence == "fovea" else ("proprio",)
     names = [n.strip() for n in text.split(",") if n.strip()]
     unknown = [n for n in names if n not in LEVELS]
     if unknown or not names:
@@ -210,7 +219,36 @@ def parse_levels(text: str | None) -> tuple[str, ...]:
         )
     if "proprio" not in names:
         raise ConfigError("--levels must include proprio: it is the level that moves the paddle")
+    if evidence == "fovea" and "sensory" not in names:
+        raise ConfigError("--vision fovea needs the sensory level (--levels sensory,proprio)")
     return tuple(n for n in LEVELS if n in names)
+
+
+class GazeTap:
+    """A tap: the fraction of fixations whose acuity block held the true ball.
+
+    On each ``sensory/belief`` (published as a fixation ends), the true ball's level-3 cell
+    at that instant is tested against the block of the fixation's (L, h).
+    """
+
+    def __init__(self) -> None:
+        self.ball: np.ndarray | None = None
+        self.fixations = self.on_ball = 0
+
+    def __call__(self, topic: str, msg: Message) -> None:
+        from services.sensory.mdp import in_block
+        from shared import geometry as geo
+
+        if isinstance(msg, PhysicsState):
+            self.ball = msg.ball[:2].copy()
+        elif isinstance(msg, SensoryBelief) and self.ball is not None:
+            row, col = geo.world_to_cell(float(self.ball[0]), float(self.ball[1]), 3)
+            cols = geo.level_shape(3)[1]
+            self.fixations += 1
+            self.on_ball += in_block(int(row) * cols + int(col), msg.fixation, msg.acuity, cols)
+
+    def rate(self) -> float | None:
+        return self.on_ball / self.fixations if self.fixations else None
 
 
 class BallError:
@@ -242,16 +280,29 @@ class BallError:
         return math.sqrt(self.sq[i] / self.n[i]) if self.n[i] else None
 
 
-def agent_cores(cfg: Config, agent: str, levels: Sequence[str]) -> list[Core]:
-    """The cores that play for the player: one baseline, or the active inference levels."""
+def agent_cores(
+    cfg: Config, agent: str, levels: Sequence[str], vision_model: Any = None
+) -> list[Core]:
+    """The cores that play for the player: one baseline, or the active inference levels
+    bottom-up (the sensory level brings the camera, its eye, and the weak models:
+    ``vision_model``, else the default model, trained first if need be)."""
     if agent != AIF_AGENT:
         from services.baseline.core import BaselineCore
 
         return [BaselineCore(cfg, agent)]
     from services.proprio.core import ProprioCore
 
-    makers = {"proprio": ProprioCore}
-    return [makers[name](cfg) for name in levels]
+    cores: list[Core] = []
+    if "sensory" in levels:
+        from aifpong.vision import ensure_default_model
+        from services.camera.core import CameraCore
+        from services.sensory.core import SensoryCore
+
+        model = vision_model if vision_model is not None else ensure_default_model(cfg)
+        cores += [CameraCore(cfg), SensoryCore(cfg, model)]
+    if "proprio" in levels:
+        cores.append(ProprioCore(cfg))
+    return cores
 
 
 def simulate(
@@ -260,14 +311,16 @@ def simulate(
     serves: int,
     seed: int,
     progress: bool = False,
-    levels: Sequence[str] = LEVELS,
+    levels: Sequence[str] = ("proprio",),
+    vision_model: Any = None,
 ) -> dict[str, Any]:
     """Play ``serves`` complete rallies of an agent against the world.
 
     Returns hits (player returns), misses (balls past the player's goal line), hit_rate =
     hits / (hits + misses) (None without either), the score, mean player hits per rally,
-    timeouts, sim and wall seconds; for ``aif`` also the levels, the evidence and
-    ball_rmse_m. Same seed, same result (wall_seconds apart).
+    timeouts, sim and wall seconds; for ``aif`` also the levels, the evidence,
+    ball_rmse_m and, with the sensory level, gaze_on_ball_rate. Same seed, same result
+    (wall_seconds apart).
     """
     from services.physics.core import PhysicsCore
 
@@ -275,9 +328,10 @@ def simulate(
         raise ValueError("serves must be at least 1")
     cfg = with_seed(cfg, seed)
     physics = PhysicsCore(cfg)
-    players = agent_cores(cfg, agent, levels)
-    ball_error = BallError()
-    sched = Lockstep([physics, *players], taps=[ball_error] if agent == AIF_AGENT else [])
+    players = agent_cores(cfg, agent, levels, vision_model)
+    ball_error, gaze = BallError(), GazeTap()
+    taps = [ball_error, gaze] if agent == AIF_AGENT else []
+    sched = Lockstep([physics, *players], taps=taps)
     p = cfg.physics
     t_max = serves * (p.rally_timeout_s + p.serve_delay_s + RALLY_SLACK_S)
     start = time.perf_counter()
@@ -293,6 +347,8 @@ def simulate(
             evidence=cfg.proprio.evidence,
             ball_rmse_m=ball_error.rmse(),
             ball_rmse_in_play_m=ball_error.rmse(in_play=True),
+            gaze_on_ball_rate=gaze.rate(),
+            fixations=gaze.fixations,
             agent_stats={core.name: core.extra_stats() for core in players},
         )
     return result
@@ -369,14 +425,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--levels",
         default=None,
         metavar="LIST",
-        help=f"comma-separated levels for --agent aif (default: all: {','.join(LEVELS)})",
+        help="comma-separated levels for --agent aif, of "
+        f"{','.join(LEVELS)} (default: those the vision needs)",
     )
     parser.add_argument(
         "--vision",
         choices=VISIONS,
         default=None,
         help="level 3's ball evidence (default: proprio.evidence); oracle = the true position, "
-        "degraded by proprio.oracle_noise_m / oracle_rate_hz / oracle_dropout",
+        "degraded by proprio.oracle_noise_m / oracle_rate_hz / oracle_dropout; fovea = level "
+        "2's belief (runs the camera and the sensory level)",
     )
     parser.add_argument("--serves", type=_positive_int, default=200, help="rallies to play")
     parser.add_argument("--seed", type=int, default=0, help="physics seed (baseline: seed + 1)")
@@ -407,11 +465,11 @@ def run(args: argparse.Namespace) -> int:
         cfg = _config_of(args)
         seed = args.seed
         with_seed(cfg, seed)  # refuse a bad seed before anything runs
-        levels = parse_levels(args.levels)
         if args.vision is not None:
             cfg = dataclasses.replace(
                 cfg, proprio=dataclasses.replace(cfg.proprio, evidence=args.vision)
             )
+        levels = parse_levels(args.levels, cfg.proprio.evidence)
     except ConfigError as exc:
         print(f"aifpong sim: {exc}", file=sys.stderr)
         return 2
@@ -464,11 +522,12 @@ def _print_table(result: dict[str, Any]) -> None:
 def _aif_rows(result: dict[str, Any]) -> list[tuple[str, str]]:
     if result["agent"] != AIF_AGENT:
         return []
-    rmse = result["ball_rmse_m"]
+    rmse, gaze = result["ball_rmse_m"], result["gaze_on_ball_rate"]
     return [
         ("levels", ",".join(result["levels"])),
         ("evidence", result["evidence"]),
         ("ball RMSE (level 3)", "-" if rmse is None else f"{rmse * 100:.2f} cm"),
+        ("gaze on ball", "-" if gaze is None else f"{gaze:.1%}"),
     ]
 
 

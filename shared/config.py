@@ -89,7 +89,7 @@ class BaselineConfig:
 @dataclass(frozen=True)
 class ProprioConfig:
     rate_hz: float = rng(1.0, 1000.0)
-    evidence: str = rng(choices=("oracle",))
+    evidence: str = rng(choices=("oracle", "fovea"))
     oracle_noise_m: float = rng(0.0, 1.0)
     oracle_rate_hz: float = rng(0.0, 1000.0)
     oracle_dropout: float = rng(0.0, 0.99)
@@ -109,6 +109,20 @@ class ProprioConfig:
     blind_q: float = rng(0.0, 1e6)
     missing_floor: float = rng(1e-12, 1.0)
     prediction_horizons_s: list = rng()
+
+
+@dataclass(frozen=True)
+class SensoryConfig:
+    rate_hz: float = rng(1.0, 2000.0)
+    mdp_rate_hz: float = rng(0.5, 200.0)
+    ball_preference: float = rng(0.0, 50.0)
+    selection: str = rng(choices=("argmax", "sample"))
+    alpha: float = rng(0.0, 1e6)
+    seed: int = rng(0, 2**31 - 1)
+    prediction_timeout_s: float = rng(0.0, 10.0)
+    diffusion_stay: float = rng(0.0, 1.0)
+    prior_floor: float = rng(0.0, 0.5)
+    eye_kappa: float = rng(0.1, 1e5)
 
 
 @dataclass(frozen=True)
@@ -149,6 +163,7 @@ class Config:
     up: UpConfig
     vision: VisionConfig
     proprio: ProprioConfig
+    sensory: SensoryConfig
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

@@ -22,6 +22,7 @@ def test_defaults_load_and_every_section_is_present() -> None:
         "up",
         "vision",
         "proprio",
+        "sensory",
     }
 
 

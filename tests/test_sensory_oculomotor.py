@@ -176,4 +176,4 @@ def test_typical_saccades_take_under_40_ms_of_sim_time(cfg) -> None:
     assert all(overshoot < MAX_OVERSHOOT for _, overshoot in times)
     assert saccade_ms() < 40.0
     out = bench_sensory(cfg, quick=True)
-    assert set(out) == {"saccade_ms"} and out["saccade_ms"] < 40.0
+    assert {"saccade_ms", "sensory_step_ms"} <= set(out) and out["saccade_ms"] < 40.0

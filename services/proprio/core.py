@@ -24,7 +24,7 @@ import numpy as np
 
 from shared import world
 from shared.config import Config
-from shared.messages import Message, PaddleCmd, PhysicsState, ProprioBelief
+from shared.messages import Message, PaddleCmd, PhysicsState, ProprioBelief, SensoryBelief
 from shared.service import Output, Subscription
 
 from .filter import BeliefState, GameBelief
@@ -36,6 +36,9 @@ VELOCITIES = (BVX, BVY, PVY, OVY)
 STATE_TOPIC = "physics/state"
 CMD_TOPIC = "physics/cmd/paddle"
 BELIEF_TOPIC = "proprio/belief"
+SENSORY_TOPIC = "sensory/belief"
+# Level 2's what posterior must give the ball at least this to count as having seen it.
+SEEN_BALL_P = 0.5
 # A gap of more steps than this (a restart, a paused world) is not replayed step by step:
 # the belief jumps its clock to the state and takes it as one step.
 MAX_CATCHUP_STEPS = 10
@@ -174,6 +177,10 @@ class ProprioCore:
         # wake: answer each state as it arrives (as the lockstep run does), not up to a
         # period later.
         self.subscriptions = {STATE_TOPIC: Subscription(PhysicsState, latest=True, wake=True)}
+        if p.evidence == "fovea":
+            self.subscriptions[SENSORY_TOPIC] = Subscription(SensoryBelief, latest=True)
+        self.sensory: SensoryBelief | None = None
+        self.sensory_used_t = -math.inf
         self.belief = belief_from_config(cfg)
         self.oracle = OracleEvidence(
             p.oracle_rate_hz, p.oracle_noise_m, p.oracle_dropout, p.ball_sd_m, p.oracle_seed
@@ -187,6 +194,25 @@ class ProprioCore:
     def handle(self, topic: str, msg: Message) -> None:
         if topic == STATE_TOPIC and isinstance(msg, PhysicsState):
             self.state = msg
+        elif topic == SENSORY_TOPIC and isinstance(msg, SensoryBelief):
+            self.sensory = msg
+
+    def evidence(self, state: PhysicsState) -> tuple[Array | None, float]:
+        """The ball evidence of this step and its precision (1/m^2).
+
+        oracle: the true position, degraded (:class:`OracleEvidence`). fovea: level 2's
+        newest belief, once, when its fixation saw the ball: q(B)'s mean with precision
+        2 / tr(Sigma) (one isotropic precision: the filter takes one per ball channel); a
+        fixation without the ball gives none here (its negative finding already shaped
+        q(B) at level 2).
+        """
+        if self.cfg.evidence == "oracle":
+            return self.oracle(state.t, state.ball[:2]), self.oracle.precision
+        s = self.sensory
+        if s is None or s.t <= self.sensory_used_t or s.what[1] < SEEN_BALL_P:
+            return None, self.oracle.precision
+        self.sensory_used_t = s.t
+        return s.ball_mean.copy(), 2.0 / max(float(np.trace(s.ball_cov)), 1e-12)
 
     def tick(self, t: float) -> list[Output]:
         """Step the belief up to the newest state; nothing new (or not yet dt on): nothing."""
@@ -198,10 +224,9 @@ class ProprioCore:
             return []
         for _ in range(steps - 1):  # states lost on the way: steps without any evidence
             self._step(math.nan, None, None, self.belief_t + self.dt)
+        ball, precision = self.evidence(state)
         try:
-            result = self._step(
-                float(state.player[1]), self.oracle(state.t, state.ball[:2]), state.t, state.t
-            )
+            result = self._step(float(state.player[1]), ball, state.t, state.t, precision)
         except np.linalg.LinAlgError:  # a singular curvature: treated as a diverged belief
             result = None
         if result is None or not _sane(result):
@@ -230,7 +255,12 @@ class ProprioCore:
         return max(steps, 0)
 
     def _step(
-        self, paddle_y: float, ball_xy: Array | None, evidence_t: float | None, t: float
+        self,
+        paddle_y: float,
+        ball_xy: Array | None,
+        evidence_t: float | None,
+        t: float,
+        precision: float | None = None,
     ) -> BeliefState:
         """One filter step at sim time t with the given senses (NaN / None: not sensed)."""
         if ball_xy is not None:
@@ -243,7 +273,7 @@ class ProprioCore:
             ball_xy,
             y_star,
             t=t,
-            ball_precision=self.oracle.precision,
+            ball_precision=self.oracle.precision if precision is None else precision,
             action_bounds=stop_bounds(paddle_y),
         )
         self.belief_t = t

@@ -81,6 +81,14 @@ def entropy(p: Array) -> Array:
     return -np.sum(p * np.log(p), axis=-1)
 
 
+def in_block(B: int, L: int, h: int, cols: int) -> bool:
+    """Whether flat cell B lies in block_h(L) on a grid of ``cols`` columns: the same
+    aligned block of BLOCK_CELLS[h - 1] cells a side."""
+    size = BLOCK_CELLS[h - 1]
+    (rb, cb), (rl, cl) = divmod(int(B), cols), divmod(int(L), cols)
+    return rb // size == rl // size and cb // size == cl // size
+
+
 @dataclass(frozen=True)
 class SaccadeModel:
     """The generative model's constants: grid, confusions, preferences (see module doc).
@@ -124,9 +132,7 @@ class SaccadeModel:
 
     def in_block(self, B: int, L: int, h: int) -> bool:
         """Whether cell B lies in block_h(L) (the definition the box sums implement)."""
-        size = BLOCK_CELLS[h - 1]
-        (rb, cb), (rl, cl) = divmod(B, self.cols), divmod(L, self.cols)
-        return rb // size == rl // size and cb // size == cl // size
+        return in_block(B, L, h, self.cols)
 
     # -- outcomes ---------------------------------------------------------------------------
     def outside_rows(self, background: Array | None = None) -> Array:

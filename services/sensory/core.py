@@ -1,0 +1,206 @@
+"""Levels 1+2 as a core: choose where to look, carry the eye there, learn from what it sees.
+
+Every 1 / mdp_rate_hz of sim time (a fixation) the discrete level (:mod:`.mdp`):
+
+1. scores the fixation that just ended: the newest foveal sample taken at the chosen
+   acuity with the eye inside the chosen block is recognised by the weak models
+   (``WeakModels.recognise``: q(what | sample)), and that soft outcome updates q(B)
+   exactly; a fixation whose eye never landed teaches nothing;
+2. publishes ``sensory/belief``: q(B), its moments (level 3's ball evidence), the what and
+   where posteriors (where: Bayesian model reduction of the oculomotor cause, the cell
+   the eye most likely landed on);
+3. forms the prior for the next fixation: level 3's Gaussian prediction for the next
+   fixation's time integrated over the cells when it is fresh, else q(B) diffused;
+4. picks the next saccade (L, h) by expected free energy and hands its block centre to the
+   oculomotor DEM as the attracting location.
+
+At the eye rate (rate_hz) the DEM (:class:`.oculomotor.EyeBelief`) steps on the sensed eye
+position and its action goes out as ``camera/cmd/eye`` with the chosen acuity.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from shared import geometry as geo
+from shared import world
+from shared.config import Config
+from shared.messages import EyeCmd, Fovea, Message, ProprioBelief, SensoryBelief
+from shared.service import Output, Subscription
+from shared.vision.model import WeakModels
+
+from . import mdp
+from .oculomotor import EyeBelief
+
+FOVEA_TOPIC = "camera/fovea"
+PROPRIO_TOPIC = "proprio/belief"
+EYE_CMD_TOPIC = "camera/cmd/eye"
+BELIEF_TOPIC = "sensory/belief"
+GRID_LEVEL = 3  # the MDP's grid: 16 x 32 cells of 8 x 8 px
+N_BEST = 5  # G values reported
+# Due times are k / rate; a tick a hair early still counts.
+TIME_EPS = 1e-9
+
+Array = np.ndarray
+
+
+def block_centre(model: mdp.SaccadeModel, L: int, h: int) -> Array:
+    """Normalised centre of block_h(L): the level-3 cell for h <= 3, the aligned 2 x 2 or
+    4 x 4 block (the level-h cell the sample will cover) for h = 4, 5."""
+    row, col = divmod(L, model.cols)
+    size = mdp.BLOCK_CELLS[h - 1]
+    cells = geo.grid_centres_norm(GRID_LEVEL).reshape(model.rows, model.cols, 2)
+    r0, c0 = (row // size) * size, (col // size) * size
+    return cells[r0 : r0 + size, c0 : c0 + size].reshape(-1, 2).mean(axis=0)
+
+
+class SensoryCore:
+    """Levels 1+2: the saccadic MDP and the oculomotor DEM (see the module docstring)."""
+
+    name = "sensory"
+
+    def __init__(self, cfg: Config, vision: WeakModels) -> None:
+        s = cfg.sensory
+        self.cfg = s
+        self.rate_hz = s.rate_hz
+        self.period = 1.0 / s.mdp_rate_hz
+        self.subscriptions = {
+            FOVEA_TOPIC: Subscription(Fovea, latest=True),
+            PROPRIO_TOPIC: Subscription(ProprioBelief, latest=True),
+        }
+        if "acuity" not in vision.confusion:
+            raise ValueError("the vision model holds no acuity confusions: train it anew")
+        R = mdp.confusion_rows(mdp.acuity_confusion(vision.confusion["acuity"]))
+        rows, cols = geo.level_shape(GRID_LEVEL)
+        self.model = mdp.SaccadeModel.preferring_ball(R, s.ball_preference, rows=rows, cols=cols)
+        self.vision = vision
+        self._player_x, self._opponent_x = cfg.physics.player_x, cfg.physics.opponent_x
+        self.x_edges, self.y_edges = geo.grid_edges_world(GRID_LEVEL)
+        self.centres = geo.grid_centres_norm(GRID_LEVEL)
+        self.eye = EyeBelief(
+            speed_limit=cfg.camera.eye_speed, dt=1.0 / s.rate_hz, kappa=s.eye_kappa
+        )
+        self.rng = np.random.default_rng(s.seed)
+        n = self.model.n_cells
+        self.q = np.full(n, 1.0 / n)
+        self.fixation: tuple[int, int] | None = None  # (L, h) being carried out
+        self.fixation_t = 0.0
+        self.target = np.zeros(2)
+        self.fovea: Fovea | None = None
+        self.prediction: ProprioBelief | None = None
+        self.landed: Array | None = None  # q(what) of the newest landed sample
+        self.next_decision = -math.inf
+        self.fixations = self.landings = self.ball_seen = 0
+
+    def handle(self, topic: str, msg: Message) -> None:
+        if topic == FOVEA_TOPIC and isinstance(msg, Fovea):
+            self.fovea = msg
+            self._score_sample(msg)
+        elif topic == PROPRIO_TOPIC and isinstance(msg, ProprioBelief):
+            self.prediction = msg
+
+    def tick(self, t: float) -> list[Output]:
+        out: list[Output] = []
+        if t + TIME_EPS >= self.next_decision:
+            out.extend(self._decide(t))
+            self.next_decision = (math.floor(t / self.period + TIME_EPS) + 1) * self.period
+        sensed = self.fovea.eye if self.fovea is not None else np.full(2, np.nan)
+        command, _ = self.eye.step(np.asarray(sensed, dtype=float), self.target, t=t)
+        h = self.fixation[1] if self.fixation is not None else 5
+        out.append(
+            (EYE_CMD_TOPIC, EyeCmd(t=t, vx=float(command[0]), vy=float(command[1]), acuity=h))
+        )
+        return out
+
+    # -- one fixation ---------------------------------------------------------------------
+    def _score_sample(self, sample: Fovea) -> None:
+        """Keep q(what | sample) of a sample taken at the chosen acuity inside the block."""
+        if self.fixation is None or len(sample.cells) == 0:
+            return
+        L, h = self.fixation
+        row, col = geo.norm_to_cell(float(sample.eye[0]), float(sample.eye[1]), GRID_LEVEL)
+        if sample.acuity != h or not self.model.in_block(
+            int(row) * self.model.cols + int(col), L, h
+        ):
+            return
+        q_what, _ = self.vision.recognise(sample.cells, sample.coeffs)
+        if np.all(np.isfinite(q_what)):
+            self.landed = np.asarray(q_what, dtype=float)
+
+    def _decide(self, t: float) -> list[Output]:
+        out: list[Output] = []
+        background = self._paddle_classes()
+        if self.fixation is not None:
+            L, h = self.fixation
+            what = self.landed if self.landed is not None else np.full(mdp.N_CLASSES, np.nan)
+            if self.landed is not None:
+                self.q = self.model.update(self.q, L, h, self.landed, background)
+                self.landings += 1
+                self.ball_seen += int(np.argmax(self.landed) == mdp.BALL)
+            out.append((BELIEF_TOPIC, self._belief(t, what)))
+        prior = self._prior(t + self.period)
+        G = self.model.expected_free_energy(prior, background)
+        alpha = self.cfg.alpha if self.cfg.selection == "sample" else None
+        L, h = mdp.choose(G, alpha, self.rng)
+        self.q, self.fixation, self.fixation_t = prior, (L, h), t
+        self.target = block_centre(self.model, L, h)
+        self.landed = None
+        self.fixations += 1
+        self._g_best = np.sort(G.ravel())[:N_BEST]
+        return out
+
+    def _prior(self, when: float) -> Array:
+        """Level 3's predicted ball position nearest ``when``, integrated over the cells, when
+        fresh; else this level's own diffusion of q(B)."""
+        p, s = self.prediction, self.cfg
+        if p is not None and len(p.pred_t) and when - p.t <= s.prediction_timeout_s + self.period:
+            i = int(np.argmin(np.abs(p.pred_t - when)))
+            return mdp.gaussian_cell_prior(
+                p.pred_mean[i], p.pred_cov[i], self.x_edges, self.y_edges, floor=s.prior_floor
+            )
+        return mdp.diffuse(
+            self.q, self.model.rows, self.model.cols, s.diffusion_stay, s.prior_floor
+        )
+
+    def _paddle_classes(self) -> Array | None:
+        """c(L, h) from level 3's believed paddles (None before level 3 speaks)."""
+        p = self.prediction
+        if p is None:
+            return None
+        half = (world.PADDLE_HALF_THICKNESS, world.PADDLE_HALF_LENGTH)
+        paddles = [
+            (mdp.PLAYER, self._player_x, float(p.mean[4]), *half),
+            (mdp.OPPONENT, self._opponent_x, float(p.mean[6]), *half),
+        ]
+        return mdp.paddle_classes(self.model, self.x_edges, self.y_edges, paddles)
+
+    def _belief(self, t: float, what: Array) -> SensoryBelief:
+        L, h = self.fixation
+        mean, cov = mdp.moments(self.q, self.x_edges, self.y_edges)
+        where = self.eye.where_posterior(self.centres)
+        cell = int(np.argmax(where))
+        return SensoryBelief(
+            t=t,
+            q_ball=self.q.reshape(self.model.rows, self.model.cols).astype(np.float32),
+            fixation=L,
+            acuity=h,
+            target=self.target.copy(),
+            eye=self.eye.gf.x[0].copy(),
+            what=np.nan_to_num(what, nan=0.0),
+            where_cell=cell,
+            where_p=float(min(max(where[cell], 0.0), 1.0)),
+            g_best=getattr(self, "_g_best", np.zeros(0)),
+            fixation_t=self.fixation_t,
+            ball_mean=mean,
+            ball_cov=cov,
+        )
+
+    def extra_stats(self) -> dict[str, Any]:
+        return {
+            "fixations": self.fixations,
+            "landings": self.landings,
+            "ball_seen": self.ball_seen,
+        }
