@@ -153,17 +153,24 @@ class SensoryCore:
         return out
 
     def _prior(self, when: float) -> Array:
-        """Level 3's predicted ball position nearest ``when``, integrated over the cells, when
-        fresh; else this level's own diffusion of q(B)."""
+        """The prior over B for the next fixation: this level's own transition of q(B)
+        (diffusion), times level 3's predicted ball position nearest ``when`` integrated
+        over the cells when that prediction is fresh, normalised.
+
+        The product keeps what this level alone knows: a block just found empty stays
+        unlikely even while level 3, which hears only of sightings, still predicts the ball
+        there.
+        """
         p, s = self.prediction, self.cfg
-        if p is not None and len(p.pred_t) and when - p.t <= s.prediction_timeout_s + self.period:
-            i = int(np.argmin(np.abs(p.pred_t - when)))
-            return mdp.gaussian_cell_prior(
-                p.pred_mean[i], p.pred_cov[i], self.x_edges, self.y_edges, floor=s.prior_floor
-            )
-        return mdp.diffuse(
-            self.q, self.model.rows, self.model.cols, s.diffusion_stay, s.prior_floor
+        own = mdp.diffuse(self.q, self.model.rows, self.model.cols, s.diffusion_stay, s.prior_floor)
+        if p is None or not len(p.pred_t) or when - p.t > s.prediction_timeout_s + self.period:
+            return own
+        i = int(np.argmin(np.abs(p.pred_t - when)))
+        top_down = mdp.gaussian_cell_prior(
+            p.pred_mean[i], p.pred_cov[i], self.x_edges, self.y_edges, floor=s.prior_floor
         )
+        prior = own * top_down
+        return prior / prior.sum()
 
     def _paddle_classes(self) -> Array | None:
         """c(L, h) from level 3's believed paddles (None before level 3 speaks)."""
