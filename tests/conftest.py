@@ -125,3 +125,13 @@ def make_state(
         cmd_t=-1.0,
         cmd_fresh=False,
     )
+
+
+@pytest.fixture(scope="session")
+def small_vision_model():
+    """(model, summary): weak models trained on 300 real-pipeline frames (segments of 100),
+    their confusions measured on 40 held-out frames; shared by the tests that need one."""
+    from aifpong import vision
+
+    small = load_config(overrides=["vision.segment_frames=100"])
+    return vision.train_and_measure(small, n_frames=300, seed=0, test_frames=40)

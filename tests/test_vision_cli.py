@@ -18,7 +18,7 @@ from shared.vision import figures
 from shared.vision import model as vm
 
 ROOT = Path(__file__).resolve().parent.parent
-SMALL = ["vision.segment_frames=100"]
+SMALL = ["vision.segment_frames=100"]  # the small model of conftest.small_vision_model
 # Ball vs not-ball balanced accuracy floors of a 300-frame model on 40 held-out frames, for
 # samples at acuity h against the label of their level-h cell. The default model (10000
 # frames) reaches 0.9985 / 0.998 / 0.993 / 0.986 / 0.986 on 1000 held-out frames; a
@@ -33,9 +33,8 @@ LEVEL_FLOORS = {1: 0.75, 2: 0.93, 3: 0.92, 4: 0.88, 5: 0.88}
 
 
 @pytest.fixture(scope="module")
-def small_model() -> tuple[vm.WeakModels, dict]:
-    cfg = load_config(overrides=SMALL)
-    return vision.train_and_measure(cfg, n_frames=300, seed=0, test_frames=40)
+def small_model(small_vision_model) -> tuple[vm.WeakModels, dict]:
+    return small_vision_model
 
 
 def test_small_model_tells_the_ball_from_the_rest_on_held_out_frames(small_model) -> None:
