@@ -200,3 +200,37 @@ def test_add_arguments_leaves_the_callers_config_options_alone():
     args = parser.parse_args(["--agent", "intercept", "--set", "a.b=1", "--progress"])
     assert args.agent == "intercept" and args.sub_set == ["a.b=1"] and args.progress
     assert args.serves == 200 and args.seed == 0 and not args.json
+
+
+def test_levels_follow_the_vision_and_refuse_what_cannot_run() -> None:
+    from aifpong.sim import parse_levels
+    from shared.config import ConfigError
+
+    assert parse_levels(None, "oracle") == ("proprio",)
+    assert parse_levels(None, "fovea") == ("sensory", "proprio")
+    assert parse_levels("proprio, sensory", "oracle") == ("sensory", "proprio")
+    for text, evidence, words in [
+        ("proprio", "fovea", "needs the sensory level"),
+        ("sensory", "oracle", "must include proprio"),
+        ("intero,proprio", "oracle", "unknown"),
+    ]:
+        with pytest.raises(ConfigError, match=words):
+            parse_levels(text, evidence)
+
+
+def test_the_full_vision_loop_runs_in_lockstep_and_reports_its_gaze(small_vision_model) -> None:
+    """One serve with camera, sensory and proprio (fovea evidence): the summary carries the
+    fixations (25 per sim second) and gaze_on_ball_rate, a fraction."""
+    import dataclasses
+
+    from shared.config import load_config
+
+    cfg = load_config()
+    cfg = dataclasses.replace(cfg, proprio=dataclasses.replace(cfg.proprio, evidence="fovea"))
+    result = simulate(
+        cfg, "aif", 1, seed=0, levels=("sensory", "proprio"), vision_model=small_vision_model[0]
+    )
+    assert result["levels"] == ["sensory", "proprio"] and result["evidence"] == "fovea"
+    assert result["fixations"] == pytest.approx(result["sim_seconds"] * 25, abs=2)
+    assert 0.0 <= result["gaze_on_ball_rate"] <= 1.0
+    assert result["agent_stats"]["sensory"]["landings"] > 0.8 * result["fixations"]
