@@ -93,6 +93,7 @@ class SensoryCore:
         self.prediction: ProprioBelief | None = None
         self.landed: Array | None = None  # q(what) of the newest landed sample
         self.next_decision = -math.inf
+        self._g_best = np.zeros(0)  # the lowest G of the newest decision
         self.fixations = self.landings = self.ball_seen = 0
 
     def handle(self, topic: str, msg: Message) -> None:
@@ -199,7 +200,7 @@ class SensoryCore:
             what=np.nan_to_num(what, nan=0.0),
             where_cell=cell,
             where_p=float(min(max(where[cell], 0.0), 1.0)),
-            g_best=getattr(self, "_g_best", np.zeros(0)),
+            g_best=self._g_best,
             fixation_t=self.fixation_t,
             ball_mean=mean,
             ball_cov=cov,
