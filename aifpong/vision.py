@@ -35,11 +35,10 @@ from typing import Any
 
 import numpy as np
 
-from shared.config import CONFIG_DIR, Config
+from shared.config import Config, repo_path
 from shared.vision import labels as lab
 from shared.vision import model as vm
 
-ROOT = CONFIG_DIR.parent
 AGENT_CYCLE = ("random", "tracker", "intercept")
 BATCH_FRAMES = 32  # frames per statistics update (bincount over a batch at once)
 CHI2_LEVELS = (0.5, 0.9, 0.99)
@@ -60,8 +59,7 @@ CONFUSION_DOC = (
 
 def model_path(cfg: Config) -> Path:
     """vision.model_path, relative paths taken from the repository root."""
-    path = Path(cfg.vision.model_path)
-    return path if path.is_absolute() else ROOT / path
+    return repo_path(cfg.vision.model_path)
 
 
 def config_hash(cfg: Config, frames: int | None = None, seed: int | None = None) -> str:

@@ -3,7 +3,9 @@
 # Watch from the host:  aifpong monitor --connect tcp/127.0.0.1:7447
 # The player is the active inference agent (proprio, today with the oracle as its vision);
 # a baseline plays instead with:  docker compose -f docker/compose.yaml --profile baseline up
-# (then stop proprio: only one agent may command the paddle).
+# (then stop proprio: only one agent may command the paddle). Levels 1+2 (the eye's
+# control) run with --profile vision; they read the vision model the host trained
+# (`aifpong vision train` writes .cache/vision_model.npz, mounted read-only below).
 name: aifpong
 
 x-service: &service
@@ -41,6 +43,13 @@ services:
   proprio:
     <<: *service
     command: ["run", "proprio", "--connect", "tcp/router:7447"]
+
+  sensory:
+    <<: *service
+    command: ["run", "sensory", "--connect", "tcp/router:7447"]
+    volumes:
+      - ../.cache:/app/.cache:ro
+    profiles: ["vision"]
 
   baseline:
     <<: *service

@@ -16,6 +16,13 @@ from typing import Any, get_type_hints
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
 DEFAULT_CONFIG = CONFIG_DIR / "default.toml"
+REPO_ROOT = CONFIG_DIR.parent
+
+
+def repo_path(text: str) -> Path:
+    """A path from the config: absolute as given, relative ones under the repository root."""
+    path = Path(text)
+    return path if path.is_absolute() else REPO_ROOT / path
 
 
 class ConfigError(ValueError):

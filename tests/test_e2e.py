@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 import psutil
 import pytest
-from conftest import Children, free_port  # tests/ is on sys.path (rootdir conftest)
+from conftest import Children, free_port, run_aifpong  # tests/ is on sys.path
 
 from shared.bus import Bus, open_session
 from shared.config import Config
@@ -254,3 +254,45 @@ def test_level_three_plays_over_the_router(cfg: Config, router: str, children: C
     truth = {s.t: s.ball[:2] for s in states}
     errors = [np.hypot(*(b.mean[:2] - truth[b.t])) for b in beliefs if b.t in truth]
     assert len(errors) > 0.8 * len(beliefs) and np.median(errors) < 0.01
+
+
+def test_levels_one_to_three_run_over_the_router(
+    cfg: Config, router: str, children: Children, small_vision_model, tmp_path: Path
+) -> None:
+    """physics, camera, sensory and proprio (fovea evidence) as subprocesses, the sensory
+    node reading a small model from a file: level 2 decides at its 25 Hz, commands the eye
+    at 250 Hz, the camera follows its acuity, and level 3 hears from it."""
+    model_file = small_vision_model[0].save(tmp_path / "vision.npz")
+    extra = ["--set", f"vision.model_path='{model_file}'", "--set", "proprio.evidence='fovea'"]
+    names = ("physics", "camera", "sensory", "proprio")
+    procs = [children.start(*GAME, *extra, "run", name, "--connect", router) for name in names]
+    topics = ("sensory/belief", "camera/cmd/eye", "camera/fovea", "proprio/belief")
+    with own_bus(cfg, router) as bus:
+        taps = {t: bus.tap(t) for t in topics}
+        wait_alive(bus, names, procs)
+        for tap in taps.values():
+            tap.drain()
+        start = time.monotonic()
+        got: dict[str, list] = {topic: [] for topic in taps}
+        while time.monotonic() - start < MEASURE_S:
+            time.sleep(0.05)
+            for topic, tap in taps.items():
+                got[topic].extend(tap.drain())
+        elapsed = time.monotonic() - start
+    decoded = {topic: [_decode(item[1]) for item in items] for topic, items in got.items()}
+    assert all(m is not None for msgs in decoded.values() for m in msgs)
+    assert len(decoded["sensory/belief"]) / elapsed > 0.8 * cfg.sensory.mdp_rate_hz
+    assert len(decoded["camera/cmd/eye"]) / elapsed > 0.8 * cfg.sensory.rate_hz
+    chosen = {b.acuity for b in decoded["sensory/belief"]}
+    sampled = {f.acuity for f in decoded["camera/fovea"]}
+    assert chosen <= sampled | {cfg.camera.initial_acuity}  # the eye samples as told
+    assert len(decoded["proprio/belief"]) / elapsed > 0.8 * cfg.proprio.rate_hz
+
+
+def test_the_sensory_node_refuses_a_missing_model_saying_what_to_do(tmp_path: Path) -> None:
+    missing = tmp_path / "none.npz"
+    result = run_aifpong(
+        "--set", f"vision.model_path='{missing}'", "run", "sensory", "--duration", "1"
+    )
+    assert result.returncode != 0
+    assert "no vision model" in result.stderr and "aifpong vision train" in result.stderr

@@ -24,7 +24,7 @@ from shared.config import Config
 ROOT = Path(__file__).resolve().parent.parent
 DOCKER = ROOT / "docker"
 ROUTER_JSON5 = ROOT / "configs" / "zenoh" / "router.json5"
-NODE_SERVICES = ("physics", "camera", "proprio", "baseline")
+NODE_SERVICES = ("physics", "camera", "proprio", "sensory", "baseline")
 # Services that command the player's paddle: only one of them may start by default.
 PLAYERS = ("proprio", "baseline")
 
