@@ -68,6 +68,20 @@ def wait_alive(bus: Bus, names: tuple[str, ...], procs: list[subprocess.Popen]) 
     pytest.fail(f"not alive within {START_TIMEOUT_S} s: {set(names) - set(bus.alive())}")
 
 
+def record(taps: dict) -> tuple[dict[str, list], float]:
+    """What the taps hear over MEASURE_S from now (earlier samples dropped: every service
+    is up), per topic, and the seconds it took."""
+    for tap in taps.values():
+        tap.drain()
+    start = time.monotonic()
+    got: dict[str, list] = {topic: [] for topic in taps}
+    while time.monotonic() - start < MEASURE_S:
+        time.sleep(0.05)
+        for topic, tap in taps.items():
+            got[topic].extend(tap.drain())
+    return got, time.monotonic() - start
+
+
 def leftovers(marker: str) -> list[str]:
     """Live processes (not zombies) whose command line holds ``marker``."""
     found = []
@@ -90,15 +104,7 @@ def test_services_play_over_the_router(cfg: Config, router: str, children: Child
         }
         stats = bus.subscribe("*/stats", Subscription(Stats, latest=False))
         wait_alive(bus, SERVICES, procs)
-        for tap in taps.values():
-            tap.drain()  # count from here: every service is up
-        start = time.monotonic()
-        got: dict[str, list] = {topic: [] for topic in taps}
-        while time.monotonic() - start < MEASURE_S:
-            time.sleep(0.05)
-            for topic, tap in taps.items():
-                got[topic].extend(tap.drain())
-        elapsed = time.monotonic() - start
+        got, elapsed = record(taps)
         alive = bus.alive()
         latest_stats = {msg.service: msg for msg, _ in bus.receive(stats)}
 
@@ -235,15 +241,7 @@ def test_level_three_plays_over_the_router(cfg: Config, router: str, children: C
     with own_bus(cfg, router) as bus:
         taps = {t: bus.tap(t) for t in ("physics/state", "physics/event", "proprio/belief")}
         wait_alive(bus, names, procs)
-        for tap in taps.values():
-            tap.drain()
-        start = time.monotonic()
-        got: dict[str, list] = {topic: [] for topic in taps}
-        while time.monotonic() - start < MEASURE_S:
-            time.sleep(0.05)
-            for topic, tap in taps.items():
-                got[topic].extend(tap.drain())
-        elapsed = time.monotonic() - start
+        got, elapsed = record(taps)
     decoded = {topic: [_decode(item[1]) for item in items] for topic, items in got.items()}
     assert all(m is not None for msgs in decoded.values() for m in msgs)
     beliefs, states = decoded["proprio/belief"], decoded["physics/state"]
@@ -270,15 +268,7 @@ def test_levels_one_to_three_run_over_the_router(
     with own_bus(cfg, router) as bus:
         taps = {t: bus.tap(t) for t in topics}
         wait_alive(bus, names, procs)
-        for tap in taps.values():
-            tap.drain()
-        start = time.monotonic()
-        got: dict[str, list] = {topic: [] for topic in taps}
-        while time.monotonic() - start < MEASURE_S:
-            time.sleep(0.05)
-            for topic, tap in taps.items():
-                got[topic].extend(tap.drain())
-        elapsed = time.monotonic() - start
+        got, elapsed = record(taps)
     decoded = {topic: [_decode(item[1]) for item in items] for topic, items in got.items()}
     assert all(m is not None for msgs in decoded.values() for m in msgs)
     assert len(decoded["sensory/belief"]) / elapsed > 0.8 * cfg.sensory.mdp_rate_hz
