@@ -1,0 +1,178 @@
+"""Where the ball lies under a foveal sample: its position from the Haar details it left.
+
+The weak models say *what* a sample shows; this says *where* the ball is, given that it is
+there. A ball is a bright disk of known radius and contrast on a flat table, and the Haar
+transform is linear, so the triplet a ball centred at p leaves in a level-k cell is
+
+    d_k(p) = c sum_(r, s) K_k[r, s] a_p(r, s)
+
+with K_k the level-k detail kernels (H, V, D) of the cell's 2^k x 2^k pixels (read off
+pywt itself, so its conventions are ours), a_p the disk's pixel coverage (exact area
+fractions, supersampled) and c the ball's contrast over the table. The likelihood of the
+sample's triplets v_k under a ball at p is N(v_k; d_k(p), sigma^2 I) over its cells; on
+a lattice of candidate centres (half-pixel steps) over the block where the ball was seen
+it gives the posterior under a flat prior, moment-matched to a Gaussian in world metres.
+Fine acuity samples many levels and pins the ball to about a pixel; an h = 5 gist
+(one 32 px cell) still tells which quadrant it is in.
+
+Tables: for each level and each half-pixel phase of the centre, d_k as a function of the
+disk's integer offset from the cell is one cross-correlation of K_k with the coverage
+patch, computed once.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pywt
+from scipy.signal import correlate2d
+
+from shared import geometry as geo
+from shared import world
+
+from .wavelets import MODE, WAVELET
+
+Array = np.ndarray
+
+BALL_RADIUS_PX = world.BALL_RADIUS / geo.METRES_PER_PIXEL
+STEP_PX = 0.5  # the lattice of candidate centres
+SUPERSAMPLE = 16  # coverage sub-samples per pixel side
+HALF = int(np.ceil(BALL_RADIUS_PX + 1.0))  # coverage patch half size: (2 HALF + 1) px a side
+# Rendered contrast of the ball over the table (world.Grey), and the triplets' noise: what
+# the disk model leaves unexplained (rendering's edges, a paddle nearby), calibrated
+# against real frames (tests/test_vision_locate.py measures the errors).
+CONTRAST = world.Grey().ball - world.Grey().table
+NOISE_SD = 0.08
+# Variance (px^2) added to every estimate: the disk model is exact only up to the renderer's
+# edge rounding, which leaves fine-acuity estimates about 0.25 px off.
+FLOOR_VAR_PX = 0.3**2
+
+
+def detail_kernels(k: int) -> Array:
+    """K_k (3, 2^k, 2^k): the level-k (H, V, D) of cell (0, 0) per unit pixel, from pywt."""
+    size = 1 << k
+    basis = np.eye(size * size).reshape(size * size, size, size)
+    details = pywt.wavedec2(basis, WAVELET, mode=MODE, level=k, axes=(-2, -1))[1]
+    return np.stack([d[:, 0, 0] for d in details]).reshape(3, size, size)
+
+
+def coverage(phase: tuple[float, float], radius: float = BALL_RADIUS_PX) -> Array:
+    """a_p: the fraction of each pixel of a (2 HALF + 1)^2 patch inside a disk whose
+    centre sits at (HALF + phase_row, HALF + phase_col) in the patch's continuous pixel
+    coordinates (pixel (i, j) spans [i, i + 1) x [j, j + 1))."""
+    n = 2 * HALF + 1
+    sub = (np.arange(n * SUPERSAMPLE) + 0.5) / SUPERSAMPLE
+    dy = sub[:, None] - (HALF + phase[0])
+    dx = sub[None, :] - (HALF + phase[1])
+    inside = (dy**2 + dx**2 <= radius**2).astype(float)
+    return inside.reshape(n, SUPERSAMPLE, n, SUPERSAMPLE).mean(axis=(1, 3))
+
+
+@dataclass(frozen=True)
+class BallLocator:
+    """Posterior over the ball's centre from a foveal sample (see the module docstring)."""
+
+    tables: tuple[Array, ...]  # per level: (phases 2 x 2, 3, offsets, offsets)
+    kernels: tuple[Array, ...]  # per level: K_k (3, 2^k, 2^k)
+    contrast: float = CONTRAST
+    noise_sd: float = NOISE_SD
+
+    @classmethod
+    def build(cls, contrast: float = CONTRAST, noise_sd: float = NOISE_SD) -> BallLocator:
+        phases = (0.0, STEP_PX)
+        tables, kernels = [], []
+        for k in range(1, geo.N_LEVELS + 1):
+            K = detail_kernels(k)
+            kernels.append(K)
+            per_phase = []
+            for py in phases:
+                for px in phases:
+                    a = coverage((py, px))
+                    per_phase.append(
+                        np.stack([correlate2d(K[i], a, mode="full") for i in range(3)])
+                    )
+            tables.append(np.stack(per_phase))
+        return cls(
+            tables=tuple(tables), kernels=tuple(kernels), contrast=contrast, noise_sd=noise_sd
+        )
+
+    def rectangle(self, cells: Array, centre: Array, half: Array, contrast: float) -> Array:
+        """(n_cells, 3) triplets a flat rectangle leaves in the sample's cells: K_k against
+        the pixels whose centres it covers (as the renderer fills them: it does not
+        multisample), times its contrast over the table.
+
+        centre, half: world (x, y) of its centre and half extents (a paddle, whose place
+        level 3 knows): subtracted from the sample so the ball is located against it.
+        """
+        out = np.zeros((len(cells), 3))
+        r_lo, c_lo = geo.world_to_pixel(centre[0] - half[0], centre[1] + half[1])
+        r_hi, c_hi = geo.world_to_pixel(centre[0] + half[0], centre[1] - half[1])
+        for j, (k, row, col) in enumerate(np.asarray(cells, dtype=int)):
+            size = 1 << k
+            centres = np.arange(size) + 0.5
+            rr, cc = row * size + centres, col * size + centres
+            inside_r = (rr >= r_lo) & (rr < r_hi)
+            inside_c = (cc >= c_lo) & (cc < c_hi)
+            if inside_r.any() and inside_c.any():
+                a = np.outer(inside_r, inside_c).astype(float)
+                out[j] = np.tensordot(self.kernels[k - 1], a, axes=([1, 2], [0, 1]))
+        return contrast * out
+
+    def predicted(self, cells: Array, rows: Array, cols: Array) -> Array:
+        """d_k(p) (n_candidates, n_cells, 3) for candidate centres (rows, cols), continuous
+        image pixel coordinates on the half-pixel lattice."""
+        out = np.zeros((len(rows), len(cells), 3))
+        for j, (k, row, col) in enumerate(np.asarray(cells, dtype=int)):
+            size = 1 << k
+            local_r, local_c = rows - row * size, cols - col * size
+            base_r, base_c = np.floor(local_r), np.floor(local_c)
+            phase = (
+                np.round((local_r - base_r) / STEP_PX) * 2 + np.round((local_c - base_c) / STEP_PX)
+            ).astype(int)
+            # correlate2d 'full': index m = n + 2 HALF for a patch starting at pixel n.
+            m_r = (base_r - HALF).astype(int) + 2 * HALF
+            m_c = (base_c - HALF).astype(int) + 2 * HALF
+            table = self.tables[k - 1]
+            ok = (m_r >= 0) & (m_r < table.shape[2]) & (m_c >= 0) & (m_c < table.shape[3])
+            out[ok, j] = table[phase[ok], :, m_r[ok], m_c[ok]]
+        return self.contrast * out
+
+    def locate(
+        self,
+        cells: Array,
+        coeffs: Array,
+        box_rows: tuple[float, float],
+        box_cols: tuple[float, float],
+        others: Array | None = None,
+    ) -> tuple[Array, Array]:
+        """Mean (2,) and covariance (2, 2) in world metres (x, y) of the ball's centre, from
+        the sample (cells (n, 3) rows (k, row, col), coeffs (n, 3)), with a flat prior over
+        the pixel box [box_rows) x [box_cols) (where the ball was seen); others (n, 3): the
+        triplets known objects leave there (:meth:`rectangle`), taken off first. Non-finite
+        coefficients raise ValueError (nothing can be said of where the ball is).
+
+        p(p | v) ∝ exp(-|v - d(p)|^2 / (2 sigma^2)) on the half-pixel lattice; the moments
+        carry the lattice's own spread (STEP^2 / 12 per axis) and FLOOR_VAR_PX, in world metres.
+        """
+        r = np.arange(box_rows[0], box_rows[1] + 1e-9, STEP_PX)
+        c = np.arange(box_cols[0], box_cols[1] + 1e-9, STEP_PX)
+        R, C = np.meshgrid(r, c, indexing="ij")
+        R, C = R.ravel(), C.ravel()
+        seen = np.asarray(coeffs, dtype=float)
+        if not np.isfinite(seen).all():
+            raise ValueError("a foveal sample with non-finite coefficients cannot be located")
+        if others is not None:
+            seen = seen - others
+        resid = seen[None] - self.predicted(cells, R, C)
+        log_lik = -0.5 * np.sum(resid**2, axis=(1, 2)) / self.noise_sd**2
+        w = np.exp(log_lik - log_lik.max())
+        w /= w.sum()
+        mean_rc = np.array([w @ R, w @ C])
+        d = np.stack([R - mean_rc[0], C - mean_rc[1]])
+        cov_rc = (d * w) @ d.T + np.eye(2) * (STEP_PX**2 / 12 + FLOOR_VAR_PX)
+        x, y = geo.pixel_to_world(mean_rc[0], mean_rc[1])
+        # (x, y) = (col m, -row m) + const: J = [[0, m], [-m, 0]] from (row, col).
+        m = geo.METRES_PER_PIXEL
+        J = np.array([[0.0, m], [-m, 0.0]])
+        return np.array([float(x), float(y)]), J @ cov_rc @ J.T

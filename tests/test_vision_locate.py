@@ -1,0 +1,235 @@
+"""shared.vision.locate against pywt and real EGL renders: where the ball lies under a sample.
+
+The kernels and the disk coverage are checked against their definitions (pywt's own
+transform, the disk's area); the locator itself against frames rendered by
+shared.vision.render, with the eye where the oculomotor loop would put it (the centre of the
+ball's level-max(h, 3) cell) and the flat prior over that cell's pixel block. Figures are
+printed (run with -s to see them).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+
+import mujoco
+import numpy as np
+import pytest
+import pywt
+
+from shared import geometry as geo
+from shared import world
+from shared.config import load_config
+from shared.vision import wavelets
+from shared.vision.locate import BALL_RADIUS_PX, BallLocator, coverage, detail_kernels
+from shared.vision.render import FrameRenderer
+from shared.vision.wavelets import MODE, WAVELET
+
+CFG = load_config()
+PLAYER_X = CFG.physics.player_x
+OPPONENT_X = CFG.physics.opponent_x
+PADDLE_HALF = (world.PADDLE_HALF_THICKNESS, world.PADDLE_HALF_LENGTH)
+PLAYER_CONTRAST = world.Grey().player - world.Grey().table
+FAR_BALL = (0.9, 0.6)  # a ball well away from the player's paddle
+WIDEN_PX = 3.0  # the prior box: the cell's pixel block widened by this on every side
+N_BALLS = 40
+# RMSE bounds per axis (m) by acuity; measured about 0.26 cm (h <= 3), 1.5 cm, 4.8 cm.
+RMSE_BOUND = {1: 0.01, 2: 0.01, 3: 0.01, 4: 0.03, 5: 0.07}
+NEES_MEDIAN = (0.1, 6.0)  # a 2-D NEES has median ~1.4 when the covariance is right
+
+
+Scene = tuple[mujoco.MjModel, mujoco.MjData, world.Layout, FrameRenderer]
+
+
+@pytest.fixture(scope="module")
+def scene() -> Iterator[Scene]:
+    """Model, data, layout and renderer; used in the test thread only (EGL)."""
+    model = mujoco.MjModel.from_xml_string(world.mjcf(CFG.physics, CFG.opponent))
+    data = mujoco.MjData(model)
+    renderer = FrameRenderer(model)
+    yield model, data, world.Layout.of(model), renderer
+    renderer.close()
+
+
+@pytest.fixture(scope="module")
+def locator() -> BallLocator:
+    return BallLocator.build()
+
+
+def render(
+    scene: Scene, ball: tuple[float, float], player_y: float = 0.0, opponent_y: float = 0.0
+) -> wavelets.HaarPyramid:
+    """The Haar pyramid of the world rendered with the ball and paddles at these places."""
+    model, data, layout, renderer = scene
+    world.set_pose(
+        model,
+        data,
+        layout,
+        PLAYER_X,
+        np.array([ball[0], ball[1], 0.0, 0.0]),
+        np.array([PLAYER_X, player_y, 0.0, 0.0]),
+        np.array([OPPONENT_X, opponent_y, 0.0, 0.0]),
+    )
+    return wavelets.pyramid(renderer.grey(data))
+
+
+def sample_on_ball(
+    pyr: wavelets.HaarPyramid, x: float, y: float, h: int
+) -> tuple[np.ndarray, np.ndarray, tuple[float, float], tuple[float, float]]:
+    """(cells, coeffs, box_rows, box_cols): the acuity-h sample with the eye at the centre of
+    the ball's level-max(h, 3) cell, and that cell's pixel block widened by WIDEN_PX."""
+    k = max(h, 3)
+    row, col = (int(v) for v in geo.world_to_cell(x, y, k))
+    nx, ny = geo.cell_centre_norm(geo.Cell(k, row, col))
+    cells, coeffs = wavelets.foveal_sample(pyr, float(nx), float(ny), h)
+    size = 1 << k
+    box_r = (row * size - WIDEN_PX, (row + 1) * size + WIDEN_PX)
+    box_c = (col * size - WIDEN_PX, (col + 1) * size + WIDEN_PX)
+    return cells, coeffs, box_r, box_c
+
+
+# --- kernels and coverage, pure --------------------------------------------------------
+
+
+@pytest.mark.parametrize("k", range(1, geo.N_LEVELS + 1))
+def test_detail_kernels_agree_with_pywt(k: int) -> None:
+    """sum(K_k * block) is pywt's level-k (H, V, D) of cell (0, 0), to rounding (1e-12)."""
+    img = np.random.default_rng(k).uniform(size=(32, 32))
+    details = pywt.wavedec2(img, WAVELET, mode=MODE, level=k)[1]  # level k, coarsest first
+    want = np.array([d[0, 0] for d in details])
+    size = 1 << k
+    K = detail_kernels(k)
+    assert K.shape == (3, size, size)
+    got = np.tensordot(K, img[:size, :size], axes=([1, 2], [0, 1]))
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("phase", [(0.0, 0.0), (0.5, 0.5)])
+def test_coverage_sums_to_the_disk_area(phase: tuple[float, float]) -> None:
+    """The pixel fractions add up to pi r^2 within 1 % (16 x 16 supersampling), each in
+    [0, 1], and the disk lies wholly inside the patch."""
+    a = coverage(phase)
+    area = np.pi * BALL_RADIUS_PX**2
+    print(f"\ncoverage phase {phase}: sum {a.sum():.3f} px^2 vs pi r^2 {area:.3f}")
+    assert abs(a.sum() - area) < 0.01 * area
+    assert a.min() >= 0.0 and a.max() <= 1.0
+    assert a[0].sum() == a[-1].sum() == a[:, 0].sum() == a[:, -1].sum() == 0.0
+
+
+# --- the ball on real renders ----------------------------------------------------------
+
+
+def test_locate_on_renders_is_accurate_and_calibrated(scene: Scene, locator: BallLocator) -> None:
+    """RMSE per axis over 40 random balls below 1 cm for h <= 3, 3 cm at h = 4 and 7 cm at
+    h = 5 (measured about 0.26, 1.5 and 4.8 cm); the median NEES e' C^-1 e in [0.1, 6], so
+    the covariance is neither far too tight nor far too loose at any acuity."""
+    rng = np.random.default_rng(0)
+    errs: dict[int, list[np.ndarray]] = {h: [] for h in range(1, 6)}
+    nees: dict[int, list[float]] = {h: [] for h in range(1, 6)}
+    for _ in range(N_BALLS):
+        x, y = rng.uniform(-1.1, 1.1), rng.uniform(-0.7, 0.7)
+        # Paddles on the far side in y, so they never share a cell with the ball.
+        far = -0.45 if y >= 0 else 0.45
+        pyr = render(scene, (x, y), far, far)
+        for h in range(1, 6):
+            mean, cov = locator.locate(*sample_on_ball(pyr, x, y, h))
+            e = mean - np.array([x, y])
+            errs[h].append(e)
+            nees[h].append(float(e @ np.linalg.solve(cov, e)))
+    print()
+    for h in range(1, 6):
+        rmse = np.sqrt(np.mean(np.square(errs[h]), axis=0))
+        med = float(np.median(nees[h]))
+        print(f"h={h}: RMSE x {100 * rmse[0]:.2f} cm, y {100 * rmse[1]:.2f} cm, NEES med {med:.2f}")
+        assert rmse.max() < RMSE_BOUND[h], (h, rmse)
+        assert NEES_MEDIAN[0] < med < NEES_MEDIAN[1], (h, med)
+
+
+# --- the player's paddle as a known rectangle ------------------------------------------
+
+
+PADDLE_YS = [0.0, 0.123, -0.31]
+# rectangle() vs the render, absolute per coefficient (coefficients up to 1.35): both fill
+# the pixels whose centres the paddle covers (the renderer does not multisample), so what is
+# left is the renderer's own rounding.
+RECT_TOL = 0.01
+RASTER_TOL = 0.01  # the same rectangle rasterised here by pixel centres vs the render
+
+
+def edge_eyes(paddle_y: float) -> list[tuple[float, float]]:
+    """World eye points on the player's paddle outline: front face, back face, far end."""
+    front = PLAYER_X + world.PADDLE_HALF_THICKNESS
+    back = PLAYER_X - world.PADDLE_HALF_THICKNESS
+    end = paddle_y + world.PADDLE_HALF_LENGTH
+    return [(front, paddle_y + 0.05), (back, paddle_y - 0.07), (PLAYER_X, end), (front, end)]
+
+
+@pytest.mark.parametrize("paddle_y", PADDLE_YS)
+def test_rectangle_predicts_the_rendered_paddle(
+    scene: Scene, locator: BallLocator, paddle_y: float
+) -> None:
+    """At acuity 1 with the eye on the paddle's outline, rectangle() gives the rendered
+    triplets within RECT_TOL = 0.01, as does the rectangle rasterised here by pixel centres
+    and put through pywt (the reference: the renderer fills pixels by their centres)."""
+    pyr = render(scene, FAR_BALL, paddle_y)
+    r_lo, c_lo = geo.world_to_pixel(PLAYER_X - PADDLE_HALF[0], paddle_y + PADDLE_HALF[1])
+    r_hi, c_hi = geo.world_to_pixel(PLAYER_X + PADDLE_HALF[0], paddle_y - PADDLE_HALF[1])
+    centres_r = np.arange(geo.IMAGE_HEIGHT) + 0.5
+    centres_c = np.arange(geo.IMAGE_WIDTH) + 0.5
+    raster = np.outer(
+        (centres_r >= r_lo) & (centres_r < r_hi), (centres_c >= c_lo) & (centres_c < c_hi)
+    )
+    raster_pyr = wavelets.pyramid(PLAYER_CONTRAST * raster.astype(float))
+    worst = worst_raster = 0.0
+    for ex, ey in edge_eyes(paddle_y):
+        nx, ny = geo.world_to_norm(ex, ey)
+        cells, coeffs = wavelets.foveal_sample(pyr, float(nx), float(ny), 1)
+        predicted = locator.rectangle(cells, (PLAYER_X, paddle_y), PADDLE_HALF, PLAYER_CONTRAST)
+        assert np.abs(coeffs).max() > 0.3  # the outline really is in the sample
+        worst = max(worst, float(np.abs(predicted - coeffs).max()))
+        _, raster_coeffs = wavelets.foveal_sample(raster_pyr, float(nx), float(ny), 1)
+        worst_raster = max(worst_raster, float(np.abs(raster_coeffs - coeffs).max()))
+    print(f"\npaddle y {paddle_y}: rectangle() max |err| {worst:.3f}, raster {worst_raster:.4f}")
+    assert worst < RECT_TOL
+    assert worst_raster < RASTER_TOL
+
+
+@pytest.mark.parametrize(
+    "paddle_y, ball_y", [(0.0, 0.03), (0.2, 0.1), (-0.3, -0.25), (0.1, 0.2), (0.0, -0.12)]
+)
+def test_locating_against_the_paddle_helps(
+    scene: Scene, locator: BallLocator, paddle_y: float, ball_y: float
+) -> None:
+    """A ball just in front of the paddle face (x = player_x + 0.07), h = 3 on its cell: the
+    paddle's triplets bias the disk fit by about 3 cm; taking rectangle() off first brings
+    the error below 1.5 cm (measured 0.1 to 0.7 cm) and below the error without it."""
+    x, y = PLAYER_X + 0.07, ball_y
+    pyr = render(scene, (x, y), paddle_y)
+    cells, coeffs, box_r, box_c = sample_on_ball(pyr, x, y, 3)
+    others = locator.rectangle(cells, (PLAYER_X, paddle_y), PADDLE_HALF, PLAYER_CONTRAST)
+    assert np.abs(others).max() > 0.1  # the paddle does share the sample's cells
+    truth = np.array([x, y])
+    plain = float(np.linalg.norm(locator.locate(cells, coeffs, box_r, box_c)[0] - truth))
+    against = float(
+        np.linalg.norm(locator.locate(cells, coeffs, box_r, box_c, others=others)[0] - truth)
+    )
+    print(f"\npaddle y {paddle_y}, ball y {ball_y}: error {plain:.4f} m -> {against:.4f} m")
+    assert against < 0.015
+    assert against < plain
+
+
+# --- bad input -------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_non_finite_coefficients_are_refused(
+    scene: Scene, locator: BallLocator, bad: float
+) -> None:
+    """One non-finite coefficient: ValueError, never a NaN or a plausible wrong place."""
+    x, y = 0.31, -0.22
+    pyr = render(scene, (x, y), 0.45, 0.45)
+    cells, coeffs, box_r, box_c = sample_on_ball(pyr, x, y, 2)
+    assert np.isfinite(locator.locate(cells, coeffs, box_r, box_c)[0]).all()
+    spoilt = np.array(coeffs, dtype=float)
+    spoilt[1, 2] = bad
+    with pytest.raises(ValueError, match="non-finite"):
+        locator.locate(cells, spoilt, box_r, box_c)
