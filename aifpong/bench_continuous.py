@@ -78,15 +78,16 @@ def level3_like_filter(numeric: bool = False) -> GeneralizedFilter:
 
 
 def _proprio_step() -> Callable[[], object]:
-    """One GameBelief step per call, the ball sweeping back and forth in x (seen)."""
+    """One GameBelief step per call, the embedded ball sweeping back and forth in x."""
     from services.proprio.filter import GameBelief  # level 3's service code: imported late
 
     belief, i = GameBelief(0.8), [0]
+    P = np.diag([1e-4, 1e-4, 1e-2, 1e-2])
 
     def step() -> None:
         i[0] += 1
         bx = 0.5 * np.sin(i[0] * 0.01)
-        belief.step(0.0, np.array([bx, 0.1]), 0.0)
+        belief.step(0.0, np.array([bx, 0.1, 0.005 * np.cos(i[0] * 0.01), 0.0]), P, 0.0)
 
     return step
 

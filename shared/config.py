@@ -105,7 +105,6 @@ class ProprioConfig:
     paddle_sd_m: float = rng(1e-5, 1.0)
     embedding_order: int = rng(1, 6)
     cause_order: int = rng(1, 4)
-    ball_evidence_orders: int = rng(2, 6)
     smoothness_s: float = rng(1e-4, 1.0)
     state_precision: list = rng()
     target_precision: float = rng(1e-6, 1e12)
@@ -113,8 +112,10 @@ class ProprioConfig:
     action_time_s: float = rng(1e-4, 10.0)
     paddle_relaxation: float = rng(0.1, 1e4)
     target_gain: float = rng(0.1, 1e4)
-    blind_q: float = rng(0.0, 1e6)
-    missing_floor: float = rng(1e-12, 1.0)
+    ball_q: float = rng(0.0, 1e6)
+    surprise_gate: float = rng(0.1, 1e6)
+    surprise_speed_sd: float = rng(0.0, 100.0)
+    hit_speed_sd: float = rng(0.0, 100.0)
     prediction_horizons_s: list = rng()
 
 
@@ -257,10 +258,6 @@ def _check_proprio(p: ProprioConfig) -> None:
     _positive_numbers("proprio.prediction_horizons_s", p.prediction_horizons_s, None, 10.0)
     if len(p.prediction_horizons_s) > 16:
         raise ConfigError("config key 'proprio.prediction_horizons_s' holds more than 16 times")
-    if p.ball_evidence_orders > p.embedding_order:
-        raise ConfigError(
-            "config key 'proprio.ball_evidence_orders' exceeds proprio.embedding_order"
-        )
     if p.oracle_rate_hz > p.rate_hz:
         raise ConfigError("config key 'proprio.oracle_rate_hz' exceeds proprio.rate_hz")
 

@@ -269,7 +269,10 @@ class SensoryBelief(Message):
     player, opponent) and ``where_cell`` / ``where_p`` the BMR posterior's mode over the
     cells the eye may have landed on; ``g_best`` the lowest expected free energies;
     ``fixation_t`` when the fixation just ended began. ``ball_mean`` (m) and ``ball_cov``
-    (m^2) are q(B) moment-matched to a Gaussian: level 3's ball evidence.
+    (m^2) are the sighting, level 3's ball evidence: the moments of the block the fixation
+    looked at (a position uniform over it), the finding's own evidence without the prior
+    level 3 gave (q(B)'s moments would count that prior twice); ``sample_t`` the sim time
+    of the frame the finding was seen in.
     """
 
     SCHEMA: ClassVar[str] = "sensory.belief"
@@ -285,6 +288,7 @@ class SensoryBelief(Message):
     fixation_t: float = spec(Num())
     ball_mean: np.ndarray = spec(Array("f8", (2,)))
     ball_cov: np.ndarray = spec(Array("f8", (2, 2)))
+    sample_t: float = spec(Num())
 
     def check_together(self) -> None:
         if self.ball_cov[0, 0] < 0 or self.ball_cov[1, 1] < 0:

@@ -259,12 +259,14 @@ def test_levels_one_to_three_run_over_the_router(
 ) -> None:
     """physics, camera, sensory and proprio (fovea evidence) as subprocesses, the sensory
     node reading a small model from a file: level 2 decides at its 25 Hz, commands the eye
-    at 250 Hz, the camera follows its acuity, and level 3 hears from it."""
+    at 250 Hz, the camera follows its acuity, level 3 hears from it, and the gaze follows
+    the ball: over half the fixations in play find it, and level 3's believed ball lies
+    within 0.1 m of the true one (median over its beliefs in play, matched by sim time)."""
     model_file = small_vision_model[0].save(tmp_path / "vision.npz")
     extra = ["--set", f"vision.model_path='{model_file}'", "--set", "proprio.evidence='fovea'"]
     names = ("physics", "camera", "sensory", "proprio")
     procs = [children.start(*GAME, *extra, "run", name, "--connect", router) for name in names]
-    topics = ("sensory/belief", "camera/cmd/eye", "camera/fovea", "proprio/belief")
+    topics = ("sensory/belief", "camera/cmd/eye", "camera/fovea", "proprio/belief", "physics/state")
     with own_bus(cfg, router) as bus:
         taps = {t: bus.tap(t) for t in topics}
         wait_alive(bus, names, procs)
@@ -277,6 +279,26 @@ def test_levels_one_to_three_run_over_the_router(
     sampled = {f.acuity for f in decoded["camera/fovea"]}
     assert chosen <= sampled | {cfg.camera.initial_acuity}  # the eye samples as told
     assert len(decoded["proprio/belief"]) / elapsed > 0.8 * cfg.proprio.rate_hz
+    states = {round(m.t, 3): m for m in decoded["physics/state"]}
+    # A fixation's time is level 2's own clock; the frame its finding came from is a state's.
+    in_play = [b for b in decoded["sensory/belief"] if _state_at(states, b.sample_t, "in_play")]
+    found = np.mean([b.what[1] >= 0.5 for b in in_play])
+    errors = [
+        np.hypot(*(b.mean[:2] - states[round(b.t, 3)].ball[:2]))
+        for b in decoded["proprio/belief"]
+        if _state_at(states, b.t, "in_play")
+    ]
+    print(
+        f"\nfixations finding the ball {found:.2f}, level 3 error median {np.median(errors):.3f} m"
+    )
+    assert len(in_play) > 50 and found > 0.5
+    assert np.median(errors) < 0.1
+
+
+def _state_at(states: dict, t: float, field: str) -> bool:
+    """The field of the physics state stamped t (to the ms), False when none was heard."""
+    state = states.get(round(t, 3))
+    return bool(state is not None and getattr(state, field))
 
 
 def test_the_sensory_node_refuses_a_missing_model_saying_what_to_do(tmp_path: Path) -> None:

@@ -76,6 +76,7 @@ def sample_messages() -> list[m.Message]:
             fixation_t=3.46,
             ball_mean=np.array([0.3, 0.1]),
             ball_cov=np.eye(2) * 1e-3,
+            sample_t=3.49,
         ),
         m.Stats(
             t=3.0,

@@ -1,5 +1,6 @@
-"""Level 3's core: the oracle's statistics, the ball predictions, the tick contract, and the
-core closing the loop with the real physics under the lockstep scheduler."""
+"""Level 3's core: the oracle's statistics, the tick contract, the game's rules followed from
+the scoreboard, and the core closing the loop with the real physics under the lockstep
+scheduler (the ball's embedding itself: tests/test_proprio_ball.py)."""
 
 from __future__ import annotations
 
@@ -18,7 +19,6 @@ from services.proprio.core import (
     SANE_RANGE_M,
     OracleEvidence,
     ProprioCore,
-    predict_ball,
 )
 from shared import world
 from shared.config import Config
@@ -61,50 +61,6 @@ def test_oracle_at_rate_zero_answers_every_call_exactly() -> None:
     oracle = OracleEvidence(0.0, 0.0, 0.0, 0.002, 0)
     ball = np.array([0.1, 0.2])
     assert all(np.array_equal(oracle(0.01 * k, ball), ball) for k in range(50))
-
-
-# --- the ball predictions ----------------------------------------------------------------------
-
-
-def monte_carlo(mean, cov, tau, n=200_000, seed=0):
-    """Draw the ball state, move it ballistically, fold y between the walls."""
-    rng = np.random.default_rng(seed)
-    s = rng.multivariate_normal(mean, cov, n)
-    x = s[:, 0] + tau * s[:, 2]
-    y = world.fold(s[:, 1] + tau * s[:, 3])
-    return np.array([x.mean(), y.mean()]), np.cov(np.stack([x, y]))
-
-
-@pytest.mark.parametrize(
-    ("mean", "tau"),
-    [
-        ([0.2, 0.1, -1.5, 0.8], 0.12),  # stays inside: no wall
-        ([0.2, 0.5, -1.5, 1.5], 0.3),  # one bounce off the top wall: y mirrored
-        ([0.0, -0.3, 1.0, -1.7], 0.8),  # two bounces: orientation restored
-    ],
-)
-def test_ball_prediction_matches_monte_carlo(mean, tau) -> None:
-    """Against 200,000 draws moved and folded: means within 2 mm, covariances within 5 %
-    of the largest entry (the signs of cov(x, y) included: mirrored after one bounce)."""
-    mean = np.array(mean)
-    A = np.array([[3, 1, 1, 2], [1, 2, -1, 1], [1, -1, 4, 0], [2, 1, 0, 5]]) * 1e-5
-    cov = A @ A.T * 1e4 + np.diag([1e-5, 1e-5, 4e-4, 4e-4])
-    got_mean, got_cov = predict_ball(mean, cov, np.array([tau]), q=0.0)
-    want_mean, want_cov = monte_carlo(mean, cov, tau)
-    assert np.abs(got_mean[0] - want_mean).max() < 2e-3
-    assert np.abs(got_cov[0] - want_cov).max() < 0.05 * np.abs(want_cov).max()
-    assert np.sign(got_cov[0][0, 1]) == np.sign(want_cov[0, 1])
-
-
-def test_ball_prediction_widens_with_the_horizon_and_with_q() -> None:
-    mean, cov = np.array([0.0, 0.0, -1.0, 0.3]), np.diag([1e-6, 1e-6, 1e-2, 1e-2])
-    taus = np.array([0.04, 0.08, 0.12, 0.16])
-    _, quiet = predict_ball(mean, cov, taus, q=0.0)
-    _, noisy = predict_ball(mean, cov, taus, q=1.0)
-    var = quiet[:, 1, 1]
-    assert np.all(np.diff(var) > 0)
-    assert var == pytest.approx(1e-6 + 1e-2 * taus**2)
-    assert noisy[:, 1, 1] - var == pytest.approx(taus**3 / 3)
 
 
 # --- the tick contract -----------------------------------------------------------------------
@@ -156,6 +112,22 @@ def test_a_slower_filter_rate_skips_states_between_its_steps(cfg: Config) -> Non
     assert said == [True, False] * 5 and core.steps == 5
 
 
+def test_the_scoreboard_tells_the_rules_rest_then_serve_then_a_new_rally(cfg: Config) -> None:
+    """Rally 1 waiting to be served: the ball held at rest at the centre whatever is seen;
+    in play: launched with the serve's velocity moments; serve number 2: at rest again."""
+    from services.proprio.ball import serve_moments
+
+    core = ProprioCore(with_proprio(cfg, evidence="fovea"))
+    waiting = dataclasses.replace(make_state(0.01), in_play=False)
+    outputs_of(core, waiting)
+    assert core.ball.resting and np.array_equal(core.ball.m, np.zeros(4))
+    outputs_of(core, make_state(0.02))
+    mean, _ = serve_moments(cfg.physics, 1)
+    assert not core.ball.resting and core.ball.m[2:] == pytest.approx(mean)
+    outputs_of(core, dataclasses.replace(make_state(0.03), serve=2, in_play=False))
+    assert core.ball.resting and core.ball.rallies == 2
+
+
 # --- the closed loop with the real world ---------------------------------------------------------
 
 
@@ -197,8 +169,8 @@ class GapOracle:
 def test_absent_evidence_for_seconds_widens_the_belief_and_never_drives_the_paddle_wild(
     cfg: Config,
 ) -> None:
-    """Blind from 2 s to 5 s of play: the ball's believed variance grows (to a spread
-    wider than the field), the command stays within the speed limit, the paddle stays
+    """Blind from 2 s to 5 s of play: the ball's believed variance grows all through the gap
+    (by over 1e3 times in 3 s), the command stays within the speed limit, the paddle stays
     within its travel and goes where the belief predicts (after 0.3 s, within the lag of a
     proportional follower of y*); 0.3 s after the evidence returns the belief is back
     within 1 cm of the ball."""
@@ -207,9 +179,8 @@ def test_absent_evidence_for_seconds_widens_the_belief_and_never_drives_the_padd
     blind = [b for b in beliefs if 2.0 <= b.t < 5.0]
     var = np.array([b.cov[1, 1] for b in blind])
     assert not any(b.ball_seen for b in blind)
-    # It grows until the floor of the blind precision holds it (a spread wider than the field).
-    assert np.all(np.diff(var) >= -1e-12 * var[1:]) and var[-1] > 1e4 * beliefs[150].cov[1, 1]
-    assert var[-1] > (2 * world.BALL_HALF_Y) ** 2
+    # It grows but for the instants a rule resets it (a point: the ball put at the centre).
+    assert np.mean(np.diff(var) >= 0) > 0.95 and var.max() > 1e3 * var[0]
     assert max(abs(b.action) for b in beliefs) <= cfg.physics.paddle_speed
     paddle = np.array([by_t[round(b.t, 6)].player[1] for b in blind])
     assert np.abs(paddle).max() <= world.PADDLE_HALF_Y + 1e-3
@@ -225,9 +196,9 @@ def test_absent_evidence_for_seconds_widens_the_belief_and_never_drives_the_padd
 
 def test_emulated_vision_never_diverges_and_the_belief_stays_near_the_ball(cfg: Config) -> None:
     """Evidence at 25 Hz with 4.7 cm noise (half a level-3 cell) and 20 % dropout, 30 s of
-    play: every belief finite and inside a few metres of the table, the ball
-    RMSE in play under 12 cm. (A blind step once took the constructor's 2 mm precision
-    after a 4.7 cm sample, which pinned the belief to the noise until it blew up.)"""
+    play: every belief finite and inside a few metres of the table, the ball RMSE in play
+    under 6 cm (the evidence's own is 6.6 cm; the embedding's flight and rules smooth it:
+    about 4 cm on 20 serves)."""
     emulated = with_proprio(cfg, oracle_rate_hz=25.0, oracle_noise_m=0.047, oracle_dropout=0.2)
     states, beliefs = play(emulated, 30.0)
     by_t = {round(s.t, 6): s for s in states}
@@ -237,20 +208,33 @@ def test_emulated_vision_never_diverges_and_the_belief_stays_near_the_ball(cfg: 
         for b in beliefs
         if by_t[round(b.t, 6)].in_play
     ]
-    assert len(err) > 1000 and np.sqrt(np.mean(err)) < 0.12
+    rmse = float(np.sqrt(np.mean(err)))
+    print(f"\nemulated vision: ball RMSE in play {rmse * 100:.1f} cm")
+    assert len(err) > 1000 and rmse < 0.06
 
 
-def test_a_diverging_filter_is_reset_and_never_reaches_the_wire(cfg: Config) -> None:
-    """A smoothness far above dt / 2 on noisy 25 Hz evidence makes the filter diverge (the
-    known limit of shared/aif/README). Nothing insane is published: every belief within the
+class RunawayOracle:
+    """The oracle until t0, then evidence kilometres off the table (a broken sense)."""
+
+    def __init__(self, t0: float) -> None:
+        self.t0 = t0
+        self.precision = 1.0 / 0.002**2
+        self.samples = self.dropped = 0
+
+    def __call__(self, t: float, ball_xy):
+        self.samples += 1
+        return np.asarray(ball_xy, dtype=float) + (1e3 if t >= self.t0 else 0.0)
+
+
+def test_a_diverging_belief_is_reset_and_never_reaches_the_wire(cfg: Config) -> None:
+    """Evidence 1 km off the table from 2 s on: the belief would follow it (two surprises
+    in a row are a change point). Nothing insane is published: every belief within the
     sanity bounds, every command within the speed limit; the resets are counted."""
-    bad = with_proprio(
-        cfg, smoothness_s=0.05, oracle_rate_hz=25.0, oracle_noise_m=0.047, oracle_dropout=0.2
-    )
-    physics, proprio = PhysicsCore(bad), ProprioCore(bad)
+    physics, proprio = PhysicsCore(cfg), ProprioCore(cfg)
+    proprio.oracle = RunawayOracle(2.0)
     said: list = []
     sched = Lockstep([physics, proprio], taps=[lambda topic, msg: said.append(msg)])
-    sched.run(lambda: False, 10.0)
+    sched.run(lambda: False, 4.0)
     beliefs = [m for m in said if isinstance(m, ProprioBelief)]
     commands = [m for m in said if isinstance(m, PaddleCmd)]
     assert proprio.resets > 0 and beliefs
@@ -295,7 +279,7 @@ class TargetPlayer:
         if self.state is None or (self.trace and self.state.t <= self.trace[-1][0]):
             return []
         target, y = float(self.y_star(self.state.t)), float(self.state.player[1])
-        a = self.belief.step(y, None, target, t=self.state.t).action
+        a = self.belief.step(y, np.zeros(4), np.eye(4), target, t=self.state.t).action
         self.trace.append((self.state.t, target, y))
         return [(CMD_TOPIC, PaddleCmd(t=self.state.t, vy=a))]
 

@@ -5,12 +5,15 @@ Figures are printed (run with -s to see them); the bounds asserted are stated be
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
 from services.physics.core import PhysicsCore
+from services.proprio.ball import BallEmbedding
 from services.proprio.filter import GameBelief
-from services.proprio.model import BVY, BX, BY, NV, NX, PY, GameModel
+from services.proprio.model import BVY, BY, NV, NX, GameModel
 from shared import world
 from shared.aif.continuous import numerical_jacobian
 from shared.config import load_config
@@ -78,26 +81,33 @@ def trajectory() -> tuple[np.ndarray, list[tuple[float, str]]]:
 
 
 def _track(rows: np.ndarray, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
-    """Run GameBelief on noisy oracle evidence; return |position error|, |velocity error|."""
+    """Run the embedding and GameBelief on noisy oracle evidence as ProprioCore does (the
+    rally's rest and serve from in_play); return |position error|, |velocity error|."""
     rng = np.random.default_rng(seed)
-    x0 = np.zeros(NX)
-    x0[BX], x0[BY], x0[PY] = rows[0, 1], rows[0, 2], rows[0, 5]
-    gb = GameBelief(SPEED, dt=DT, x0=x0)
+    cfg = load_config()
+    ball = BallEmbedding(cfg.physics, q=cfg.proprio.ball_q)
+    gb = GameBelief(SPEED, dt=DT)
     err = np.empty((len(rows), 4))
+    in_play = False
     for i, r in enumerate(rows):
-        belief = gb.step(r[5], r[1:3] + rng.normal(0.0, NOISE, 2), y_star=r[5], t=r[0])
+        if r[6] and not in_play:
+            ball.launch(r[0], 1)
+        elif not r[6] and (in_play or i == 0):
+            ball.rest_at_centre(r[0])
+        in_play = bool(r[6])
+        ball.predict(r[0], r[5])
+        ball.update(r[1:3] + rng.normal(0.0, NOISE, 2), np.eye(2) * NOISE**2, r[0])
+        belief = gb.step(r[5], ball.m, ball.P, y_star=r[5], t=r[0])
         err[i] = belief.mean[:4] - r[1:5]  # bx, by, bvx, bvy
     return np.hypot(err[:, 0], err[:, 1]), np.hypot(err[:, 2], err[:, 3])
 
 
 def test_filter_tracks_ball_of_real_physics(trajectory) -> None:
-    """RMSE in play under 5 mm (noise 2 mm per axis, 2.8 mm in the plane: at these
-    precisions the belief follows the samples rather than smoothing them); wall and hit
+    """RMSE in play under 5 mm (noise 2 mm per axis, 2.8 mm in the plane); wall and hit
     recovery: from 50 ms before each event on, the error is back under 8 mm for good
-    within 30 ms of the event (the physics stamps a wall event when vy has turned, while
-    the belief mirrors when it crosses the wall line: the spike comes a tick before). The
-    believed velocity is within 0.2 m/s of the truth within 0.15 s of a serve, bounce or hit
-    (a serve or hit changes it by up to 4 m/s, which the flow does not foresee)."""
+    within 30 ms of the event. The believed velocity (the filter's bvx, bvy, which follow
+    the embedding's through Pi_w) is within 0.2 m/s of the truth within 0.15 s of a serve,
+    bounce or hit."""
     rows, events = trajectory
     kinds = {k for _, k in events}
     assert {"serve", "wall", "hit", "point"} <= kinds, "the recording should hold each event"
@@ -135,7 +145,7 @@ def _drive(y_star, seconds: float, y0: float = 0.0) -> tuple[np.ndarray, np.ndar
     for k in range(round(seconds / DT)):
         t = k * DT
         target = float(y_star(t))
-        a = gb.step(y, np.array([0.0, 0.0]), target, t=t).action
+        a = gb.step(y, np.zeros(4), np.eye(4), target, t=t).action
         assert abs(a) <= SPEED + 1e-12
         y += a * DT
         ts.append(t + DT)
@@ -171,61 +181,34 @@ def test_action_follows_moving_target_with_bounded_lag() -> None:
     assert worst < 0.06
 
 
-# --- (4) missing and NaN evidence --------------------------------------------------------------
+# --- (4) the ball as given, a missing body sense ------------------------------------------------
 
 
-def test_missing_and_nan_evidence_widen_belief_and_keep_action_bounded() -> None:
-    """A ball at (vx, vy) = (-1.2, 0.9) m/s, seen for 1 s, then absent for 0.5 s and NaN for
-    0.5 s, then seen again. Blind: the ball's position variance grows all through the gap
-    and is over 100 times the seen one 0.5 s in, |a| stays within the limit and the paddle
-    (tracking the believed ball y) in the field; seen again: the error is back under 1 cm
-    within 0.1 s."""
-    rng = np.random.default_rng(3)
-    gb = GameBelief(SPEED, dt=DT, x0=np.array([0.6, -0.3, 0, 0, 0, 0, 0, 0], dtype=float))
-    m = GameModel()
-    truth = np.array([0.6, -0.3, -1.2, 0.9, 0, 0, 0, 0], dtype=float)
-    paddle, var_seen, var_blind, errs = 0.0, [], [], []
-    for k in range(250):
-        truth = truth + DT * m.f(truth, np.zeros(NV))  # exact: the ball's flow is linear
-        m.reflect(truth[None])  # and its walls specular
-        blind = 100 <= k < 200
-        evidence = truth[[BX, BY]] + rng.normal(0.0, NOISE, 2)
-        if blind:
-            evidence = None if k < 150 else np.array([np.nan, 0.1])
-        target = float(np.clip(gb.gf.x[0, BY], -0.6, 0.6))  # the tracking fallback for y*
-        b = gb.step(paddle, evidence, target)
-        assert abs(b.action) <= SPEED + 1e-12 and np.isfinite(b.action)
-        assert np.all(np.isfinite(b.mean)) and np.all(np.isfinite(b.cov))
-        assert b.ball_seen is not blind
-        paddle += b.action * DT
-        assert abs(paddle) < 0.75
-        (var_blind if blind else var_seen).append(b.cov[BX, BX])
-        errs.append(np.hypot(*(b.mean[[BX, BY]] - truth[[BX, BY]])))
-    ratio = float(var_blind[49] / np.max(var_seen[:100]))  # 0.5 s into the gap
-    recovered = float(np.max(errs[210:]))
-    print(
-        f"\nblind/seen variance at 0.5 s {ratio:.3g}, at 1 s "
-        f"{var_blind[-1] / np.max(var_seen[:100]):.3g}, blind drift max "
-        f"{np.max(errs[100:200]) * 1e3:.1f} mm, error from 0.1 s after evidence returns "
-        f"<= {recovered * 1e3:.2f} mm"
-    )
-    assert np.all(np.diff(var_blind) > 0.0), "the belief widens all through the gap"
-    assert ratio > 100
-    assert recovered < 0.01
-    assert abs(gb.gf.x[0, BVY]) < 2.0
+def test_the_belief_takes_the_embedding_and_reports_its_covariance() -> None:
+    """Given the embedding's (m, P) each step, the believed ball follows m (within 1 mm
+    after 0.2 s of a ball at 1.5 m/s) and the published ball covariance is P itself (the
+    filter's own curvature would echo only the sensing floor)."""
+    gb = GameBelief(SPEED, dt=DT)
+    P = np.diag([4e-4, 9e-4, 0.04, 0.09])
+    for k in range(1, 21):
+        m = np.array([0.2 - 1.5 * k * DT, 0.1 + 0.5 * k * DT, -1.5, 0.5])
+        b = gb.step(0.0, m, P, 0.0, t=k * DT)
+    assert np.abs(b.mean[:2] - m[:2]).max() < 1e-3
+    assert b.cov[:4, :4] == pytest.approx(P) and np.all(b.cov[:4, 4:] == 0)
 
 
-def test_evidence_precision_weighs_an_outlier() -> None:
-    """The same 10 cm outlier moves the belief less the lower its stated precision: by
-    more than 9 cm at the default (one step of the filter all but follows a precise
-    sample), under 1 cm at 10 / m^2."""
-    moved = []
-    for precision in (None, 1e2, 1e1):
-        gb = GameBelief(SPEED, dt=DT)
-        for _ in range(50):
-            gb.step(0.0, np.array([0.0, 0.0]), 0.0, ball_precision=precision)
-        b = gb.step(0.0, np.array([0.0, 0.1]), 0.0, ball_precision=precision)
-        moved.append(abs(float(b.mean[BY])))
-    print(f"\noutlier pull (default, 1e2, 1e1): {[round(m * 1e3, 1) for m in moved]} mm")
-    assert moved[0] > 0.09 and moved[0] > moved[1] > moved[2]
-    assert moved[2] < 0.01
+def test_a_missing_paddle_sense_stops_the_paddle_and_the_move_resumes() -> None:
+    """NaN paddle senses for 0.5 s in the middle of a move to y* = 0.3: every belief
+    finite, no command while the paddle is not felt (the reflex would hold its last one
+    and run the paddle into its stop: it once did), and 0.8 s after the sense returns the
+    paddle is within 5 mm of y*."""
+    gb = GameBelief(SPEED, dt=DT)
+    y = 0.0
+    for k in range(160):
+        sensed = math.nan if 30 <= k < 80 else y
+        b = gb.step(sensed, np.zeros(4), np.eye(4), 0.3, t=k * DT)
+        assert np.isfinite(b.mean).all() and abs(b.action) <= SPEED + 1e-12
+        if not math.isfinite(sensed):
+            assert b.action == 0.0
+        y += b.action * DT
+    assert abs(y - 0.3) < 0.005

@@ -10,11 +10,11 @@ from aifpong.sim import Lockstep
 from services.camera.core import CameraCore
 from services.physics.core import PhysicsCore
 from services.proprio.core import ProprioCore
-from services.sensory.core import SensoryCore, block_centre
+from services.sensory.core import SensoryCore, block_centre, predicted_at
 from services.sensory.mdp import BALL
 from shared import geometry as geo
 from shared.config import Config
-from shared.messages import EyeCmd, Message, PhysicsState, SensoryBelief
+from shared.messages import EyeCmd, Message, PhysicsState, ProprioBelief, SensoryBelief
 
 
 @pytest.fixture(scope="module")
@@ -48,17 +48,45 @@ def test_a_decision_every_fixation_and_eye_commands_at_the_eye_rate(rest_run) ->
 
 def test_the_resting_ball_is_found_and_kept_in_view(rest_run) -> None:
     """While the ball rests at the centre (until 0.3 s; it straddles the four central
-    cells), from 0.1 s on every fixation recognises the ball, and q(B)'s mean lies
-    within 1.5 cells (0.14 m) of it. (Known defect: that mean drifts, 0.11 m by 0.24 s,
-    because level 3 learns a velocity from the noisy differences of level 2's evidence and
-    its prediction pulls level 2's prior along: see CHANGELOG.)"""
+    cells), from 0.1 s on every fixation recognises the ball, and the sighting it sends
+    level 3 (the ball located from the sample's Haar details) holds it within its stated
+    spread (Mahalanobis d^2 under 11.8, 99.7 %) and within 0.15 m (this small model's
+    choices are coarse looks here, each seeing a quarter of the ball on the corner of four
+    32 px cells, and saying so with a wide spread; fine looks: tests/test_vision_locate)."""
     _, _, said = rest_run
     resting = [m for _, m in said if isinstance(m, SensoryBelief) and 0.1 <= m.t <= 0.3]
     truth = next(m for _, m in said if isinstance(m, PhysicsState)).ball[:2]
     assert resting
+    errors = []
     for b in resting:
-        assert np.argmax(b.what) == BALL
-        assert np.hypot(*(b.ball_mean - truth)) < 0.14
+        assert np.argmax(b.what) == BALL and b.sample_t <= b.t
+        e = b.ball_mean - truth
+        assert float(e @ np.linalg.solve(b.ball_cov, e)) < 11.8
+        errors.append(np.hypot(*e))
+    assert max(errors) < 0.15
+
+
+def test_level_three_prediction_is_read_between_its_horizons() -> None:
+    """predicted_at interpolates linearly between the bracketing horizons and holds the
+    nearest one outside them."""
+    p = ProprioBelief(
+        t=1.0,
+        mean=np.zeros(8),
+        cov=np.eye(8),
+        y_star=0.0,
+        target_source="tracking",
+        free_energy=0.0,
+        action=0.0,
+        ball_seen=True,
+        evidence_age_s=0.0,
+        pred_t=np.array([1.02, 1.04]),
+        pred_mean=np.array([[0.0, 0.0], [0.2, -0.1]]),
+        pred_cov=np.array([np.eye(2), 3 * np.eye(2)]),
+    )
+    mean, cov = predicted_at(p, 1.035)
+    assert mean == pytest.approx([0.15, -0.075]) and cov == pytest.approx(2.5 * np.eye(2))
+    assert predicted_at(p, 0.9)[0] == pytest.approx([0.0, 0.0])
+    assert predicted_at(p, 2.0)[1] == pytest.approx(3 * np.eye(2))
 
 
 def test_block_centres_are_the_level_h_cells_under_the_eye(cfg: Config, small_vision_model) -> None:

@@ -192,12 +192,24 @@ def midpoint_cells(mean, cov, x_edges, y_edges, sub):
     return cells / cells.sum()
 
 
+def test_a_prediction_off_the_table_leaves_the_floor() -> None:
+    """A Gaussian 10 m off the table has no mass on the grid: the prior is the uniform
+    floor, not the Gaussian's tail piled up on the nearest column."""
+    x_edges, y_edges = geo.grid_edges_world(3)
+    p = gaussian_cell_prior(np.array([10.0, 0.0]), np.eye(2) * 1e-3, x_edges, y_edges, 1e-4)
+    assert p == pytest.approx(np.full(512, 1 / 512))
+
+
 def test_diffusion_keeps_the_mass_and_spreads_it() -> None:
     q = np.zeros(16 * 32)
     q[5 * 32 + 10] = 1.0
-    out = diffuse(q, 16, 32)
+    out = diffuse(q, 16, 32, stay=0.6, floor=0.0)
     assert out.sum() == pytest.approx(1.0)
-    assert out[5 * 32 + 10] < 1.0 and out[5 * 32 + 11] > 0.09 and out[6 * 32 + 10] > 0.09
+    assert out[5 * 32 + 10] == pytest.approx(0.6)
+    # Every one of the 8 neighbours, diagonals too (a ball crosses diagonally as often).
+    for dr, dc in [(-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1)]:
+        assert out[(5 + dr) * 32 + 10 + dc] == pytest.approx(0.05)
+    assert out[7 * 32 + 10] == 0.0
 
 
 def test_acuity_confusion_takes_the_level_three_cell_for_fine_samples() -> None:

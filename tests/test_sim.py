@@ -218,9 +218,11 @@ def test_levels_follow_the_vision_and_refuse_what_cannot_run() -> None:
             parse_levels(text, evidence)
 
 
-def test_the_full_vision_loop_runs_in_lockstep_and_reports_its_gaze(small_vision_model) -> None:
-    """One serve with camera, sensory and proprio (fovea evidence): the summary carries the
-    fixations (25 per sim second) and gaze_on_ball_rate, a fraction."""
+def test_the_full_vision_loop_follows_the_ball_in_lockstep(small_vision_model) -> None:
+    """Three serves with camera, sensory and proprio (fovea evidence, a small model): the
+    summary carries the fixations (25 per sim second); the gaze follows the ball (its
+    block holds it on over 70 % of fixations: measured 88 %) and level 3 knows where it is
+    (RMSE in play under 0.1 m: measured 3.8 cm)."""
     import dataclasses
 
     from shared.config import load_config
@@ -228,9 +230,12 @@ def test_the_full_vision_loop_runs_in_lockstep_and_reports_its_gaze(small_vision
     cfg = load_config()
     cfg = dataclasses.replace(cfg, proprio=dataclasses.replace(cfg.proprio, evidence="fovea"))
     result = simulate(
-        cfg, "aif", 1, seed=0, levels=("sensory", "proprio"), vision_model=small_vision_model[0]
+        cfg, "aif", 3, seed=0, levels=("sensory", "proprio"), vision_model=small_vision_model[0]
     )
+    gaze, rmse = result["gaze_on_ball_rate"], result["ball_rmse_in_play_m"]
+    print(f"\ngaze on ball {gaze:.3f}, ball RMSE in play {rmse:.3f} m, hits {result['hits']}")
     assert result["levels"] == ["sensory", "proprio"] and result["evidence"] == "fovea"
     assert result["fixations"] == pytest.approx(result["sim_seconds"] * 25, abs=2)
-    assert 0.0 <= result["gaze_on_ball_rate"] <= 1.0
     assert result["agent_stats"]["sensory"]["landings"] > 0.8 * result["fixations"]
+    assert gaze > 0.7
+    assert rmse < 0.1

@@ -27,6 +27,7 @@ from shared.config import Config
 from shared.messages import Message, PaddleCmd, PhysicsState, ProprioBelief, SensoryBelief
 from shared.service import Output, Subscription
 
+from .ball import BallEmbedding
 from .filter import BeliefState, GameBelief
 from .model import BVX, BVY, BX, BY, OVY, OY, PVY, PY, GameModel
 
@@ -88,35 +89,6 @@ class OracleEvidence:
         return np.asarray(ball_xy, dtype=float) + noise
 
 
-def predict_ball(
-    mean: Array, cov: Array, horizons: Array, q: float, half: float = world.BALL_HALF_Y
-) -> tuple[Array, Array]:
-    """Ball position moments tau seconds ahead under the ballistic flow, walls folded.
-
-    mean, cov: (4,), (4, 4) over [bx, by, bvx, bvy]. With F_tau = [I, tau I] (2 x 4):
-    m_tau = F_tau mean, y folded between the walls (:func:`shared.world.fold`);
-    C_tau = F_tau cov F_tau' + q tau^3 / 3 I (a random acceleration of intensity q);
-    after an odd number of reflections the y axis is mirrored, so cov(x, y) changes sign.
-    Returns (k, 2) means and (k, 2, 2) covariances for the k horizons.
-    """
-    tau = np.asarray(horizons, dtype=float)
-    c, drift = cov, q * tau**3 / 3.0
-    # The entries of F_tau cov F_tau' written out (one small array op each, not k matmuls).
-    means = np.empty((len(tau), 2))
-    means[:, 0] = mean[0] + tau * mean[2]
-    means[:, 1] = mean[1] + tau * mean[3]
-    covs = np.empty((len(tau), 2, 2))
-    covs[:, 0, 0] = c[0, 0] + tau * (c[0, 2] + c[2, 0]) + tau**2 * c[2, 2] + drift
-    covs[:, 1, 1] = c[1, 1] + tau * (c[1, 3] + c[3, 1]) + tau**2 * c[3, 3] + drift
-    covs[:, 0, 1] = c[0, 1] + tau * (c[0, 3] + c[2, 1]) + tau**2 * c[2, 3]
-    covs[:, 1, 0] = covs[:, 0, 1]
-    flip = world.mirrored(means[:, 1], half)
-    means[:, 1] = world.fold(means[:, 1], half)
-    covs[flip, 0, 1] *= -1.0
-    covs[flip, 1, 0] *= -1.0
-    return means, covs
-
-
 def stop_bounds(paddle_y: float) -> tuple[float, float]:
     """Where a paddle velocity can act: not outward against a stop (|y| at the travel's
     end, within STOP_MARGIN_M); everywhere otherwise (also when the paddle is not sensed)."""
@@ -142,6 +114,18 @@ def _sane(result: BeliefState) -> bool:
     )
 
 
+def embedding_from_config(cfg: Config) -> BallEmbedding:
+    """The ball's evidence embedding with ``cfg.proprio``'s noise and surprise settings."""
+    p = cfg.proprio
+    return BallEmbedding(
+        cfg.physics,
+        q=p.ball_q,
+        gate=p.surprise_gate,
+        change_sd=p.surprise_speed_sd,
+        hit_sd=p.hit_speed_sd,
+    )
+
+
 def belief_from_config(cfg: Config) -> GameBelief:
     """Level 3's filter with the precisions, orders and gains of ``cfg.proprio``."""
     p = cfg.proprio
@@ -157,9 +141,6 @@ def belief_from_config(cfg: Config) -> GameBelief:
         pw=np.asarray(p.state_precision, dtype=float),
         pv=p.target_precision,
         pa=p.action_precision,
-        missing_floor=p.missing_floor,
-        blind_q=p.blind_q,
-        ball_orders=p.ball_evidence_orders,
         action_dt=p.action_time_s,
     )
 
@@ -182,6 +163,8 @@ class ProprioCore:
         self.sensory: SensoryBelief | None = None
         self.sensory_used_t = -math.inf
         self.belief = belief_from_config(cfg)
+        self.ball = embedding_from_config(cfg)
+        self.rally: tuple[int, bool] | None = None  # (serve number, in play) last seen
         self.oracle = OracleEvidence(
             p.oracle_rate_hz, p.oracle_noise_m, p.oracle_dropout, p.ball_sd_m, p.oracle_seed
         )
@@ -197,22 +180,36 @@ class ProprioCore:
         elif topic == SENSORY_TOPIC and isinstance(msg, SensoryBelief):
             self.sensory = msg
 
-    def evidence(self, state: PhysicsState) -> tuple[Array | None, float]:
-        """The ball evidence of this step and its precision (1/m^2).
+    def evidence(self, state: PhysicsState) -> tuple[Array, Array, float] | None:
+        """This step's ball sighting (z, R, t_obs), or None.
 
-        oracle: the true position, degraded (:class:`OracleEvidence`). fovea: level 2's
-        newest belief, once, when its fixation saw the ball: q(B)'s mean with precision
-        2 / tr(Sigma) (one isotropic precision: the filter takes one per ball channel); a
-        fixation without the ball gives none here (its negative finding already shaped
+        oracle: the true position, degraded (:class:`OracleEvidence`), R = I / precision,
+        at the state's time. fovea: level 2's newest belief, once, when its fixation saw the
+        ball: the sighting's block moments (``ball_mean``, ``ball_cov``: the finding's own
+        evidence, free of the prior level 3 gave it) at the time of the frame it was seen
+        in; a fixation without the ball gives none here (its negative finding already shaped
         q(B) at level 2).
         """
         if self.cfg.evidence == "oracle":
-            return self.oracle(state.t, state.ball[:2]), self.oracle.precision
+            z = self.oracle(state.t, state.ball[:2])
+            if z is None:
+                return None
+            return z, np.eye(2) / self.oracle.precision, state.t
         s = self.sensory
         if s is None or s.t <= self.sensory_used_t or s.what[1] < SEEN_BALL_P:
-            return None, self.oracle.precision
+            return None
         self.sensory_used_t = s.t
-        return s.ball_mean.copy(), 2.0 / max(float(np.trace(s.ball_cov)), 1e-12)
+        return s.ball_mean.copy(), s.ball_cov.copy(), float(s.sample_t)
+
+    def _follow_rally(self, state: PhysicsState) -> None:
+        """The game's rules the scoreboard tells: a new rally puts the ball at rest at the
+        centre; the serve (the rally coming into play) launches it."""
+        now = (state.serve, state.in_play)
+        if self.rally is None or now[0] != self.rally[0] or (not now[1] and self.rally[1]):
+            self.ball.rest_at_centre(state.t)
+        if now[1] and (self.rally is None or not self.rally[1]):
+            self.ball.launch(state.t, state.serve)
+        self.rally = now
 
     def tick(self, t: float) -> list[Output]:
         """Step the belief up to the newest state; nothing new (or not yet dt on): nothing."""
@@ -222,17 +219,20 @@ class ProprioCore:
         steps = self._steps_to(state.t)
         if steps == 0:
             return []
+        paddle_y = float(state.player[1])
         for _ in range(steps - 1):  # states lost on the way: steps without any evidence
-            self._step(math.nan, None, None, self.belief_t + self.dt)
-        ball, precision = self.evidence(state)
+            self._step(math.nan, paddle_y, None, self.belief_t + self.dt)
+        self._follow_rally(state)
         try:
-            result = self._step(float(state.player[1]), ball, state.t, state.t, precision)
+            result = self._step(paddle_y, paddle_y, self.evidence(state), state.t)
         except np.linalg.LinAlgError:  # a singular curvature: treated as a diverged belief
             result = None
         if result is None or not _sane(result):
             # A diverged belief must not reach the wire or the paddle: start afresh, hold still.
             self.resets += 1
             self.belief = belief_from_config(self._full_cfg)
+            self.ball = embedding_from_config(self._full_cfg)
+            self.rally = None
             return [(CMD_TOPIC, PaddleCmd(t=state.t, vy=0.0))]
         return [
             (CMD_TOPIC, PaddleCmd(t=state.t, vy=result.action)),
@@ -257,24 +257,27 @@ class ProprioCore:
     def _step(
         self,
         paddle_y: float,
-        ball_xy: Array | None,
-        evidence_t: float | None,
+        paddle_seen_y: float,
+        sighting: tuple[Array, Array, float] | None,
         t: float,
-        precision: float | None = None,
     ) -> BeliefState:
-        """One filter step at sim time t with the given senses (NaN / None: not sensed)."""
-        if ball_xy is not None:
-            self.last_evidence_t = evidence_t
+        """One filter step at sim time t: the ball's embedding advanced to t (and updated
+        by the sighting, if any), then the filter given it and the paddle sense (NaN: not
+        sensed; paddle_seen_y: the newest paddle y for the embedding's reflections)."""
+        self.ball.predict(t, paddle_seen_y)
+        if sighting is not None:
+            self.last_evidence_t = sighting[2]
+            self.ball.update(*sighting)
         else:
             self.blind_steps += 1
-        y_star = self.tracking_target()
         result = self.belief.step(
             paddle_y,
-            ball_xy,
-            y_star,
+            self.ball.m,
+            self.ball.P,
+            self.tracking_target(),
             t=t,
-            ball_precision=self.oracle.precision if precision is None else precision,
-            action_bounds=stop_bounds(paddle_y),
+            action_bounds=stop_bounds(paddle_seen_y),
+            ball_seen=sighting is not None,
         )
         self.belief_t = t
         self.steps += 1
@@ -288,10 +291,7 @@ class ProprioCore:
         return min(max(y, -world.PADDLE_HALF_Y), world.PADDLE_HALF_Y)
 
     def _belief_message(self, t: float, result: BeliefState) -> ProprioBelief:
-        ball = slice(BX, BVX + 2)  # bx, by, bvx, bvy
-        pred_mean, pred_cov = predict_ball(
-            result.mean[ball], result.cov[ball, ball], self.horizons, self.cfg.blind_q
-        )
+        pred_mean, pred_cov = self.ball.ahead(self.horizons, float(self.state.player[1]))
         age = 0.0 if self.last_evidence_t is None else max(t - self.last_evidence_t, 0.0)
         return ProprioBelief(
             t=t,
@@ -318,4 +318,7 @@ class ProprioCore:
             "oracle_samples": self.oracle.samples,
             "oracle_dropped": self.oracle.dropped,
             "believed_bounces": self.belief.bounces,
+            "sightings": self.ball.sightings,
+            "surprises": self.ball.surprises,
+            "reflections": self.ball.reflections,
         }

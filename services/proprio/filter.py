@@ -1,18 +1,17 @@
 """GameBelief: level 3's generalised filter over the game, with active inference of the paddle.
 
 Wraps :class:`shared.aif.continuous.GeneralizedFilter` with :class:`GameModel`. Each step
-takes the sensed paddle y, the ball position evidence (or None) and the target y*:
+takes the sensed paddle y, the ball's generalised sample and the target y*:
 
-- generalised precisions Pi_y = kron(R, Pi_z), Pi_z = diag(P_paddle, P_ball, P_ball);
+- the paddle channel is embedded from its samples (a dense 100 Hz sense) with
+  Pi = kron(R, P_paddle) over its n orders;
+- the ball channels are given as generalised data y~ = (position, velocity, 0, ...) from
+  the ball's evidence embedding (:class:`.ball.BallEmbedding`), with the joint precision
+  of its orders 0 and 1 the inverse of that estimate's covariance (higher orders unsensed):
+  a sparse, irregular evidence has no motion to read off its samples, so its motion comes
+  estimated, with the confidence the estimate has;
 - walls: after each step the generalised ball state is mirrored if the believed ball has
   passed a wall line moving out (:meth:`GameModel.reflect`);
-- missing ball evidence (None or any NaN/inf) is a step whose ball sample is the model's
-  own prediction g(x + dt x') and whose ball precision is that prediction's, falling
-  with the time tau since the last evidence (:meth:`_blind_precision`) down to
-  P_ball * ``missing_floor``: the error eps_y is ~0, so nothing pulls the belief, the
-  covariance widens with the gap, and the floor keeps -d2F/du2 invertible (the ballistic
-  flow alone leaves the ball's position unconstrained: zero precision would make Sigma
-  singular);
 - action (ADEM): the sensed paddle velocity is what action changes, dy~/da = 1 at order 1
   of the paddle channel, so da/dt = -dy~/da' Pi_y eps_y - Pi_a a: the paddle is driven to
   move as the belief, attracted to y*, predicts it moves. a is clipped to the speed limit
@@ -69,20 +68,16 @@ class GameBelief:
         pw: Array | None = None,
         pv: float = 1e4,
         pa: float = 1e-2,
-        missing_floor: float = 1e-6,
-        blind_q: float = 1.0,
         x0: Array | None = None,
-        ball_orders: int | None = None,
         action_dt: float | None = None,
     ) -> None:
         """speed_limit: |a| bound (m/s); dt: the step (s); n, d, s: embedding orders and
         smoothness, s = dt / 2 by default (white sampled noise; see shared/aif/README);
-        p_paddle, p_ball: sensory precisions (1/m^2; 1e6 is a 1 mm standard deviation);
+        p_paddle: the paddle's sensory precision (1/m^2; 1e6 is a 1 mm standard
+        deviation); p_ball: the ball's before any evidence embedding is given;
         pw: Pi_w per state (DEFAULT_PW); pv: precision of y* around its prior; pa: Pi_a;
-        missing_floor, blind_q: see :meth:`_blind_precision`; x0: initial order-0 mean;
-        ball_orders: orders of motion of the ball evidence that are sensed (None: all n);
-        action_dt: the reflex's integration interval per step (None: dt; see
-        :class:`GeneralizedFilter`).
+        x0: initial order-0 mean; action_dt: the reflex's integration interval per step
+        (None: dt; see :class:`GeneralizedFilter`).
         """
         self.model = model or GameModel()
         self.speed_limit = float(speed_limit)
@@ -114,85 +109,48 @@ class GameBelief:
             action_dt=action_dt,
         )
         self._pz = pz
-        # Orders sensed per channel: the paddle's whole motion is felt; the ball evidence is
-        # a position snapshot, sensed at its first ``ball_orders`` orders.
-        k = n if ball_orders is None else min(max(int(ball_orders), 1), n)
-        self._orders = np.array([n, k, k])
-        self._last_p_ball = p_ball  # the precision of the newest ball evidence
-        self.missing_floor = missing_floor
-        self.blind_q = blind_q
-        self._blind_s = 0.0  # time since the last ball evidence
+        self.n = n
+        # Pi_y's paddle block, kron(R, P_paddle) on the paddle channel's n orders, built once.
+        self.gf.set_sensory_precision(pz, orders=np.array([n, min(n, 2), min(n, 2)]))
+        self._Pi_fixed = self.gf.Pi_y.copy()
         self.t = 0.0
         self.steps = 0
         self.bounces = 0  # believed wall bounces
 
-    def _pz_with_ball(self, p_ball: float) -> Array:
-        """Pi_z = diag(P_paddle, p_ball, p_ball)."""
-        pz = self._pz.copy()
-        pz[_BALL_IDX] = p_ball
-        return pz
-
-    def _blind_precision(self) -> float:
-        """Precision of the predicted ball sample tau seconds after the last evidence.
-
-        1 / (1 / P + q tau^3 / 3): the position variance a random acceleration of
-        intensity q (m^2/s^3) adds in tau to that of the last evidence (precision P),
-        floored at P * missing_floor. Continuing from the evidence's own precision matters:
-        a blind step far more precise than the noisy sample before it would pin the belief
-        to that sample. The belief's
-        ball covariance then widens with the gap instead of jumping once (the filter's
-        Laplace covariance is instantaneous: it has no memory of how long the ball went
-        unseen).
-        """
-        tau, p = self._blind_s, self._last_p_ball
-        var = 1.0 / p + self.blind_q * tau**3 / 3.0
-        return max(1.0 / var, p * self.missing_floor)
-
-    def _prediction(self) -> Array:
-        """g at the state predicted one step ahead, x + dt x', walls mirrored (the sample
-        when blind)."""
-        x = self.gf.x
-        ahead = x[:2].copy()  # [x + dt x', x']
-        ahead[0] += self.dt * x[1]
-        self.model.reflect(ahead)
-        return self.model.g(ahead[0], self.gf.v[0])
-
     def step(
         self,
         paddle_y: float,
-        ball_xy: Array | None,
+        ball_m: Array,
+        ball_P: Array,
         y_star: float,
         t: float | None = None,
-        ball_precision: float | None = None,
         action_bounds: tuple[float, float] | None = None,
+        ball_seen: bool = False,
     ) -> BeliefState:
-        """Integrate one sample; return the belief and the clipped action a.
+        """Integrate one step; return the belief and the clipped action a.
 
-        ball_precision: this evidence's own precision (1/m^2, e.g. moment-matched from
-        level 2's q(B)); None uses the constructor's p_ball. action_bounds: (lo, hi) where
-        action can have an effect this step, within the speed limit (e.g. hi = 0 with the
-        paddle against its upper stop: pushing on would change nothing sensed, and an
-        integrating reflex would wind up against the stop).
+        ball_m (4,) [bx, by, bvx, bvy] and ball_P (4, 4): the ball's evidence embedding at
+        this step (its generalised sample and covariance); ball_seen: whether a sighting
+        went into it this step (reported only). action_bounds: (lo, hi) where action can
+        have an effect this step, within the speed limit (e.g. hi = 0 with the paddle
+        against its upper stop: pushing on would change nothing sensed, and an integrating
+        reflex would wind up against the stop).
         """
-        predicted = self._prediction()
-        ball = None if ball_xy is None else np.asarray(ball_xy, dtype=float)
-        seen = ball is not None and ball.shape == (2,) and bool(np.all(np.isfinite(ball)))
-        y = predicted.copy()
-        if seen:
-            y[_BALL_IDX] = ball
-        if math.isfinite(paddle_y):  # a NaN body sense is replaced by the prediction too
-            y[OBS_PADDLE] = paddle_y
+        x = self.gf.x
+        felt = math.isfinite(paddle_y)
+        if not felt:  # a NaN body sense is replaced by its prediction
+            paddle_y = float(x[0, PY] + self.dt * x[1, PY])
         if not math.isfinite(y_star):
             y_star = float(self.gf.eta[0, 0])  # keep the last target
-        self._blind_s = 0.0 if seen else self._blind_s + self.dt
-        if seen:
-            valid = ball_precision is not None and ball_precision > 0.0
-            self._last_p_ball = float(ball_precision) if valid else self._pz[BALL_OBS[0]]
-            p_ball = self._last_p_ball
-        else:
-            p_ball = self._blind_precision()
-        self.gf.set_sensory_precision(self._pz_with_ball(p_ball), orders=self._orders)
-        self.gf.step(y, eta=np.array([y_star]))
+        m = np.asarray(ball_m, dtype=float)
+        y = np.array([paddle_y, m[0], m[1]])
+        y_tilde = np.full((self.n, NY), np.nan)
+        y_tilde[:, BALL_OBS[0] :] = 0.0
+        y_tilde[0, BALL_OBS[0] :] = m[:2]
+        if self.n > 1:
+            y_tilde[1, BALL_OBS[0] :] = m[2:]
+        self.gf.set_generalised_precision(self._precision(ball_P))
+        self.gf.step(y, eta=np.array([y_star]), y_tilde=y_tilde)
         self.bounces += self.model.reflect(self.gf.x)  # walls: mirrored at the bounce
         # Clipped with Python's min/max (a scalar: np.clip's dispatch costs more than it);
         # as np.clip, an infinite a is clipped and a NaN passes through to be zeroed.
@@ -200,20 +158,34 @@ class GameBelief:
         if action_bounds is not None:
             lo, hi = max(lo, action_bounds[0]), min(hi, action_bounds[1])
         a = min(max(float(self.gf.action()[0]), lo), hi)
-        if not math.isfinite(a):
+        if not math.isfinite(a) or not felt:
+            # Unfelt, the reflex has no error to act on and would hold its last command:
+            # a body that cannot be felt is not driven.
             a = 0.0
         self.gf.a[0] = a
         self.steps += 1
         self.t = self.steps * self.dt if t is None else t
+        cov = self.gf.cov[:NX, :NX].copy()
+        # The ball's uncertainty is the embedding's (a filtering covariance); the filter's
+        # curvature would only echo the sensing floor it was given.
+        cov[:4, :] = cov[:, :4] = 0.0
+        cov[:4, :4] = ball_P
         return BeliefState(
             t=self.t,
             mean=self.gf.x[0].copy(),
-            cov=self.gf.cov[:NX, :NX].copy(),
+            cov=cov,
             y_star=y_star,
             free_energy=self.gf.F,
             action=a,
-            ball_seen=seen,
+            ball_seen=ball_seen,
         )
+
+    def _precision(self, ball_P: Array) -> Array:
+        """Pi_y = M kron(R, diag(P_paddle, P_ball, P_ball)) M, the ball sensed at orders 0
+        and 1 (position and velocity) with the sensing floor's precision P_ball: the
+        embedding is taken as the sensed ball, its uncertainty kept beside (see step)."""
+        del ball_P  # the precision of the sensed ball is the floor's, by design
+        return self._Pi_fixed
 
     @property
     def paddle_y(self) -> float:

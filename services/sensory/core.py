@@ -30,6 +30,7 @@ from shared import world
 from shared.config import Config
 from shared.messages import EyeCmd, Fovea, Message, ProprioBelief, SensoryBelief
 from shared.service import Output, Subscription
+from shared.vision.locate import BALL_RADIUS_PX, BallLocator
 from shared.vision.model import WeakModels
 
 from . import mdp
@@ -41,6 +42,8 @@ EYE_CMD_TOPIC = "camera/cmd/eye"
 BELIEF_TOPIC = "sensory/belief"
 GRID_LEVEL = 3  # the MDP's grid: 16 x 32 cells of 8 x 8 px
 N_BEST = 5  # G values reported
+# Candidate ball centres reach this far (px) outside the block: a ball overlapping it is seen.
+BALL_REACH_PX = math.ceil(BALL_RADIUS_PX)
 # Due times are k / rate; a tick a hair early still counts.
 TIME_EPS = 1e-9
 
@@ -55,6 +58,20 @@ def block_centre(model: mdp.SaccadeModel, L: int, h: int) -> Array:
     cells = geo.grid_centres_norm(GRID_LEVEL).reshape(model.rows, model.cols, 2)
     r0, c0 = (row // size) * size, (col // size) * size
     return cells[r0 : r0 + size, c0 : c0 + size].reshape(-1, 2).mean(axis=0)
+
+
+def predicted_at(p: ProprioBelief, when: float) -> tuple[Array, Array]:
+    """Level 3's predicted ball moments at sim time ``when``: linear interpolation between
+    the two predictions that bracket it (the nearest one outside their span)."""
+    t = np.asarray(p.pred_t, dtype=float)
+    if when <= t[0] or len(t) == 1:
+        return p.pred_mean[0], p.pred_cov[0]
+    if when >= t[-1]:
+        return p.pred_mean[-1], p.pred_cov[-1]
+    i = int(np.searchsorted(t, when))
+    w = (when - t[i - 1]) / (t[i] - t[i - 1])
+    mean = (1 - w) * p.pred_mean[i - 1] + w * p.pred_mean[i]
+    return mean, (1 - w) * p.pred_cov[i - 1] + w * p.pred_cov[i]
 
 
 class SensoryCore:
@@ -92,6 +109,9 @@ class SensoryCore:
         self.fovea: Fovea | None = None
         self.prediction: ProprioBelief | None = None
         self.landed: Array | None = None  # q(what) of the newest landed sample
+        self.landed_t = 0.0  # the sim time of its frame
+        self.landed_sample: tuple[Array, Array] | None = None  # its (cells, coeffs)
+        self.locator = BallLocator.build()
         self.next_decision = -math.inf
         self._g_best = np.zeros(0)  # the lowest G of the newest decision
         self.fixations = self.landings = self.ball_seen = 0
@@ -130,6 +150,8 @@ class SensoryCore:
         q_what, _ = self.vision.recognise(sample.cells, sample.coeffs)
         if np.all(np.isfinite(q_what)):
             self.landed = np.asarray(q_what, dtype=float)
+            self.landed_t = float(sample.frame_t)
+            self.landed_sample = (np.asarray(sample.cells), np.asarray(sample.coeffs))
 
     def _decide(self, t: float) -> list[Output]:
         out: list[Output] = []
@@ -137,26 +159,27 @@ class SensoryCore:
         if self.fixation is not None:
             L, h = self.fixation
             what = self.landed if self.landed is not None else np.full(mdp.N_CLASSES, np.nan)
+            sighting = self._sighting(L, h)
             if self.landed is not None:
                 self.q = self.model.update(self.q, L, h, self.landed, background)
                 self.landings += 1
                 self.ball_seen += int(np.argmax(self.landed) == mdp.BALL)
-            out.append((BELIEF_TOPIC, self._belief(t, what)))
+            out.append((BELIEF_TOPIC, self._belief(t, what, sighting)))
         prior = self._prior(t + self.period)
         G = self.model.expected_free_energy(prior, background)
         alpha = self.cfg.alpha if self.cfg.selection == "sample" else None
         L, h = mdp.choose(G, alpha, self.rng)
         self.q, self.fixation, self.fixation_t = prior, (L, h), t
         self.target = block_centre(self.model, L, h)
-        self.landed = None
+        self.landed = self.landed_sample = None
         self.fixations += 1
         self._g_best = np.sort(G.ravel())[:N_BEST]
         return out
 
     def _prior(self, when: float) -> Array:
         """The prior over B for the next fixation: this level's own transition of q(B)
-        (diffusion), times level 3's predicted ball position nearest ``when`` integrated
-        over the cells when that prediction is fresh, normalised.
+        (diffusion), times level 3's predicted ball position at ``when`` integrated over
+        the cells when that prediction is fresh, normalised.
 
         The product keeps what this level alone knows: a block just found empty stays
         unlikely even while level 3, which hears only of sightings, still predicts the ball
@@ -166,9 +189,9 @@ class SensoryCore:
         own = mdp.diffuse(self.q, self.model.rows, self.model.cols, s.diffusion_stay, s.prior_floor)
         if p is None or not len(p.pred_t) or when - p.t > s.prediction_timeout_s + self.period:
             return own
-        i = int(np.argmin(np.abs(p.pred_t - when)))
+        mean, cov = predicted_at(p, when)
         top_down = mdp.gaussian_cell_prior(
-            p.pred_mean[i], p.pred_cov[i], self.x_edges, self.y_edges, floor=s.prior_floor
+            mean, cov, self.x_edges, self.y_edges, floor=s.prior_floor
         )
         prior = own * top_down
         return prior / prior.sum()
@@ -185,9 +208,44 @@ class SensoryCore:
         ]
         return mdp.paddle_classes(self.model, self.x_edges, self.y_edges, paddles)
 
-    def _belief(self, t: float, what: Array) -> SensoryBelief:
+    def _sighting(self, L: int, h: int) -> tuple[Array, Array]:
+        """The fixation's finding as level 3's ball evidence (ball_mean, ball_cov, metres).
+
+        A sample that saw the ball: where in the block it lies, from the Haar details it
+        left (:class:`BallLocator`: the likelihood of the sample's triplets under a disk at
+        each candidate centre, over the block widened by the ball's radius, a flat prior;
+        about 3 mm at fine acuity, 5 cm from an h = 5 gist). It is the finding's own
+        evidence, with nothing of level 3's prediction in it, so level 3 may fuse it as
+        such. Otherwise: the widened block's own moments (a position uniform over it).
+        """
+        size = 1 << max(h, GRID_LEVEL)
+        row, col = divmod(L, self.model.cols)
+        scale = 1 << GRID_LEVEL
+        r0 = (row * scale // size) * size
+        c0 = (col * scale // size) * size
+        reach = BALL_REACH_PX
+        rows, cols = (r0 - reach, r0 + size + reach), (c0 - reach, c0 + size + reach)
+        if self.landed is not None and self.landed_sample is not None:
+            cells, coeffs = self.landed_sample
+            return self.locator.locate(cells, coeffs, rows, cols, self._player_paddle(cells))
+        (x0, y0), (x1, y1) = (geo.pixel_to_world(r, c) for r, c in zip(rows, cols, strict=True))
+        centre = np.array([(x0 + x1) / 2, (y0 + y1) / 2])
+        return centre, np.diag([(x1 - x0) ** 2 / 12, (y1 - y0) ** 2 / 12])
+
+    def _player_paddle(self, cells: Array) -> Array | None:
+        """The triplets the player's paddle leaves in these cells, where level 3 has it
+        (felt, so known to a millimetre), or None before level 3 speaks. The opponent's is
+        not known this well; a sighting it spoils is level 3's outlier to reject."""
+        if self.prediction is None:
+            return None
+        centre = np.array([self._player_x, float(self.prediction.mean[4])])
+        half = np.array([world.PADDLE_HALF_THICKNESS, world.PADDLE_HALF_LENGTH])
+        contrast = world.Grey().player - world.Grey().table
+        return self.locator.rectangle(cells, centre, half, contrast)
+
+    def _belief(self, t: float, what: Array, sighting: tuple[Array, Array]) -> SensoryBelief:
         L, h = self.fixation
-        mean, cov = mdp.moments(self.q, self.x_edges, self.y_edges)
+        mean, cov = sighting
         where = self.eye.where_posterior(self.centres)
         cell = int(np.argmax(where))
         return SensoryBelief(
@@ -204,6 +262,7 @@ class SensoryCore:
             fixation_t=self.fixation_t,
             ball_mean=mean,
             ball_cov=cov,
+            sample_t=self.landed_t if self.landed is not None else t,
         )
 
     def extra_stats(self) -> dict[str, Any]:

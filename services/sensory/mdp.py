@@ -161,7 +161,7 @@ class SaccadeModel:
         """q(B | r) ∝ q(B) (r . p(what | B, L, h)): the exact posterior after one fixation."""
         q = np.asarray(q, dtype=float).ravel()
         r = np.asarray(recognised, dtype=float)
-        inside = self._block_mask(L, h)
+        inside = self.block_mask(L, h)
         out_row = self.outside_rows(background)[h - 1, L]
         lik = np.where(inside, r @ self.R[h - 1, BALL], r @ out_row)
         post = q * lik
@@ -170,7 +170,8 @@ class SaccadeModel:
             return q  # an outcome the model calls impossible everywhere: keep the prior
         return post / total
 
-    def _block_mask(self, L: int, h: int) -> Array:
+    def block_mask(self, L: int, h: int) -> Array:
+        """Whether each cell lies in block_h(L) (n_cells,) bools."""
         size = BLOCK_CELLS[h - 1]
         rows, cols = np.divmod(np.arange(self.n_cells), self.cols)
         rl, cl = divmod(L, self.cols)
@@ -188,8 +189,9 @@ def gaussian_cell_prior(
     floor: float = 1e-6,
     sub: int = 4,
 ) -> Array:
-    """p(B) = integral over cell B of N(z; mean, cov), mixed with a uniform floor; rows run
-    along y (row 0 at y_edges[0]), columns along x.
+    """p(B) ∝ (1 - floor) integral over cell B of N(z; mean, cov) + floor / n_cells; rows
+    run along y (row 0 at y_edges[0]), columns along x. The Gaussian's mass off the grid is
+    dropped, not spread over it: a prediction far off the table leaves the floor.
 
     Exact in y given x, and exact for a diagonal cov: each column is cut into ``sub``
     slices, p(B) = sum over slices s of P(x in s) P(y in [y0, y1] | x = x_s), with
@@ -210,9 +212,10 @@ def gaussian_cell_prior(
     p_y = np.abs(np.diff(ndtr((y_edges[:, None] - mu_y[None, :]) / sy), axis=0))
     cols = len(x_edges) - 1
     cells = (p_y * p_slice[None, :]).reshape(len(y_edges) - 1, cols, sub).sum(axis=2).ravel()
-    total = cells.sum()
-    cells = cells / total if total > 0 else np.full(cells.size, 1.0 / cells.size)
-    return (1.0 - floor) * cells + floor / cells.size
+    # The Gaussian's own mass on the grid, not renormalised: a prediction that has left the
+    # table says little about where on it the ball is, and the floor takes over.
+    mixed = (1.0 - floor) * cells + floor / cells.size
+    return mixed / mixed.sum()
 
 
 def paddle_classes(
@@ -239,11 +242,17 @@ def paddle_classes(
 
 
 def diffuse(q: Array, rows: int, cols: int, stay: float = 0.6, floor: float = 1e-6) -> Array:
-    """The level's own transition when level 3 says nothing: q'(B) = stay q(B) + (1 - stay)
-    x the mean of its 4-neighbours (edges reflect), mixed with a uniform floor."""
+    """The level's own transition over one fixation: q'(B) = stay q(B) + (1 - stay) x the
+    mean of its 8 neighbours (edges reflect), mixed with a uniform floor.
+
+    Eight, not four: a ball at 2 m/s crosses up to about one cell per 40 ms fixation, as
+    often diagonally as straight; a 4-neighbour kernel gives a diagonal step only the
+    floor's mass and so vetoes level 3's prediction of it.
+    """
     grid = np.asarray(q, dtype=float).reshape(rows, cols)
     padded = np.pad(grid, 1, mode="edge")
-    neighbours = (padded[:-2, 1:-1] + padded[2:, 1:-1] + padded[1:-1, :-2] + padded[1:-1, 2:]) / 4.0
+    box = sum(padded[r : r + rows, c : c + cols] for r in range(3) for c in range(3))
+    neighbours = (box - grid) / 8.0
     out = (stay * grid + (1.0 - stay) * neighbours).ravel()
     out = out / out.sum()
     return (1.0 - floor) * out + floor / out.size

@@ -438,7 +438,15 @@ class GeneralizedFilter:
         self._jac_key, self._jac_blocks = key, (Ey, Ex)
         return Ey, Ex
 
-    def step(self, y: Array, eta: Array | None = None) -> Array:
+    def set_generalised_precision(self, Pi_y: Array) -> None:
+        """Pi_y (n ny, n ny), order-major, given whole: for data whose generalised
+        coordinates come with their own joint precision (see ``step``'s y_tilde)."""
+        Pi_y = np.asarray(Pi_y, dtype=float)
+        if Pi_y.shape != (self.n * self.ny, self.n * self.ny):
+            raise ValueError(f"Pi_y must be {self.n * self.ny} square, not {Pi_y.shape}")
+        self.Pi_y = Pi_y
+
+    def step(self, y: Array, eta: Array | None = None, y_tilde: Array | None = None) -> Array:
         """Integrate one sample y (ny,) over dt; return the posterior mean of x (nx,).
 
         Joint system [y~, u]: d/dt [y~, u] = [D y~, D u + dF/du] with Jacobian
@@ -447,11 +455,19 @@ class GeneralizedFilter:
         du = (expm(dt J) - I) J^-1 flow. Since y~ only shifts (y~(t) = expm(t D) y~(0), a
         polynomial in t), its block enters the exponential as n polynomial forcing terms
         instead of n * ny rows: expm of a (n nx + d nv + n)-square matrix.
+
+        y_tilde (n, ny), optional: generalised data given directly where finite (e.g. a
+        sense whose motion is estimated elsewhere); the rest is embedded from the samples.
         """
         if eta is not None:
             self.set_eta(eta)
         n, nx = self.n, self.nx
         self.y = self.embed(y)
+        if y_tilde is not None:
+            # Given generalised data (n, ny; NaN: embed that entry from the samples).
+            given = np.asarray(y_tilde, dtype=float).reshape(n, self.ny)
+            known = np.isfinite(given)
+            self.y[known] = given[known]
         # Start at t - dt: the sensations' polynomial there; the posterior from last step.
         y0 = self._back @ self.y
         eps_y, eps_x, eps_v, Ey, Ex = self._errors(y0)

@@ -1,0 +1,427 @@
+"""The ball's evidence embedding: a recursive Bayesian estimate of (position, velocity).
+
+Generalised filtering learns motion from the generalised coordinates of its data, y~ =
+(y, y', y''), which DEM forms from a dense time series. Level 3's ball evidence is sparse
+and irregular (level 2's sightings: about 20 per second, none while the ball is lost), so
+its motion cannot be read off the samples; it is estimated here, by the exact Bayesian
+update of a ballistic ball under the game's rules, and handed to the filter as the ball's
+generalised sample y~ = (position, velocity) with its precision (the inverse of this
+estimate's covariance). Its covariance is a filtering covariance: it remembers how long the
+ball went unseen and how many sightings fixed it, which the filter's Laplace curvature of
+one instant cannot.
+
+State m = [bx, by, bvx, bvy] (m, m/s), covariance P. The rules it knows (the game's, common
+knowledge, from the physics config):
+
+- flight: m(t + tau) = F m, F = [[I, tau I], [0, I]], P -> F P F' + Q(tau) with a random
+  acceleration of intensity q: Q = q [[tau^3/3 I, tau^2/2 I], [tau^2/2 I, tau I]];
+- walls: specular reflection at |by| = h (by mirrored, bvy negated), exact between steps;
+- paddles: reflection at the paddle's face, bvx -> -e bvx, at the player's only when the
+  sensed paddle covers the ball's y there, at the opponent's always (it is not sensed, and
+  a miss ends the rally, which the scoreboard tells); each adds velocity variance;
+- the serve: a new rally puts the ball at rest at the centre; the launch gives it the serve
+  distribution's velocity moments (speed and angle uniform, toward the player);
+- the goal: a ball believed past a goal line while the rally goes on was in
+  fact returned (the scoreboard would have said otherwise): turned back, widened;
+- a paddle's outcome: at either paddle's line the other outcome (returned or missed) is
+  followed beside, and the next sighting picks the likelier of the two;
+- surprise: a sighting beyond the chi-square gate of its prediction (an edge hit, a spin
+  the flight does not know) restarts the velocity from a wide prior (change-point).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from shared import world
+from shared.config import PhysicsConfig
+
+Array = np.ndarray
+
+# Reflections resolved within one propagation (a ball crosses the table in about 1.5 s and
+# a wall in about 0.9 s: two per 0.2 s horizon are already generous).
+MAX_REFLECTIONS = 8
+# Normal restitution of MuJoCo's contact here (tests/test_physics.py measures about 0.98).
+RESTITUTION = 0.98
+# Position variance of the ball placed at the centre (m^2): it sits there exactly.
+CENTRE_VAR = 1e-6
+# A ball seen this far (m) past the opponent's line is still at the contact (MuJoCo's contact
+# is compliant); beyond, it has flown on (the opponent missed).
+CONTACT_M = 0.03
+# A ball believed this far (m) past a goal line while the rally goes on was in
+# fact returned (a point would have ended the rally): it is turned back, its belief widened
+# by LOST_POSITION_SD and the surprise velocity.
+LOST_MARGIN_M = 0.1
+LOST_POSITION_SD = 0.15
+# Predict steps kept for replaying a late sighting (0.1 s at 100 Hz: a sighting comes at most
+# a frame (1/60 s) and a fixation's tail late).
+REPLAY_STEPS = 10
+TIME_EPS = 1e-9
+# How long (s) the other outcome at a paddle is followed; the evidence (nats) that settles it.
+ALTERNATIVE_S = 0.3
+DECIDE_NATS = 3.0
+# Quadrature points per uniform of the serve draw (speed, angle).
+SERVE_NODES = 64
+
+
+@dataclass(frozen=True)
+class Rules:
+    """Where the ball turns: the wall line h, the paddle faces' x lines, the reach of the
+    player's paddle about its centre (half length + ball radius)."""
+
+    wall_h: float
+    player_line: float
+    opponent_line: float
+    reach: float
+    goal_x: float
+    player_returns: bool | None = None  # None: when the paddle covers the ball
+    opponent_returns: bool = True  # the opponent is not sensed: assumed to return
+
+    @classmethod
+    def of(cls, physics: PhysicsConfig) -> Rules:
+        face = world.PADDLE_HALF_THICKNESS + world.BALL_RADIUS
+        return cls(
+            wall_h=world.BALL_HALF_Y,
+            player_line=physics.player_x + face,
+            opponent_line=physics.opponent_x - face,
+            reach=world.PADDLE_HALF_LENGTH + world.BALL_RADIUS,
+            goal_x=physics.goal_x,
+        )
+
+
+def serve_moments(physics: PhysicsConfig, serve: int) -> tuple[Array, Array]:
+    """Mean (2,) and covariance (2, 2) of the launch velocity (vx, vy) of serve number
+    ``serve``: v = s (d cos a, sin a), s ~ U[s_min, s_max], a ~ U[-a_max, a_max], d = -1
+    toward the player; d = +-1 with equal weight for random serves, by the serve's parity
+    for alternating ones (odd ones to the player). Midpoint quadrature, exact to 1e-4."""
+    u = (np.arange(SERVE_NODES) + 0.5) / SERVE_NODES
+    s = physics.serve_speed_min + u * (physics.serve_speed_max - physics.serve_speed_min)
+    a = (2.0 * u - 1.0) * math.radians(physics.serve_angle_max_deg)
+    S, A = np.meshgrid(s, a, indexing="ij")
+    if physics.serve_toward == "random":
+        dirs = (-1.0, 1.0)
+    elif physics.serve_toward == "alternate":
+        dirs = (-1.0,) if serve % 2 == 1 else (1.0,)
+    else:
+        dirs = (-1.0,)
+    v = np.concatenate(
+        [np.stack([d * S * np.cos(A), S * np.sin(A)], axis=-1).reshape(-1, 2) for d in dirs]
+    )
+    mean = v.mean(axis=0)
+    dv = v - mean
+    return mean, dv.T @ dv / len(v)
+
+
+def flight(m: Array, P: Array, tau: float, q: float) -> tuple[Array, Array]:
+    """m -> F m, P -> F P F' + Q(tau): tau seconds of straight flight (see module doc)."""
+    F = np.eye(4)
+    F[0, 2] = F[1, 3] = tau
+    Q = q * np.kron(np.array([[tau**3 / 3, tau**2 / 2], [tau**2 / 2, tau]]), np.eye(2))
+    return F @ m, F @ P @ F.T + Q
+
+
+def _mirror(m: Array, P: Array, axis: int, line: float, damp: float) -> tuple[Array, Array]:
+    """Reflect at the line x_axis = line: position mirrored, velocity -damp times itself."""
+    m = m.copy()
+    m[axis] = 2.0 * line - m[axis]
+    m[axis + 2] *= -damp
+    J = np.ones(4)
+    J[axis], J[axis + 2] = -1.0, -damp
+    return m, P * np.outer(J, J)
+
+
+def _next_turn(m: Array, rules: Rules, paddle_y: float, horizon: float):
+    """The first event within horizon: (time, axis, line, reflects, side), or None.
+
+    Walls always reflect (side None). At the player's line the ball reflects when the
+    paddle covers its y there (or as ``rules.player_returns`` says), at the opponent's as
+    ``rules.opponent_returns`` says; a paddle line is an event either way (side "player" or
+    "opponent"), so the other outcome can be followed beside (see BallEmbedding).
+    """
+    x, y, vx, vy = m
+    best = None
+    h = rules.wall_h
+    if vy > 0 and y < h:
+        best = ((h - y) / vy, 1, h, True, None)
+    elif vy < 0 and y > -h:
+        best = ((-h - y) / vy, 1, -h, True, None)
+    elif abs(y) >= h and vy * y > 0:  # past the line moving out (compliant contact)
+        best = (0.0, 1, math.copysign(h, y), True, None)
+    if vx < 0 and x > rules.player_line:
+        t = (rules.player_line - x) / vx
+        covered = abs(y + vy * t - paddle_y) <= rules.reach
+        reflects = covered if rules.player_returns is None else rules.player_returns
+        if best is None or t < best[0]:
+            best = (t, 0, rules.player_line, reflects, "player")
+    elif vx > 0 and (
+        x < rules.opponent_line or (rules.opponent_returns and x < rules.opponent_line + CONTACT_M)
+    ):
+        # Just past the opponent's line moving on (a sighting at the contact): turned at once.
+        t = max((rules.opponent_line - x) / vx, 0.0)
+        if best is None or t < best[0]:
+            best = (t, 0, rules.opponent_line, rules.opponent_returns, "opponent")
+    if best is None or best[0] > horizon:
+        return None
+    return best
+
+
+def propagate(
+    m: Array, P: Array, tau: float, q: float, rules: Rules, paddle_y: float, hit_var: float
+) -> tuple[Array, Array, int, list[tuple[str, bool]]]:
+    """tau seconds of the ball under the rules: flight between events, each reflection
+    exact at its time (walls specular; paddles with restitution e and hit_var added to the
+    velocity's variance). Returns (m, P, reflections, paddle events (side, reflected))."""
+    turns, events = 0, []
+    while turns + len(events) < MAX_REFLECTIONS:
+        nxt = _next_turn(m, rules, paddle_y, tau)
+        if nxt is None:
+            break
+        t_turn, axis, line, reflects, side = nxt
+        m, P = flight(m, P, t_turn, q)
+        tau -= t_turn
+        if side is not None:
+            events.append((side, reflects))
+        if not reflects:
+            continue
+        m, P = _mirror(m, P, axis, line, 1.0 if axis == 1 else RESTITUTION)
+        if axis == 0:
+            P[2, 2] += hit_var
+            P[3, 3] += hit_var
+        turns += 1
+    m, P = flight(m, P, max(tau, 0.0), q)
+    return m, P, turns, events
+
+
+def _kalman(m: Array, P: Array, z: Array, R: Array, H: Array) -> tuple[Array, Array]:
+    """K = P H' S^-1, S = H P H' + R; m + K (z - H m), (I - K H) P (I - K H)' + K R K'."""
+    K = P @ H.T @ np.linalg.inv(H @ P @ H.T + R)
+    IKH = np.eye(len(m)) - K @ H
+    return m + K @ (z - H @ m), IKH @ P @ IKH.T + K @ R @ K.T
+
+
+def _neg_log_lik(z: Array, R: Array, H: Array, m: Array, P: Array) -> float:
+    """-ln N(z; H m, H P H' + R) up to a constant: 1/2 (nu' S^-1 nu + ln det S)."""
+    S = H @ P @ H.T + R
+    nu = z - H @ m
+    return 0.5 * float(nu @ np.linalg.solve(S, nu) + np.linalg.slogdet(S)[1])
+
+
+class BallEmbedding:
+    """The ball's (position, velocity) from sparse sightings under the game's rules."""
+
+    def __init__(
+        self,
+        physics: PhysicsConfig,
+        q: float = 1.0,
+        gate: float = 13.8,
+        change_sd: float = 1.0,
+        hit_sd: float = 0.2,
+    ) -> None:
+        """q: random acceleration (m^2/s^3); gate: chi^2 (2 dof) beyond which a sighting is
+        a surprise (13.8: p = 0.001); change_sd: the velocity's standard deviation after a
+        surprise (m/s); hit_sd: velocity noise a paddle reflection adds (m/s)."""
+        self.physics = physics
+        self.rules = Rules.of(physics)
+        self.q, self.gate = q, gate
+        self.change_var, self.hit_var = change_sd**2, hit_sd**2
+        self.t: float | None = None
+        self.resting = False  # at the centre before the serve: known exactly, nothing to learn
+        self.m = np.zeros(4)
+        self.P = np.diag([CENTRE_VAR, CENTRE_VAR, CENTRE_VAR, CENTRE_VAR])
+        self.sightings = self.surprises = self.reflections = self.rallies = 0
+        self.strikes = 0  # surprising sightings in a row
+        self.losses = 0  # beliefs that passed the goal line during a rally
+        self.alternatives = 0  # sightings that chose the other outcome at a paddle
+        # The other outcome at the last paddle line: (m, P, its rules, its age in s, its
+        # log odds against the belief).
+        self.alt: tuple[Array, Array, Rules, float, float] | None = None  # + log odds
+        self.phase_t = -math.inf  # when the ball was last put at rest or launched
+        self.stale = 0  # sightings from before that, dropped
+        # (t, paddle_y, state before) of the newest predict steps, for late sightings.
+        self._history: list[tuple[float, float, tuple]] = []
+
+    # -- the rules of a rally ---------------------------------------------------------------
+    def rest_at_centre(self, t: float) -> None:
+        """A new rally: the ball at rest at the centre."""
+        self.t, self.m = t, np.zeros(4)
+        self.P = np.diag([CENTRE_VAR, CENTRE_VAR, CENTRE_VAR, CENTRE_VAR])
+        self.resting = True
+        self.alt = None
+        self._history = []  # nothing before the rally is replayed into it
+        self.phase_t = t
+        self.rallies += 1
+
+    def launch(self, t: float, serve: int) -> None:
+        """The serve: the ball leaves the centre with the serve distribution's velocity."""
+        mean, cov = serve_moments(self.physics, serve)
+        self.t, self.resting, self.alt = t, False, None
+        self._history = []  # a sighting of the ball at rest says nothing of its flight
+        self.phase_t = t
+        self.m = np.array([0.0, 0.0, *mean])
+        self.P = np.zeros((4, 4))
+        self.P[:2, :2] = np.eye(2) * CENTRE_VAR
+        self.P[2:, 2:] = cov
+
+    # -- filtering --------------------------------------------------------------------------
+    def predict(self, t: float, paddle_y: float) -> None:
+        """Advance the estimate to sim time t (the player's paddle at paddle_y); the state
+        before the step is kept (REPLAY_STEPS of them) so a late sighting can be replayed."""
+        self._record(t, paddle_y)
+        if self.t is None or self.resting:
+            self.t = t
+            return
+        tau = t - self.t
+        if tau > 0:
+            y = paddle_y if math.isfinite(paddle_y) else math.inf
+            m0, P0 = self.m, self.P
+            self.m, self.P, turns, events = propagate(
+                m0, P0, tau, self.q, self.rules, y, self.hit_var
+            )
+            self.reflections += turns
+            self.t = t
+            self._follow_alternative(m0, P0, tau, y, events)
+            if abs(self.m[0]) > self.rules.goal_x + LOST_MARGIN_M:
+                self._returned_after_all()
+
+    def _record(self, t: float, paddle_y: float) -> None:
+        self._history.append((t, paddle_y, self._snapshot()))
+        del self._history[:-REPLAY_STEPS]
+
+    def _snapshot(self) -> tuple:
+        # The counters a step may move go back too, so a replayed step counts once.
+        counts = (self.reflections, self.losses, self.alternatives)
+        return (self.t, self.m, self.P, self.alt, self.resting, self.strikes, counts)
+
+    def _restore(self, snap: tuple) -> None:
+        self.t, self.m, self.P, self.alt, self.resting, self.strikes, counts = snap
+        self.reflections, self.losses, self.alternatives = counts
+
+    def _follow_alternative(
+        self, m0: Array, P0: Array, tau: float, paddle_y: float, events: list
+    ) -> None:
+        """At a paddle's line the belief took one outcome (returned or missed); the other
+        is followed beside it, both updated by the sightings, until their evidence tells
+        them apart (see _weigh) or ALTERNATIVE_S runs out (the likelier one stays)."""
+        if self.alt is not None:
+            am, aP, rules, age, log_odds = self.alt
+            am, aP, _, _ = propagate(am, aP, tau, self.q, rules, paddle_y, self.hit_var)
+            self.alt = (am, aP, rules, age + tau, log_odds)
+            if age + tau >= ALTERNATIVE_S:
+                self._settle(log_odds > 0.0)
+        elif events:
+            side, reflected = events[0]
+            if side == "player":
+                rules = replace(self.rules, player_returns=not reflected)
+            else:
+                rules = replace(self.rules, opponent_returns=not reflected)
+            am, aP, _, _ = propagate(m0, P0, tau, self.q, rules, paddle_y, self.hit_var)
+            self.alt = (am, aP, rules, 0.0, 0.0)
+
+    def _weigh(self, z: Array, R: Array, H: Array) -> bool:
+        """A sighting's evidence between the outcomes: log odds of the other one grow by
+        ln N(z; alt) - ln N(z; belief); each is updated by it; beyond DECIDE_NATS either
+        way the question is settled. Returns whether the other outcome took over."""
+        am, aP, rules, age, log_odds = self.alt
+        log_odds += _neg_log_lik(z, R, H, self.m, self.P) - _neg_log_lik(z, R, H, am, aP)
+        am, aP = _kalman(am, aP, z, R, H)
+        self.alt = (am, aP, rules, age, log_odds)
+        if abs(log_odds) > DECIDE_NATS:
+            self._settle(log_odds > 0.0)
+            return log_odds > 0.0
+        return False
+
+    def _settle(self, take_other: bool) -> None:
+        if take_other:
+            self.m, self.P = self.alt[0], self.alt[1]
+            self.alternatives += 1
+            self.strikes = 0
+        self.alt = None
+
+    def _returned_after_all(self) -> None:
+        """The belief passed a goal line, yet the rally goes on: the ball was returned
+        after all. Mirror it back over that paddle's line, and widen it."""
+        r = self.rules
+        line = r.player_line if self.m[0] < 0 else r.opponent_line
+        self.m, self.P = _mirror(self.m, self.P, 0, line, RESTITUTION)
+        self.P[:2, :2] += np.eye(2) * LOST_POSITION_SD**2
+        self.P[2:, 2:] += np.eye(2) * self.change_var
+        self.losses += 1
+
+    def update(self, z: Array, R: Array, t_obs: float) -> bool:
+        """Fuse a position sighting z (2,) with covariance R (2, 2) taken at t_obs <= t.
+
+        A late sighting is fused where it belongs: the estimate goes back to the newest
+        kept state at or before t_obs, advances to t_obs, takes the sighting, and replays
+        the steps since (so a bounce in between is crossed by the rules, not by a straight
+        line); one from before the ball was last put at rest or served is dropped.
+
+        Kalman at t_obs: K = P H' S^-1, S = H P H' + R, H = [I, 0]; m += K (z - H m);
+        P = (I - K H) P (I - K H)' + K R K'. With the other outcome at a paddle still
+        followed, the sighting first weighs the two. A sighting with d^2 = nu' S^-1 nu
+        above the gate is a surprise: the first is dropped as an outlier; a second in a
+        row is a change point, which widens P's velocity block before the update (and adds
+        nu nu' to its position's). Returns whether it was a surprise.
+        """
+        z, R = np.asarray(z, dtype=float), np.asarray(R, dtype=float)
+        if z.shape != (2,) or not np.all(np.isfinite(z)) or not np.all(np.isfinite(R)):
+            return False
+        if t_obs < self.phase_t - TIME_EPS:  # of the ball before it was put at rest or served
+            self.stale += 1
+            return False
+        if self.t is not None and t_obs < self.t - TIME_EPS:
+            kept = [
+                i
+                for i, (_, _, snap) in enumerate(self._history)
+                if snap[0] is not None and snap[0] <= t_obs + TIME_EPS
+            ]
+            if kept:
+                i = kept[-1]
+                replay = self._history[i:]
+                self._history = self._history[:i]
+                self._restore(replay[0][2])
+                self.predict(t_obs, replay[0][1])
+                surprise = self._fuse(z, R)
+                for t_step, paddle_y, _ in replay:
+                    self.predict(t_step, paddle_y)
+                return surprise
+        return self._fuse(z, R)
+
+    def _fuse(self, z: Array, R: Array) -> bool:
+        """The Kalman update of a sighting taken now (see update)."""
+        if self.resting:  # where a resting ball is, the rules already say
+            return False
+        H = np.hstack([np.eye(2), np.zeros((2, 2))])
+        if self.alt is not None and self._weigh(z, R, H):
+            self.sightings += 1  # settled for the other outcome, which took it already
+            return False
+        nu = z - H @ self.m
+        S = H @ self.P @ H.T + R
+        surprise = float(nu @ np.linalg.solve(S, nu)) > self.gate
+        if surprise:
+            self.surprises += 1
+            self.strikes += 1
+            if self.strikes < 2:  # one surprise is an outlier (a spoiled sighting): dropped
+                return True
+            # A second in a row: the ball did do something unforeseen (a change point).
+            # Its position is as much in doubt as the sighting's miss says (nu nu').
+            P = np.zeros((4, 4))
+            P[:2, :2] = self.P[:2, :2] + R + np.outer(nu, nu)
+            P[2:, 2:] = np.eye(2) * self.change_var
+            self.P = P
+            S = H @ self.P @ H.T + R
+        self.strikes = 0
+        self.m, self.P = _kalman(self.m, self.P, z, R, H)
+        self.sightings += 1
+        return surprise
+
+    def ahead(self, horizons: Array, paddle_y: float) -> tuple[Array, Array]:
+        """Ball position moments tau ahead for each horizon: (k, 2) means, (k, 2, 2) covs."""
+        means, covs = np.empty((len(horizons), 2)), np.empty((len(horizons), 2, 2))
+        y = paddle_y if math.isfinite(paddle_y) else math.inf
+        for i, tau in enumerate(horizons):
+            m, P, _, _ = propagate(self.m, self.P, float(tau), self.q, self.rules, y, self.hit_var)
+            means[i], covs[i] = m[:2], P[:2, :2]
+        return means, covs

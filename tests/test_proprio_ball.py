@@ -1,0 +1,248 @@
+"""Level 3's ball evidence embedding (services/proprio/ball.py): the flight, the rules of the
+game, the Kalman update against a textbook reference, late sightings, surprises, the
+paddles' two outcomes, bad input."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from services.physics.core import SERVE_DRAWS, draw_serve
+from services.proprio.ball import (
+    CENTRE_VAR,
+    LOST_MARGIN_M,
+    RESTITUTION,
+    BallEmbedding,
+    Rules,
+    propagate,
+    serve_moments,
+)
+from shared import world
+from shared.config import Config
+
+DT = 0.01
+
+
+def embedding(cfg: Config, **kw) -> BallEmbedding:
+    return BallEmbedding(cfg.physics, **kw)
+
+
+def flying(cfg: Config, m, P=None, t: float = 0.0, **kw) -> BallEmbedding:
+    """An embedding in flight with state m (and P) at sim time t."""
+    e = embedding(cfg, **kw)
+    e.launch(t, 1)
+    e.m = np.asarray(m, dtype=float)
+    e.P = np.diag([1e-6, 1e-6, 1e-4, 1e-4]) if P is None else np.asarray(P, dtype=float)
+    return e
+
+
+# --- the serve ---------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("toward", ["player", "random", "alternate"])
+def test_serve_moments_match_the_physics_own_draws(cfg: Config, toward: str) -> None:
+    """Against 100,000 serves drawn by the physics' own draw_serve: the launch velocity's
+    mean within 1 cm/s and its covariance within 2 % of its largest entry."""
+    p = dataclasses.replace(cfg.physics, serve_toward=toward)
+    rng = np.random.default_rng(0)
+    u = rng.random((100_000, SERVE_DRAWS))
+    v = np.array([draw_serve(row, 7, p).velocity() for row in u])
+    mean, cov = serve_moments(p, 7)
+    assert np.abs(mean - v.mean(axis=0)).max() < 0.01
+    assert np.abs(cov - np.cov(v.T)).max() < 0.02 * np.abs(cov).max()
+
+
+def test_rest_ignores_sightings_and_the_launch_sets_the_serve_moments(cfg: Config) -> None:
+    e = embedding(cfg)
+    e.rest_at_centre(1.0)
+    e.predict(1.2, 0.0)
+    assert e.update(np.array([0.05, 0.05]), np.eye(2) * 1e-4, 1.2) is False
+    assert np.array_equal(e.m, np.zeros(4)) and e.sightings == 0
+    e.launch(1.3, 1)
+    mean, cov = serve_moments(cfg.physics, 1)
+    assert e.m[2:] == pytest.approx(mean) and e.P[2:, 2:] == pytest.approx(cov)
+    assert e.P[0, 0] == pytest.approx(CENTRE_VAR)
+    # A sighting from before the launch (a frame of the ball at rest) says nothing of the
+    # flight: dropped and counted.
+    e.predict(1.35, 0.0)
+    before = e.m.copy()
+    assert e.update(np.array([0.0, 0.0]), np.eye(2) * 1e-6, 1.29) is False
+    assert e.stale == 1 and e.sightings == 0 and np.array_equal(before, e.m)
+
+
+# --- flight and walls -------------------------------------------------------------------------
+
+
+def monte_carlo(mean, cov, tau, n=200_000, seed=0):
+    """Draw the ball state, move it ballistically, fold y between the walls."""
+    rng = np.random.default_rng(seed)
+    s = rng.multivariate_normal(mean, cov, n)
+    x = s[:, 0] + tau * s[:, 2]
+    y = world.fold(s[:, 1] + tau * s[:, 3])
+    return np.array([x.mean(), y.mean()]), np.cov(np.stack([x, y]))
+
+
+@pytest.mark.parametrize(
+    ("mean", "tau"),
+    [
+        ([0.2, 0.1, -1.5, 0.8], 0.12),  # stays inside: no wall
+        ([0.2, 0.5, -1.5, 1.5], 0.3),  # one bounce off the top wall: y mirrored
+        ([0.0, -0.3, 1.0, -1.7], 0.8),  # a bounce off the bottom wall, then 0.55 s on
+    ],
+)
+def test_flight_with_walls_matches_monte_carlo(cfg: Config, mean, tau) -> None:
+    """Against 200,000 draws moved and folded (paddles out of the way): means within 2 mm,
+    covariances within 5 % of the largest entry, cov(x, y)'s sign mirrored per bounce."""
+    rules = dataclasses.replace(Rules.of(cfg.physics), player_line=-50.0, opponent_line=50.0)
+    mean = np.array(mean)
+    A = np.array([[3, 1, 1, 2], [1, 2, -1, 1], [1, -1, 4, 0], [2, 1, 0, 5]]) * 1e-5
+    cov = A @ A.T * 1e4 + np.diag([1e-5, 1e-5, 4e-4, 4e-4])
+    m, P, turns, events = propagate(mean, cov, tau, 0.0, rules, 0.0, 0.0)
+    assert turns == (0 if tau < 0.2 else 1)
+    want_mean, want_cov = monte_carlo(mean, cov, tau)
+    assert np.abs(m[:2] - want_mean).max() < 2e-3
+    assert np.abs(P[:2, :2] - want_cov).max() < 0.05 * np.abs(want_cov).max()
+    assert np.sign(P[0, 1]) == np.sign(want_cov[0, 1])
+    assert events == []
+
+
+def test_unseen_the_belief_widens_as_a_random_acceleration_says(cfg: Config) -> None:
+    """No sightings for 1 s: the position variance grows every step, by exactly
+    q tau^3 / 3 + tau^2 P_vv + ... (the closed form of F P F' + Q at tau = 1 s)."""
+    q = 0.05
+    e = flying(cfg, [0.0, 0.0, 0.3, 0.1], np.diag([1e-4, 1e-4, 1e-2, 1e-2]), q=q)
+    var = []
+    for k in range(1, 101):
+        e.predict(k * DT, 0.0)
+        var.append(e.P[0, 0])
+    assert np.all(np.diff(var) > 0)
+    assert var[-1] == pytest.approx(1e-4 + 1e-2 + q / 3)
+
+
+# --- paddles, the goal, the other outcome --------------------------------------------------------
+
+
+def test_the_player_paddle_returns_a_ball_it_covers_and_lets_one_it_misses(cfg: Config) -> None:
+    """Toward the player at 1.5 m/s from 0.3 m before the paddle's face: with the paddle
+    under the ball it turns at the face (bvx -> +e 1.5); 0.4 m away it passes, and in both
+    cases the other outcome is followed beside."""
+    line = Rules.of(cfg.physics).player_line
+    for paddle_y, returned in ((0.1, True), (0.5, False)):
+        e = flying(cfg, [line + 0.3, 0.1, -1.5, 0.0])
+        for k in range(1, 31):
+            e.predict(k * DT, paddle_y)
+        assert bool(e.m[2] > 0) is returned
+        if returned:
+            assert e.m[2] == pytest.approx(RESTITUTION * 1.5)
+            assert e.m[0] == pytest.approx(line + RESTITUTION * 1.5 * 0.1, abs=1e-9)
+        assert e.alt is not None and bool(e.alt[0][2] > 0) is not returned
+
+
+def test_a_sighting_picks_the_outcome_that_happened(cfg: Config) -> None:
+    """The opponent is assumed to return; sightings of the ball flying on past its line
+    settle the other outcome (the miss) within three sightings, and the belief follows."""
+    line = Rules.of(cfg.physics).opponent_line
+    e = flying(cfg, [line - 0.1, 0.0, 1.5, 0.0])
+    truth_x = line - 0.1
+    for k in range(1, 16):
+        e.predict(k * DT, 0.0)
+        truth_x += 1.5 * DT
+        if k >= 10 and k % 2 == 0:
+            e.update(np.array([truth_x, 0.0]), np.eye(2) * 1e-5, k * DT)
+    assert e.alternatives == 1 and e.alt is None
+    assert e.m[2] > 0 and e.m[0] == pytest.approx(truth_x, abs=0.01)
+
+
+def test_a_belief_past_the_goal_line_while_the_rally_goes_on_is_turned_back(cfg: Config) -> None:
+    rules = Rules.of(cfg.physics)
+    e = flying(cfg, [-rules.goal_x - LOST_MARGIN_M + 0.01, 0.4, -1.0, 0.0])
+    e.predict(0.02, 0.0)  # the paddle far away at y = 0: no return foreseen
+    assert e.losses == 1 and e.m[2] > 0 and e.m[0] > rules.player_line
+    assert e.P[0, 0] > 0.01 and e.P[2, 2] >= e.change_var
+
+
+# --- the Kalman update ----------------------------------------------------------------------------
+
+
+def textbook_kalman(m, P, zs, R, q, dt):
+    """The discrete Kalman filter with constant-velocity F and white-acceleration Q, written
+    out on its own: predict m = F m, P = F P F' + Q; update with H = [I 0]."""
+    F = np.block([[np.eye(2), dt * np.eye(2)], [np.zeros((2, 2)), np.eye(2)]])
+    Q = q * np.block(
+        [[dt**3 / 3 * np.eye(2), dt**2 / 2 * np.eye(2)], [dt**2 / 2 * np.eye(2), dt * np.eye(2)]]
+    )
+    H = np.hstack([np.eye(2), np.zeros((2, 2))])
+    for z in zs:
+        m, P = F @ m, F @ P @ F.T + Q
+        if z is not None:
+            S = H @ P @ H.T + R
+            K = P @ H.T @ np.linalg.inv(S)
+            m = m + K @ (z - H @ m)
+            P = (np.eye(4) - K @ H) @ P
+    return m, P
+
+
+def test_the_update_is_the_kalman_filter_on_a_straight_flight(cfg: Config) -> None:
+    """30 steps in mid-table, a sighting every 4th (2 cm noise): the same mean and
+    covariance as the textbook filter, to 1e-10."""
+    rng = np.random.default_rng(1)
+    m0, P0 = np.array([0.0, 0.0, 0.5, -0.3]), np.diag([1e-3, 1e-3, 0.1, 0.1])
+    R = np.eye(2) * 0.02**2
+    zs = [
+        (np.array([0.5, -0.3]) * (k + 1) * DT + rng.normal(0, 0.02, 2)) if k % 4 == 3 else None
+        for k in range(30)
+    ]
+    e = flying(cfg, m0, P0, q=0.5, gate=1e9)
+    for k, z in enumerate(zs):
+        e.predict((k + 1) * DT, 0.0)
+        if z is not None:
+            e.update(z, R, (k + 1) * DT)
+    m, P = textbook_kalman(m0, P0, zs, R, 0.5, DT)
+    assert e.m == pytest.approx(m, abs=1e-10)
+    assert pytest.approx(P, abs=1e-10) == e.P
+
+
+def test_a_late_sighting_is_replayed_where_it_belongs_even_across_a_bounce(cfg: Config) -> None:
+    """A sighting taken 30 ms ago, before a wall bounce, fused late gives the state that
+    fusing it on time and flying on would have given (to 1e-9)."""
+    start = [0.0, world.BALL_HALF_Y - 0.03, 0.5, 1.0]  # reaches the wall in 30 ms
+    on_time, late = flying(cfg, start), flying(cfg, start)
+    z, R = np.array([0.0, world.BALL_HALF_Y - 0.02]), np.eye(2) * 1e-4
+    for k in range(1, 7):
+        on_time.predict(k * DT, 0.0)
+        if k == 1:
+            on_time.update(z, R, DT)
+        late.predict(k * DT, 0.0)
+    late.update(z, R, DT)
+    assert late.t == on_time.t and on_time.reflections == late.reflections == 1
+    assert late.m == pytest.approx(on_time.m, abs=1e-9)
+    assert pytest.approx(on_time.P, abs=1e-9) == late.P
+
+
+def test_one_surprise_is_dropped_and_two_in_a_row_restart_the_velocity(cfg: Config) -> None:
+    e = flying(cfg, [0.0, 0.0, 1.0, 0.0])
+    e.predict(DT, 0.0)
+    far = np.array([0.3, 0.2])
+    before = e.m.copy()
+    assert e.update(far, np.eye(2) * 1e-6, DT) is True
+    assert np.array_equal(e.m, before) and e.surprises == 1 and e.sightings == 0
+    e.predict(2 * DT, 0.0)
+    assert e.update(far, np.eye(2) * 1e-6, 2 * DT) is True
+    assert e.surprises == 2 and e.sightings == 1
+    assert e.m[:2] == pytest.approx(far, abs=1e-3)  # the change point took the sighting
+    assert e.P[2, 2] > 0.5 * e.change_var  # and its velocity starts over, wide
+
+
+@pytest.mark.parametrize(
+    "z",
+    [np.array([np.nan, 0.1]), np.array([0.1, np.inf]), np.array([0.1, 0.2, 0.3]), np.array([])],
+)
+def test_bad_sightings_are_refused_and_change_nothing(cfg: Config, z) -> None:
+    e = flying(cfg, [0.0, 0.0, 1.0, 0.0])
+    e.predict(DT, 0.0)
+    m, P = e.m.copy(), e.P.copy()
+    assert e.update(z, np.eye(2) * 1e-4, DT) is False
+    assert e.update(np.array([0.01, 0.0]), np.full((2, 2), np.nan), DT) is False
+    assert np.array_equal(e.m, m) and np.array_equal(e.P, P) and e.sightings == 0
