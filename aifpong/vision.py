@@ -64,14 +64,18 @@ def model_path(cfg: Config) -> Path:
 
 def config_hash(cfg: Config, frames: int | None = None, seed: int | None = None) -> str:
     """sha256 (16 hex) of everything that shapes a trained model: format version, vision
-    training keys (with frames/seed as used), physics and opponent sections."""
+    training keys (with frames/seed as used), physics and opponent sections but the
+    physics seed (training seeds its play itself, from vision.train_seed: a game played
+    under another seed must not retrain the model)."""
     vision = {k: v for k, v in dataclasses.asdict(cfg.vision).items() if k not in _HASH_EXCLUDE}
+    physics = dataclasses.asdict(cfg.physics)
+    del physics["seed"]
     vision["train_frames"] = cfg.vision.train_frames if frames is None else frames
     vision["train_seed"] = cfg.vision.train_seed if seed is None else seed
     blob = {
         "format": vm.FORMAT_VERSION,
         "vision": vision,
-        "physics": dataclasses.asdict(cfg.physics),
+        "physics": physics,
         "opponent": dataclasses.asdict(cfg.opponent),
     }
     text = json.dumps(blob, sort_keys=True, default=str)

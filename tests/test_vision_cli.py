@@ -135,6 +135,10 @@ def test_default_model_is_trained_once_and_retrained_on_a_new_config(tmp_path: P
     again = vision.ensure_default_model(cfg, progress=False)
     assert path.stat().st_mtime_ns == stamp  # loaded from the cache, not retrained
     np.testing.assert_array_equal(again.p_null, model.p_null)
+    # A game under another seed (aifpong sim --seed) shapes no model: still the cache.
+    reseeded = load_config(overrides=[*tiny, "physics.seed=5"])
+    vision.ensure_default_model(reseeded, progress=False)
+    assert path.stat().st_mtime_ns == stamp
     other = load_config(overrides=[*tiny, "vision.train_seed=9"])
     retrained = vision.ensure_default_model(other, progress=False)
     assert retrained.meta["config_hash"] == vision.config_hash(other) != vision.config_hash(cfg)
