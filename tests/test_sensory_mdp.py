@@ -22,7 +22,6 @@ from services.sensory.mdp import (
     diffuse,
     entropy,
     gaussian_cell_prior,
-    moments,
     paddle_classes,
 )
 from shared import geometry as geo
@@ -238,6 +237,18 @@ def test_paddle_classes_mark_the_blocks_a_paddle_overlaps() -> None:
     coarse = classes[4].reshape(16, 32)
     assert (coarse[4:12, 0:4] == PLAYER).all() and (coarse[:, 4:28] == BACKGROUND).all()
     assert (fine[:, 29:31] == OPPONENT).sum() > 0
+
+
+def moments(q, x_edges, y_edges):
+    """q(B) moment-matched: mean and cov over the cell centres plus the uniform spread of
+    a position within a cell (w^2 / 12 per axis)."""
+    cx, cy = (x_edges[:-1] + x_edges[1:]) / 2, (y_edges[:-1] + y_edges[1:]) / 2
+    grid = q.reshape(len(cy), len(cx))
+    X, Y = np.meshgrid(cx, cy)
+    mean = np.array([np.sum(grid * X), np.sum(grid * Y)])
+    d = np.stack([(X - mean[0]).ravel(), (Y - mean[1]).ravel()])
+    w = np.array([np.diff(x_edges)[0] ** 2, np.diff(y_edges)[0] ** 2]) / 12
+    return mean, (d * grid.ravel()) @ d.T + np.diag(w)
 
 
 def test_moments_of_a_cell_prior_recover_the_gaussian() -> None:

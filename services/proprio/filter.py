@@ -6,10 +6,11 @@ takes the sensed paddle y, the ball's generalised sample and the target y*:
 - the paddle channel is embedded from its samples (a dense 100 Hz sense) with
   Pi = kron(R, P_paddle) over its n orders;
 - the ball channels are given as generalised data y~ = (position, velocity, 0, ...) from
-  the ball's evidence embedding (:class:`.ball.BallEmbedding`), with the joint precision
-  of its orders 0 and 1 the inverse of that estimate's covariance (higher orders unsensed):
-  a sparse, irregular evidence has no motion to read off its samples, so its motion comes
-  estimated, with the confidence the estimate has;
+  the ball's evidence embedding (:class:`.ball.BallEmbedding`), sensed at orders 0 and 1
+  with the sensing floor's precision P_ball: sparse, irregular evidence has no motion to
+  read off its samples, so its motion comes estimated, and the belief follows the
+  estimate; the ball's reported covariance is the estimate's own (a filtering
+  covariance), not the filter's curvature, which would echo only the floor;
 - walls: after each step the generalised ball state is mirrored if the believed ball has
   passed a wall line moving out (:meth:`GameModel.reflect`);
 - action (ADEM): the sensed paddle velocity is what action changes, dy~/da = 1 at order 1
@@ -35,8 +36,6 @@ Array = np.ndarray
 # velocities change at hits, which the flow does not foresee (walls are mirrored, not
 # flowed); the paddles' motion follows their attractors loosely.
 DEFAULT_PW = np.array([1e4, 1e4, 1.0, 1.0, 1e4, 1e2, 1e2, 1.0])
-# The ball channels as an index array, built once (a list per step costs a conversion).
-_BALL_IDX = np.array(BALL_OBS)
 
 
 @dataclass(frozen=True)
@@ -108,11 +107,10 @@ class GameBelief:
             Pa=pa,
             action_dt=action_dt,
         )
-        self._pz = pz
         self.n = n
         # Pi_y's paddle block, kron(R, P_paddle) on the paddle channel's n orders, built once.
+        # The ball is sensed at orders 0 and 1 (position and velocity: the embedding's).
         self.gf.set_sensory_precision(pz, orders=np.array([n, min(n, 2), min(n, 2)]))
-        self._Pi_fixed = self.gf.Pi_y.copy()
         self.t = 0.0
         self.steps = 0
         self.bounces = 0  # believed wall bounces
@@ -149,7 +147,6 @@ class GameBelief:
         y_tilde[0, BALL_OBS[0] :] = m[:2]
         if self.n > 1:
             y_tilde[1, BALL_OBS[0] :] = m[2:]
-        self.gf.set_generalised_precision(self._precision(ball_P))
         self.gf.step(y, eta=np.array([y_star]), y_tilde=y_tilde)
         self.bounces += self.model.reflect(self.gf.x)  # walls: mirrored at the bounce
         # Clipped with Python's min/max (a scalar: np.clip's dispatch costs more than it);
@@ -179,13 +176,6 @@ class GameBelief:
             action=a,
             ball_seen=ball_seen,
         )
-
-    def _precision(self, ball_P: Array) -> Array:
-        """Pi_y = M kron(R, diag(P_paddle, P_ball, P_ball)) M, the ball sensed at orders 0
-        and 1 (position and velocity) with the sensing floor's precision P_ball: the
-        embedding is taken as the sensed ball, its uncertainty kept beside (see step)."""
-        del ball_P  # the precision of the sensed ball is the floor's, by design
-        return self._Pi_fixed
 
     @property
     def paddle_y(self) -> float:

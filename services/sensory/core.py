@@ -6,11 +6,13 @@ Every 1 / mdp_rate_hz of sim time (a fixation) the discrete level (:mod:`.mdp`):
    acuity with the eye inside the chosen block is recognised by the weak models
    (``WeakModels.recognise``: q(what | sample)), and that soft outcome updates q(B)
    exactly; a fixation whose eye never landed teaches nothing;
-2. publishes ``sensory/belief``: q(B), its moments (level 3's ball evidence), the what and
-   where posteriors (where: Bayesian model reduction of the oculomotor cause, the cell
-   the eye most likely landed on);
-3. forms the prior for the next fixation: level 3's Gaussian prediction for the next
-   fixation's time integrated over the cells when it is fresh, else q(B) diffused;
+2. publishes ``sensory/belief``: q(B); the sighting, level 3's ball evidence (where the
+   ball lies in the block, from the sample's Haar details: :class:`BallLocator`); the
+   what and where posteriors (where: Bayesian model reduction of the oculomotor cause,
+   the cell the eye most likely landed on);
+3. forms the prior for the next fixation: q(B) diffused over the fixation (the level's own
+   transition), times level 3's Gaussian prediction for the fixation's end integrated
+   over the cells when it is fresh;
 4. picks the next saccade (L, h) by expected free energy and hands its block centre to the
    oculomotor DEM as the attracting location.
 

@@ -258,23 +258,6 @@ def diffuse(q: Array, rows: int, cols: int, stay: float = 0.6, floor: float = 1e
     return (1.0 - floor) * out + floor / out.size
 
 
-def moments(q: Array, x_edges: Array, y_edges: Array) -> tuple[Array, Array]:
-    """q(B) moment-matched to a Gaussian over the ball position (the edges' units):
-    mean = sum_B q(B) c_B, cov = sum_B q(B) (c_B - mean)(c_B - mean)' + diag(w^2, h^2) / 12
-    (c_B the cell centres; the last term the spread of a position uniform within a cell)."""
-    x_edges, y_edges = np.asarray(x_edges, float), np.asarray(y_edges, float)
-    cx, cy = (x_edges[:-1] + x_edges[1:]) / 2, (y_edges[:-1] + y_edges[1:]) / 2
-    grid = np.asarray(q, dtype=float).reshape(len(cy), len(cx))
-    grid = grid / grid.sum()
-    px, py = grid.sum(axis=0), grid.sum(axis=1)
-    mean = np.array([px @ cx, py @ cy])
-    dx, dy = cx - mean[0], cy - mean[1]
-    cxy = float(dy @ grid @ dx)
-    within = np.array([np.mean(np.diff(x_edges) ** 2), np.mean(np.diff(y_edges) ** 2)]) / 12
-    cov = np.array([[px @ dx**2, cxy], [cxy, py @ dy**2]]) + np.diag(within)
-    return mean, cov
-
-
 def choose(G: Array, alpha: float | None = None, rng: np.random.Generator | None = None):
     """(L, h) of the chosen saccade: argmin G (alpha None), else sampled from
     softmax(-alpha G) over all 5 x n policies."""

@@ -438,14 +438,6 @@ class GeneralizedFilter:
         self._jac_key, self._jac_blocks = key, (Ey, Ex)
         return Ey, Ex
 
-    def set_generalised_precision(self, Pi_y: Array) -> None:
-        """Pi_y (n ny, n ny), order-major, given whole: for data whose generalised
-        coordinates come with their own joint precision (see ``step``'s y_tilde)."""
-        Pi_y = np.asarray(Pi_y, dtype=float)
-        if Pi_y.shape != (self.n * self.ny, self.n * self.ny):
-            raise ValueError(f"Pi_y must be {self.n * self.ny} square, not {Pi_y.shape}")
-        self.Pi_y = Pi_y
-
     def step(self, y: Array, eta: Array | None = None, y_tilde: Array | None = None) -> Array:
         """Integrate one sample y (ny,) over dt; return the posterior mean of x (nx,).
 
