@@ -117,9 +117,13 @@ def serve_moments(physics: PhysicsConfig, serve: int) -> tuple[Array, Array]:
 
 def flight(m: Array, P: Array, tau: float, q: float) -> tuple[Array, Array]:
     """m -> F m, P -> F P F' + Q(tau): tau seconds of straight flight (see module doc)."""
-    F = np.eye(4)
-    F[0, 2] = F[1, 3] = tau
-    Q = q * np.kron(np.array([[tau**3 / 3, tau**2 / 2], [tau**2 / 2, tau]]), np.eye(2))
+    # Written out as literals: this runs several times per step (level 2's predictions at
+    # every horizon), and np.kron / np.eye cost more than the products themselves.
+    F = np.array(
+        [[1.0, 0.0, tau, 0.0], [0.0, 1.0, 0.0, tau], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]]
+    )
+    a, b, c = q * tau**3 / 3, q * tau**2 / 2, q * tau
+    Q = np.array([[a, 0.0, b, 0.0], [0.0, a, 0.0, b], [b, 0.0, c, 0.0], [0.0, b, 0.0, c]])
     return F @ m, F @ P @ F.T + Q
 
 
