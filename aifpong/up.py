@@ -173,7 +173,26 @@ def _service_names(args: argparse.Namespace, cfg: Config) -> list[str]:
         raise UsageError(
             f"{' and '.join(players)} both command the player's paddle; start only one of them"
         )
+    _check_evidence(names, cfg)
     return list(dict.fromkeys(names))
+
+
+def _check_evidence(names: list[str], cfg: Config) -> None:
+    """sensory and proprio.evidence must agree: level 3 listens to level 2 only with
+    fovea evidence, and fovea evidence without level 2 would leave it blind."""
+    if "proprio" not in names:
+        return
+    fovea = cfg.proprio.evidence == "fovea"
+    if "sensory" in names and not fovea:
+        raise UsageError(
+            "sensory is started but proprio.evidence is 'oracle', so level 3 would not use "
+            "it; add --set proprio.evidence='fovea' (or leave sensory out)"
+        )
+    if fovea and "sensory" not in names:
+        raise UsageError(
+            "proprio.evidence is 'fovea' but sensory (and camera) are not started: level 3 "
+            "would never see the ball; add camera,sensory to --services"
+        )
 
 
 def _child_argv(args: argparse.Namespace, name: str, connect: list[str]) -> list[str]:

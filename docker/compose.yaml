@@ -1,11 +1,14 @@
 # aif-pong in containers: a zenohd router and one container per service.
 #   docker compose -f docker/compose.yaml up --build
 # Watch from the host:  aifpong monitor --connect tcp/127.0.0.1:7447
-# The player is the active inference agent (proprio, today with the oracle as its vision);
-# a baseline plays instead with:  docker compose -f docker/compose.yaml --profile baseline up
-# (then stop proprio: only one agent may command the paddle). Levels 1+2 (the eye's
-# control) run with --profile vision; they read the vision model the host trained
-# (`aifpong vision train` writes .cache/vision_model.npz, mounted read-only below).
+# The player is the active inference agent (proprio, by default with the oracle as its
+# vision); a baseline plays instead with:
+#   docker compose -f docker/compose.yaml --profile baseline up
+# (then stop proprio: only one agent may command the paddle). The full vision loop, levels
+# 1+2 (where to look, how the eye gets there) feeding level 3, runs with:
+#   AIFPONG_EVIDENCE=fovea docker compose -f docker/compose.yaml --profile vision up
+# Levels 1+2 read the vision model the host trained (`aifpong vision train` writes
+# .cache/vision_model.npz, mounted read-only below).
 name: aifpong
 
 x-service: &service
@@ -42,7 +45,8 @@ services:
 
   proprio:
     <<: *service
-    command: ["run", "proprio", "--connect", "tcp/router:7447"]
+    # oracle (the true ball from physics/state) or fovea (level 2's sightings).
+    command: ["--set", "proprio.evidence='${AIFPONG_EVIDENCE:-oracle}'", "run", "proprio", "--connect", "tcp/router:7447"]
 
   sensory:
     <<: *service

@@ -132,6 +132,29 @@ def test_up_refuses_two_players_for_one_paddle() -> None:
     assert result.stdout == ""
 
 
+@pytest.mark.parametrize(
+    ("services", "evidence", "words"),
+    [
+        ("physics,camera,sensory,proprio", "oracle", "add --set proprio.evidence='fovea'"),
+        ("physics,proprio", "fovea", "add camera,sensory to --services"),
+    ],
+)
+def test_up_refuses_a_level_three_that_would_not_hear_level_two(services, evidence, words):
+    result = run_aifpong(
+        "--set",
+        f"proprio.evidence='{evidence}'",
+        "up",
+        "--services",
+        services,
+        "--no-monitor",
+        "--duration",
+        "1",
+    )
+    assert result.returncode == 2
+    assert words in result.stderr
+    assert result.stdout == ""
+
+
 def test_lazy_subcommands_are_not_imported_for_the_others() -> None:
     code = (
         "import sys; from aifpong import cli; cli.build_parser(['echo']); "

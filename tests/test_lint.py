@@ -19,7 +19,7 @@ import pytest
 import zenoh
 
 from shared.bus import zenoh_config
-from shared.config import Config
+from shared.config import Config, load_config
 
 ROOT = Path(__file__).resolve().parent.parent
 DOCKER = ROOT / "docker"
@@ -112,8 +112,17 @@ def test_compose_wires_every_service_to_the_router() -> None:
     assert router["command"][:2] == ["--config", "/etc/zenoh/router.json5"]
     for name in NODE_SERVICES:
         command = services[name]["command"]
-        assert command == ["run", name, "--connect", "tcp/router:7447"], name
+        assert command[-4:] == ["run", name, "--connect", "tcp/router:7447"], name
         assert services[name]["environment"].get("MUJOCO_GL") == "egl", name
+    # proprio's evidence comes from AIFPONG_EVIDENCE (oracle unless asked): a valid override.
+    assert services["proprio"]["command"][:2] == [
+        "--set",
+        "proprio.evidence='${AIFPONG_EVIDENCE:-oracle}'",
+    ]
+    assert all(len(services[n]["command"]) == 4 for n in NODE_SERVICES if n != "proprio")
+    for value in ("oracle", "fovea"):
+        cfg = load_config(overrides=[f"proprio.evidence='{value}'"])
+        assert cfg.proprio.evidence == value
 
 
 def test_compose_starts_one_player_by_default() -> None:
