@@ -224,28 +224,47 @@ def parse_levels(text: str | None, evidence: str = "oracle") -> tuple[str, ...]:
     return tuple(n for n in LEVELS if n in names)
 
 
+GAZE_GRID_LEVEL = 3  # level 2's grid (16 x 32 cells of 8 x 8 px)
+
+
 class GazeTap:
     """A tap: the fraction of fixations whose acuity block held the true ball.
 
-    On each ``sensory/belief`` (published as a fixation ends), the true ball's level-3 cell
-    at that instant is tested against the block of the fixation's (L, h).
+    On each ``sensory/belief`` (published as a fixation ends), the true ball's centre at
+    that instant is tested against the block of the fixation's (L, h), a closed box: a
+    centre on a block's edge lies in the blocks on both sides (the ball resting at the
+    table's centre sits on the corner of four, and straddles them all).
     """
 
     def __init__(self) -> None:
-        self.ball: np.ndarray | None = None
-        self.fixations = self.on_ball = 0
-
-    def __call__(self, topic: str, msg: Message) -> None:
-        from services.sensory.mdp import in_block
         from shared import geometry as geo
 
+        self.ball: np.ndarray | None = None
+        self.fixations = self.on_ball = 0
+        self._edges = geo.grid_edges_world(GAZE_GRID_LEVEL)
+        self._cols = geo.level_shape(GAZE_GRID_LEVEL)[1]
+
+    def __call__(self, topic: str, msg: Message) -> None:
         if isinstance(msg, PhysicsState):
             self.ball = msg.ball[:2].copy()
         elif isinstance(msg, SensoryBelief) and self.ball is not None:
-            row, col = geo.world_to_cell(float(self.ball[0]), float(self.ball[1]), 3)
-            cols = geo.level_shape(3)[1]
             self.fixations += 1
-            self.on_ball += in_block(int(row) * cols + int(col), msg.fixation, msg.acuity, cols)
+            self.on_ball += self.holds(msg.fixation, msg.acuity, self.ball)
+
+    def holds(self, L: int, h: int, ball: np.ndarray) -> bool:
+        """Whether the ball's centre lies in block_h(L), edges included."""
+        from services.sensory.mdp import BLOCK_CELLS
+
+        size = BLOCK_CELLS[h - 1]
+        row, col = divmod(int(L), self._cols)
+        r0, c0 = (row // size) * size, (col // size) * size
+        x_edges, y_edges = self._edges
+        xs, ys = x_edges[[c0, c0 + size]], y_edges[[r0, r0 + size]]
+        eps = 1e-9
+        return bool(
+            xs.min() - eps <= ball[0] <= xs.max() + eps
+            and ys.min() - eps <= ball[1] <= ys.max() + eps
+        )
 
     def rate(self) -> float | None:
         return self.on_ball / self.fixations if self.fixations else None

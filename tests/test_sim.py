@@ -6,6 +6,7 @@ import argparse
 import json
 from typing import Any
 
+import numpy as np
 import pytest
 
 from aifpong import sim
@@ -239,3 +240,24 @@ def test_the_full_vision_loop_follows_the_ball_in_lockstep(small_vision_model) -
     assert result["agent_stats"]["sensory"]["landings"] > 0.8 * result["fixations"]
     assert gaze > 0.7
     assert rmse < 0.1
+
+
+def test_the_gaze_tap_counts_a_ball_in_its_block_edges_included() -> None:
+    """Away from edges the tap agrees with in_block of the centre's level-3 cell (2000
+    random points, every acuity); a ball resting on the table's centre, the corner of four
+    cells (and of four blocks at every acuity), lies in each of them."""
+    from aifpong.sim import GazeTap
+    from services.sensory.mdp import in_block
+    from shared import geometry as geo
+
+    tap = GazeTap()
+    rng = np.random.default_rng(0)
+    for x, y in rng.uniform([-1.49, -0.74], [1.49, 0.74], (2000, 2)):
+        row, col = geo.world_to_cell(x, y, 3)
+        B = int(row) * 32 + int(col)
+        L, h = int(rng.integers(512)), int(rng.integers(1, 6))
+        assert tap.holds(L, h, np.array([x, y])) == in_block(B, L, h, 32)
+    centre = np.zeros(2)
+    for h in range(1, 6):
+        for L in (7 * 32 + 15, 7 * 32 + 16, 8 * 32 + 15, 8 * 32 + 16):
+            assert tap.holds(L, h, centre)
