@@ -2,17 +2,20 @@
 
 Each tick that finds a new ``physics/state``:
 
-1. the filter (:class:`GameBelief`) advances by whole steps of dt = 1 / rate_hz of sim time
-   up to the state's t (a state lost on the bus becomes a step without evidence, so the
-   belief's clock never drifts from the world's);
-2. its sensations are the paddle's y (proprioception) and the ball evidence, here the
-   oracle (:class:`OracleEvidence`: the true position degraded by rate, noise and dropout
-   to emulate vision), each with its precision;
-3. the target y* is the believed ball y, clipped to the paddle's travel (tracking; level 4's
+1. the scoreboard's rules first: a new rally puts the ball at rest at the centre, the serve
+   launches it (:class:`.ball.BallEmbedding`, the ball's evidence embedding);
+2. the embedding and the filter (:class:`GameBelief`) advance by whole steps of dt =
+   1 / rate_hz of sim time up to the state's t (a state lost on the bus becomes a step
+   without evidence, so the belief's clock never drifts from the world's);
+3. the ball evidence, the oracle (:class:`OracleEvidence`: the true position degraded by
+   rate, noise and dropout to emulate vision) or level 2's sighting, updates the
+   embedding, which the filter takes as the ball's generalised data, beside the paddle's
+   y (proprioception);
+4. the target y* is the believed ball y, clipped to the paddle's travel (tracking; level 4's
    target arrives with it);
-4. it publishes the action a = -dF/da as ``physics/cmd/paddle`` and the belief with ball
-   predictions for level 2 (:func:`predict_ball`) as ``proprio/belief``, both stamped with
-   the t of the state used.
+5. it publishes the action a = -dF/da as ``physics/cmd/paddle`` and the belief with ball
+   predictions for level 2 (the embedding's, :meth:`BallEmbedding.ahead`) as
+   ``proprio/belief``, both stamped with the t of the state used.
 """
 
 from __future__ import annotations
@@ -185,10 +188,10 @@ class ProprioCore:
 
         oracle: the true position, degraded (:class:`OracleEvidence`), R = I / precision,
         at the state's time. fovea: level 2's newest belief, once, when its fixation saw the
-        ball: the sighting's block moments (``ball_mean``, ``ball_cov``: the finding's own
-        evidence, free of the prior level 3 gave it) at the time of the frame it was seen
-        in; a fixation without the ball gives none here (its negative finding already shaped
-        q(B) at level 2).
+        ball: the sighting (``ball_mean``, ``ball_cov``: where level 2 located the ball in
+        its sample, the finding's own evidence, free of the prior level 3 gave it) at the
+        time of the frame it was seen in; a fixation without the ball gives none here (its
+        negative finding already shaped q(B) at level 2).
         """
         if self.cfg.evidence == "oracle":
             z = self.oracle(state.t, state.ball[:2])

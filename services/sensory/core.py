@@ -229,7 +229,10 @@ class SensoryCore:
         rows, cols = (r0 - reach, r0 + size + reach), (c0 - reach, c0 + size + reach)
         if self.landed is not None and self.landed_sample is not None:
             cells, coeffs = self.landed_sample
-            return self.locator.locate(cells, coeffs, rows, cols, self._player_paddle(cells))
+            try:
+                return self.locator.locate(cells, coeffs, rows, cols, self._player_paddle(cells))
+            except ValueError:  # non-finite triplets (the bus refuses them): the block alone
+                pass
         (x0, y0), (x1, y1) = (geo.pixel_to_world(r, c) for r, c in zip(rows, cols, strict=True))
         centre = np.array([(x0 + x1) / 2, (y0 + y1) / 2])
         return centre, np.diag([(x1 - x0) ** 2 / 12, (y1 - y0) ** 2 / 12])
