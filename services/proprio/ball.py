@@ -5,10 +5,9 @@ Generalised filtering learns motion from the generalised coordinates of its data
 and irregular (level 2's sightings: about 20 per second, none while the ball is lost), so
 its motion cannot be read off the samples; it is estimated here, by the exact Bayesian
 update of a ballistic ball under the game's rules, and handed to the filter as the ball's
-generalised sample y~ = (position, velocity) with its precision (the inverse of this
-estimate's covariance). Its covariance is a filtering covariance: it remembers how long the
-ball went unseen and how many sightings fixed it, which the filter's Laplace curvature of
-one instant cannot.
+generalised sample y~ = (position, velocity), the covariance published beside it. That is
+a filtering covariance: it remembers how long the ball went unseen and how many sightings
+fixed it, which the filter's Laplace curvature of one instant cannot.
 
 State m = [bx, by, bvx, bvy] (m, m/s), covariance P. The rules it knows (the game's, common
 knowledge, from the physics config):
@@ -24,9 +23,11 @@ knowledge, from the physics config):
 - the goal: a ball believed past a goal line while the rally goes on was in
   fact returned (the scoreboard would have said otherwise): turned back, widened;
 - a paddle's outcome: at either paddle's line the other outcome (returned or missed) is
-  followed beside, and the next sighting picks the likelier of the two;
-- surprise: a sighting beyond the chi-square gate of its prediction (an edge hit, a spin
-  the flight does not know) restarts the velocity from a wide prior (change-point).
+  followed beside, the sightings weighing the two until one is DECIDE_NATS likelier;
+- surprise: a sighting beyond the chi-square gate of its prediction (an edge hit, a return
+  faster than the rules foresee) is dropped once; a second in a row restarts the velocity
+  from a wide prior (a change point);
+- late sightings: replayed at their own time through the kept steps.
 """
 
 from __future__ import annotations
