@@ -96,6 +96,14 @@ def pixel_to_world(row, col):
     return x, y
 
 
+def pixel_cov_to_world(cov_rc: np.ndarray) -> np.ndarray:
+    """A covariance over continuous pixel (row, col) as one over world (x, y):
+    J C J' with J = d(x, y)/d(row, col) = [[0, m_px], [-m_px, 0]]."""
+    m = METRES_PER_PIXEL
+    J = np.array([[0.0, m], [-m, 0.0]])
+    return J @ np.asarray(cov_rc, dtype=float) @ J.T
+
+
 def world_to_pixel_index(x, y):
     """Integer pixel (row, col) containing world point (x, y), clipped into the image."""
     row, col = world_to_pixel(x, y)

@@ -110,3 +110,14 @@ def test_grid_edges_bound_the_cells_in_row_and_column_order() -> None:
     cx, cy = geo.cell_centre_world(geo.Cell(3, 5, 20))
     assert cx == pytest.approx((x_edges[20] + x_edges[21]) / 2)
     assert cy == pytest.approx((y_edges[5] + y_edges[6]) / 2)
+
+
+def test_a_pixel_covariance_maps_to_world_by_the_jacobian_of_pixel_to_world() -> None:
+    """J C J' with J read off pixel_to_world by finite differences: the same matrix."""
+    cov_rc = np.array([[4.0, 1.5], [1.5, 2.0]])
+    r, c, h = 40.0, 100.0, 1e-3
+    x0, y0 = geo.pixel_to_world(r, c)
+    xr, yr = geo.pixel_to_world(r + h, c)
+    xc, yc = geo.pixel_to_world(r, c + h)
+    J = np.array([[xr - x0, xc - x0], [yr - y0, yc - y0]]) / h
+    assert geo.pixel_cov_to_world(cov_rc) == pytest.approx(J @ cov_rc @ J.T)

@@ -220,13 +220,13 @@ class SensoryCore:
         evidence, with nothing of level 3's prediction in it, so level 3 may fuse it as
         such. Otherwise: the widened block's own moments (a position uniform over it).
         """
-        size = 1 << max(h, GRID_LEVEL)
+        # block_h(L) is the level-max(h, 3) cell holding level-3 cell L.
+        k = max(h, GRID_LEVEL)
         row, col = divmod(L, self.model.cols)
-        scale = 1 << GRID_LEVEL
-        r0 = (row * scale // size) * size
-        c0 = (col * scale // size) * size
+        shift = k - GRID_LEVEL
+        r, c = geo.cell_pixel_block(geo.Cell(k, row >> shift, col >> shift))
         reach = BALL_REACH_PX
-        rows, cols = (r0 - reach, r0 + size + reach), (c0 - reach, c0 + size + reach)
+        rows, cols = (r.start - reach, r.stop + reach), (c.start - reach, c.stop + reach)
         if self.landed is not None and self.landed_sample is not None:
             cells, coeffs = self.landed_sample
             try:

@@ -172,7 +172,4 @@ class BallLocator:
         d = np.stack([R - mean_rc[0], C - mean_rc[1]])
         cov_rc = (d * w) @ d.T + np.eye(2) * (STEP_PX**2 / 12 + FLOOR_VAR_PX)
         x, y = geo.pixel_to_world(mean_rc[0], mean_rc[1])
-        # (x, y) = (col m, -row m) + const: J = [[0, m], [-m, 0]] from (row, col).
-        m = geo.METRES_PER_PIXEL
-        J = np.array([[0.0, m], [-m, 0.0]])
-        return np.array([float(x), float(y)]), J @ cov_rc @ J.T
+        return np.array([float(x), float(y)]), geo.pixel_cov_to_world(cov_rc)
