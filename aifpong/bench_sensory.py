@@ -2,9 +2,11 @@
 
 ``sensory_step_ms``: one decision of the saccade MDP, wall time: the prior from a level-3
 prediction integrated over the 512 cells, the paddles' classes of every block, G over all
-2560 (L, h), the choice, the exact update by a soft outcome and the sighting for level 3
-(the ball located in an h = 3 sample's Haar details, the paddle taken off; the confusions
-are a fixed stand-in: the cost does not depend on their values).
+2560 (L, h), the choice, the finding's likelihood ratio, the exact update by a soft
+outcome and the sighting for level 3 (the ball located in an h = 3 sample's Haar details at
+the opponent's face, the costliest case: the felt paddle taken off, the opponent's fitted
+beside the ball; the confusions are a fixed stand-in: the cost does not depend on their
+values).
 
 ``saccade_ms``: the sim time a typical saccade of the oculomotor DEM takes, from the
 target change until the eye is within half a level-3 cell of it.
@@ -102,19 +104,24 @@ def sensory_step_ms(repeats: int) -> float:
     from services.sensory import mdp
     from shared import geometry as geo
     from shared import world
-    from shared.vision.locate import BallLocator
+    from shared.vision.locate import BallLocator, PaddleLine
 
     counts = np.tile(np.eye(mdp.N_CLASSES) * 100.0 + 1.0, (mdp.N_ACUITY, 1, 1))
     model = mdp.SaccadeModel.preferring_ball(mdp.confusion_rows(counts), 3.0)
     x_edges, y_edges = geo.grid_edges_world(GRID_LEVEL)
     half = (world.PADDLE_HALF_THICKNESS, world.PADDLE_HALF_LENGTH)
     paddles = [(mdp.PLAYER, -1.3, 0.1, *half), (mdp.OPPONENT, 1.3, -0.2, *half)]
-    mean, cov = np.array([0.2, 0.1]), np.array([[0.01, 0.002], [0.002, 0.005]])
+    # The costliest place: the ball at the opponent's face, whose paddle (place unknown
+    # to level 2) the locator fits beside it.
+    mean, cov = np.array([1.2, 0.1]), np.array([[0.01, 0.002], [0.002, 0.005]])
     seen = np.array([0.1, 0.8, 0.05, 0.05])
     locator = BallLocator.build()
+    grey = world.Grey()
+    opponent = PaddleLine(1.3, half, grey.opponent - grey.table, world.PADDLE_HALF_Y)
     cells = geo.foveal_cell_array(*geo.world_to_norm(*mean), 3)
     row, col = geo.world_to_pixel(*mean)  # the ball there, in its level-3 cell (8 x 8 px)
     coeffs = locator.predicted(cells, np.array([row]), np.array([col]))[0]
+    coeffs = coeffs + locator.rectangle(cells, (1.3, 0.05), half, opponent.contrast)
     r0, c0 = 8 * (int(row) // 8), 8 * (int(col) // 8)
     box = (r0 - 3.0, r0 + 11.0), (c0 - 3.0, c0 + 11.0)
     paddle = (np.array([-1.3, 0.1]), np.array(half), 0.45)
@@ -123,8 +130,10 @@ def sensory_step_ms(repeats: int) -> float:
         prior = mdp.gaussian_cell_prior(mean, cov, x_edges, y_edges)
         background = mdp.paddle_classes(model, x_edges, y_edges, paddles)
         L, h = mdp.choose(model.expected_free_energy(prior, background))
+        model.likelihood_ratio(L, h, seen, background)
         model.update(prior, L, h, seen, background)
-        locator.locate(cells, coeffs, *box, locator.rectangle(cells, *paddle))
+        others = locator.rectangle(cells, *paddle)
+        locator.locate_with_evidence(cells, coeffs, *box, others, opponent)
 
     for _ in range(10):
         decide()

@@ -33,6 +33,10 @@ BusError = zenoh.ZError
 COMMAND_TOPICS = ("physics/cmd/paddle", "camera/cmd/eye")
 BAD_LOG_PERIOD_S = 5.0
 LATENCY_WINDOW = 2000
+# A rate loop this far behind (s) catches up by running its missed ticks back to back: on
+# 2 cores, a 250 Hz loop is often pre-empted for a few ms, and skipping every tick more
+# than one period late cost the camera 9 % of its rate. Beyond it, the loop has stalled.
+CATCH_UP_S = 0.02
 
 
 def zenoh_config(
@@ -327,13 +331,17 @@ class Bus:
 class RateLoop:
     """Paces a loop at a fixed period on the monotonic clock; counts overruns.
 
-    A late iteration is not repeated to catch up: the next deadline moves on, so a slow
-    step never snowballs into a burst. With a wake event, an arrival ends the wait early
-    (a reactive tick) without moving the periodic deadline.
+    A loop that falls behind by up to max_lag_s (CATCH_UP_S, at least one period) runs its
+    missed iterations back to back, so a moment of scheduling delay (another process on
+    the core, a slow tick) costs no ticks and the mean rate holds; one further behind has
+    stalled: its deadline starts over from now (an overrun), so a long stall never
+    snowballs into a burst. With a wake event, an arrival ends the wait early (a reactive
+    tick) without moving the periodic deadline.
     """
 
-    def __init__(self, rate_hz: float) -> None:
+    def __init__(self, rate_hz: float, max_lag_s: float | None = None) -> None:
         self.period = 1.0 / rate_hz
+        self.max_lag = max(self.period, CATCH_UP_S if max_lag_s is None else max_lag_s)
         self.overruns = 0
         self.iterations = 0
         self._next = time.monotonic() + self.period
@@ -350,7 +358,7 @@ class RateLoop:
                 wake.clear()
                 self._next = time.monotonic() + self.period
                 return
-        elif delay < -self.period:
+        elif delay < -self.max_lag:
             self.overruns += 1
             self._next = time.monotonic()
         self._next += self.period

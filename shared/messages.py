@@ -263,16 +263,21 @@ class SensoryBelief(Message):
     """Level 2's belief after a fixation (sim time t: the newest sample it used).
 
     ``q_ball`` is q(B) over the level-3 grid (16 x 32, row 0 at y = +0.75); ``fixation``
-    (flat cell index) and ``acuity`` the saccade (L, h) chosen for the next fixation,
-    ``target`` its normalised eye target and ``eye`` the believed eye position; ``what``
-    the recognised class distribution of the fixation just ended (background, ball,
-    player, opponent) and ``where_cell`` / ``where_p`` the BMR posterior's mode over the
-    cells the eye may have landed on; ``g_best`` the lowest expected free energies;
-    ``fixation_t`` when the fixation just ended began. ``ball_mean`` (m) and ``ball_cov``
-    (m^2) are the sighting, level 3's ball evidence: the moments of the block the fixation
-    looked at (a position uniform over it), the finding's own evidence without the prior
-    level 3 gave (q(B)'s moments would count that prior twice); ``sample_t`` the sim time
-    of the frame the finding was seen in.
+    (flat cell index) and ``acuity`` the fixation (L, h) just ended, ``target`` its
+    normalised eye target and ``eye`` the believed eye position; ``what`` the recognised
+    class distribution of its sample (background, ball, player, opponent; all 0 when no
+    sample landed) and ``where_cell`` / ``where_p`` the BMR posterior's mode over the cells
+    the eye may have landed on; ``g_best`` the lowest expected free energies; ``fixation_t``
+    when the fixation began.
+
+    Level 3's ball evidence, the finding's own (never q(B)'s moments, which hold the prior
+    level 3 gave and would count it twice): ``ball_mean`` (m) and ``ball_cov`` (m^2), where
+    the sample located the ball when it saw it (else the moments of the widened block, a
+    position uniform over it); ``block_lo`` / ``block_hi`` (m) the world corners (min x,
+    min y), (max x, max y) of the block looked at, and ``block_ratio`` the finding's
+    likelihood ratio p(what | ball in block) / p(what | ball elsewhere) (below 1: a
+    negative finding; 1: no sample landed); ``sample_t`` the sim time of the frame the
+    finding came from.
     """
 
     SCHEMA: ClassVar[str] = "sensory.belief"
@@ -289,8 +294,13 @@ class SensoryBelief(Message):
     ball_mean: np.ndarray = spec(Array("f8", (2,)))
     ball_cov: np.ndarray = spec(Array("f8", (2, 2)))
     sample_t: float = spec(Num())
+    block_lo: np.ndarray = spec(Array("f8", (2,)))
+    block_hi: np.ndarray = spec(Array("f8", (2,)))
+    block_ratio: float = spec(Num(0.0, 1e12))
 
     def check_together(self) -> None:
+        if np.any(self.block_hi <= self.block_lo):
+            raise MessageError(f"{self.SCHEMA}: block_hi must exceed block_lo")
         if self.ball_cov[0, 0] < 0 or self.ball_cov[1, 1] < 0:
             raise MessageError(f"{self.SCHEMA}: a negative variance in ball_cov")
         if self.q_ball.min() < 0:

@@ -174,6 +174,24 @@ def test_rate_loop_keeps_its_period_without_bursts() -> None:
     assert time.monotonic() - before >= loop.period * 0.9
 
 
+def test_rate_loop_catches_up_a_short_delay_and_skips_a_stall() -> None:
+    """Behind by less than max_lag (a pre-empted moment): the missed ticks run back to back
+    and the loop is on its schedule again; behind by more: one overrun, no burst."""
+    loop = RateLoop(100.0, max_lag_s=0.05)
+    loop.wait()
+    time.sleep(0.035)  # about 3 periods late
+    before = time.monotonic()
+    for _ in range(3):
+        loop.wait()
+    assert time.monotonic() - before < 2 * loop.period  # caught up: sleeping would take 3
+    assert loop.overruns == 0
+    time.sleep(0.2)  # a stall of 20 periods: skipped, not replayed
+    loop.wait()
+    before = time.monotonic()
+    loop.wait()
+    assert time.monotonic() - before >= 0.9 * loop.period and loop.overruns == 1
+
+
 def test_sim_clock_follows_the_newest_input() -> None:
     clock = SimClock()
     assert clock.now(10.0) == 0.0

@@ -77,6 +77,9 @@ def sample_messages() -> list[m.Message]:
             ball_mean=np.array([0.3, 0.1]),
             ball_cov=np.eye(2) * 1e-3,
             sample_t=3.49,
+            block_lo=np.array([0.2, 0.0]),
+            block_hi=np.array([0.39, 0.19]),
+            block_ratio=0.02,
         ),
         m.Stats(
             t=3.0,

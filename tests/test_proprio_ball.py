@@ -1,6 +1,6 @@
 """Level 3's ball evidence embedding (services/proprio/ball.py): the flight, the rules of the
-game, the Kalman update against a textbook reference, late sightings, surprises, the
-paddles' two outcomes, bad input."""
+game, the Kalman update against a textbook reference, negative findings against brute-force
+integration, late sightings, surprises, the paddles' two outcomes, bad input."""
 
 from __future__ import annotations
 
@@ -12,10 +12,13 @@ import pytest
 from services.physics.core import SERVE_DRAWS, draw_serve
 from services.proprio.ball import (
     CENTRE_VAR,
+    LOST_KEEP,
     LOST_MARGIN_M,
     RESTITUTION,
     BallEmbedding,
     Rules,
+    box_moments,
+    moment_match_miss,
     propagate,
     serve_moments,
 )
@@ -246,3 +249,141 @@ def test_bad_sightings_are_refused_and_change_nothing(cfg: Config, z) -> None:
     assert e.update(z, np.eye(2) * 1e-4, DT) is False
     assert e.update(np.array([0.01, 0.0]), np.full((2, 2), np.nan), DT) is False
     assert np.array_equal(e.m, m) and np.array_equal(e.P, P) and e.sightings == 0
+
+
+# --- negative findings -------------------------------------------------------------------------
+
+BOX_CASES = [
+    # (mean, covariance, box lo, box hi): a box over the mean, one cutting a correlated
+    # Gaussian's flank, a narrow Gaussian inside a wide box, a box in a wide Gaussian.
+    ([0.3, 0.1], [[4e-3, 1e-3], [1e-3, 2e-3]], [0.25, 0.05], [0.35, 0.15]),
+    ([0.0, 0.0], [[1e-2, -6e-3], [-6e-3, 5e-3]], [0.05, -0.2], [0.3, 0.02]),
+    ([0.1, -0.1], [[1e-5, 4e-6], [4e-6, 3e-6]], [0.0, -0.2], [0.19, 0.0]),
+    ([0.0, 0.0], [[1.0, 0.3], [0.3, 0.5]], [0.2, 0.1], [0.29, 0.19]),
+]
+
+
+def brute_box(mu, S, lo, hi, n: int = 1201):
+    """Mass, mean and covariance of N(mu, S) over the box by the midpoint rule on n x n."""
+    xs = lo[0] + (np.arange(n) + 0.5) * (hi[0] - lo[0]) / n
+    ys = lo[1] + (np.arange(n) + 0.5) * (hi[1] - lo[1]) / n
+    X, Y = np.meshgrid(xs, ys, indexing="ij")
+    d = np.stack([X - mu[0], Y - mu[1]], axis=-1)
+    Si = np.linalg.inv(S)
+    dens = np.exp(-0.5 * np.einsum("...i,ij,...j", d, Si, d)) / (
+        2 * np.pi * np.sqrt(np.linalg.det(S))
+    )
+    cell = (hi[0] - lo[0]) * (hi[1] - lo[1]) / n**2
+    w = dens.sum() * cell
+    mean = np.array([(dens * X).sum(), (dens * Y).sum()]) * cell / w
+    dx, dy = X - mean[0], Y - mean[1]
+    cov = np.array(
+        [[(dens * dx * dx).sum(), (dens * dx * dy).sum()], [0.0, (dens * dy * dy).sum()]]
+    )
+    cov[1, 0] = cov[0, 1]
+    return w, mean, cov * cell / w
+
+
+@pytest.mark.parametrize("case", BOX_CASES)
+def test_box_moments_match_brute_force_integration(case) -> None:
+    """A Gaussian's mass in a box and its moments there: against the midpoint rule on a
+    1201 x 1201 grid, to 1e-5 relative in mass and 1e-4 of the box-scale in the moments."""
+    mu, S, lo, hi = (np.asarray(v, dtype=float) for v in case)
+    w, mean, cov = box_moments(mu, S, lo, hi)
+    w_ref, mean_ref, cov_ref = brute_box(mu, S, lo, hi)
+    assert w == pytest.approx(w_ref, rel=1e-5)
+    scale = float(np.max(hi - lo))
+    assert mean == pytest.approx(mean_ref, abs=1e-4 * scale)
+    assert pytest.approx(cov_ref, abs=1e-4 * scale**2) == cov
+
+
+def test_a_box_far_from_the_gaussian_holds_nothing() -> None:
+    w, mean, _ = box_moments(np.zeros(2), np.eye(2) * 1e-4, np.array([1.0, 1.0]), np.ones(2) * 2)
+    assert w == 0.0 and np.array_equal(mean, np.zeros(2))
+
+
+@pytest.mark.parametrize("ratio", [0.0, 0.05, 0.5])
+def test_a_negative_finding_is_the_moment_matched_posterior(ratio: float) -> None:
+    """The state's posterior mean and covariance under l(b) = 1 - (1 - ratio) 1_box(b), the
+    velocity through the prior's correlations, and ln Z: against a million weighted draws
+    from the 4-D prior (to 1.5 % of each standard deviation)."""
+    rng = np.random.default_rng(4)
+    m = np.array([0.3, 0.1, 1.2, -0.4])
+    A = rng.normal(size=(4, 4)) * np.array([0.04, 0.04, 0.3, 0.3])[:, None]
+    P = A @ A.T + np.diag([1e-4, 1e-4, 1e-2, 1e-2])
+    lo, hi = m[:2] - np.array([0.03, 0.05]), m[:2] + np.array([0.06, 0.02])
+    m_new, P_new, ln_z = moment_match_miss(m, P, lo, hi, ratio)
+    x = rng.multivariate_normal(m, P, 1_000_000)
+    inside = np.all((x[:, :2] >= lo) & (x[:, :2] <= hi), axis=1)
+    weight = np.where(inside, ratio, 1.0)
+    mean_ref = weight @ x / weight.sum()
+    d = x - mean_ref
+    cov_ref = (d * weight[:, None]).T @ d / weight.sum()
+    sd = np.sqrt(np.diag(cov_ref))
+    assert np.all(np.abs(m_new - mean_ref) < 0.015 * sd)
+    assert np.all(np.abs(np.sqrt(np.diag(P_new)) - sd) < 0.015 * sd)
+    assert ln_z == pytest.approx(np.log(weight.mean()), abs=0.01)
+
+
+def test_a_look_at_the_believed_ball_that_misses_it_moves_and_widens_the_belief(
+    cfg: Config,
+) -> None:
+    """A fixation on the cell the ball is believed in, no ball there: the belief leaves the
+    cell and grows, the finding's ln Z says it was unexpected; a ratio of 1 (no sample) or
+    a bad box changes nothing; while the ball rests, nothing is learnt."""
+    e = flying(cfg, [0.2, 0.1, 1.0, 0.3], np.diag([4e-4, 4e-4, 1e-2, 1e-2]))
+    e.predict(DT, 0.0)
+    m, P = e.m.copy(), e.P.copy()
+    lo, hi = m[:2] - 0.04, m[:2] + 0.04  # two sd either way
+    for bad in [
+        (lo, hi, 1.0),
+        (hi, lo, 0.01),
+        (np.array([np.nan, 0.0]), hi, 0.01),
+        (lo[:1], hi, 0.01),
+        (lo, hi, -0.5),
+    ]:
+        assert e.miss(*bad, DT) == 0.0
+        assert np.array_equal(e.m, m) and np.array_equal(e.P, P)
+    ln_z = e.miss(lo, hi, 0.01, DT)
+    assert ln_z < np.log(0.2) and e.misses == 1
+    assert np.trace(e.P[:2, :2]) > np.trace(P[:2, :2])
+    # The mass left is outside the box: the mean is pushed off its centre to one side only
+    # by the box's asymmetry, so its spread, not its mean, carries the finding.
+    w_after, _, _ = box_moments(e.m[:2], e.P[:2, :2], lo, hi)
+    w_before, _, _ = box_moments(m[:2], P[:2, :2], lo, hi)
+    assert w_after < w_before
+    resting = embedding(cfg)
+    resting.rest_at_centre(0.0)
+    assert resting.miss(np.array([-0.1, -0.1]), np.array([0.1, 0.1]), 0.01, 0.0) == 0.0
+
+
+def test_a_late_miss_is_replayed_where_it_belongs(cfg: Config) -> None:
+    """A negative finding 30 ms late gives what fusing it on time and flying on gives."""
+    start = [0.0, 0.0, 1.0, 0.5]
+    on_time, late = (flying(cfg, start, np.diag([1e-3, 1e-3, 0.05, 0.05])) for _ in range(2))
+    lo, hi = np.array([-0.01, -0.02]), np.array([0.04, 0.03])
+    for k in range(1, 5):
+        on_time.predict(k * DT, 0.0)
+        if k == 1:
+            on_time.miss(lo, hi, 0.02, DT)
+        late.predict(k * DT, 0.0)
+    late.miss(lo, hi, 0.02, DT)
+    assert late.m == pytest.approx(on_time.m, abs=1e-9)
+    assert pytest.approx(on_time.P, abs=1e-9) == late.P
+
+
+def test_a_miss_the_belief_cannot_explain_widens_it_before_the_cut(cfg: Config) -> None:
+    """A belief sure the ball is in the cell looked at (2 mm spread in a 9.4 cm cell), no
+    ball seen: the exact posterior of so sure a Gaussian would hardly move (its mass lies
+    inside the box), so the belief is taken as wrong: widened by the box and the surprise
+    velocity, then cut; most of what remains lies outside the box."""
+    e = flying(cfg, [0.2, 0.1, 1.0, 0.3], np.diag([4e-6, 4e-6, 1e-4, 1e-4]))
+    e.predict(DT, 0.0)
+    lo, hi = e.m[:2] - 0.047, e.m[:2] + 0.047
+    ln_z = e.miss(lo, hi, 0.02, DT)
+    assert ln_z < np.log(0.1) and e.lost_looks == 1
+    # Its velocity: the old one or something new, half and half (LOST_KEEP).
+    assert np.diag(e.P)[2:].min() >= (1 - LOST_KEEP) * e.change_var
+    assert e.m[2:] == pytest.approx(LOST_KEEP * np.array([1.0, 0.3]), abs=0.05)
+    w, _, _ = box_moments(e.m[:2], e.P[:2, :2], lo, hi)
+    assert w < 0.5 and np.sqrt(np.diag(e.P)[:2]).min() > 0.047

@@ -22,7 +22,15 @@ from services.proprio.core import (
 )
 from shared import world
 from shared.config import Config
-from shared.messages import Message, PaddleCmd, PhysicsState, ProprioBelief, decode, encode
+from shared.messages import (
+    Message,
+    PaddleCmd,
+    PhysicsState,
+    ProprioBelief,
+    SensoryBelief,
+    decode,
+    encode,
+)
 
 
 def with_proprio(cfg: Config, **changes) -> Config:
@@ -126,6 +134,51 @@ def test_the_scoreboard_tells_the_rules_rest_then_serve_then_a_new_rally(cfg: Co
     assert not core.ball.resting and core.ball.m[2:] == pytest.approx(mean)
     outputs_of(core, dataclasses.replace(make_state(0.03), serve=2, in_play=False))
     assert core.ball.resting and core.ball.rallies == 2
+
+
+def level_two_finding(t: float, what, lo, hi, ratio: float, seen_at=(0.0, 0.0)) -> SensoryBelief:
+    """A sensory/belief as level 2 sends it after a fixation on the box lo..hi."""
+    return SensoryBelief(
+        t=t,
+        q_ball=np.full((16, 32), 1 / 512, np.float32),
+        fixation=0,
+        acuity=3,
+        target=np.zeros(2),
+        eye=np.zeros(2),
+        what=np.asarray(what, dtype=float),
+        where_cell=0,
+        where_p=1.0,
+        g_best=np.zeros(1),
+        fixation_t=t - 0.04,
+        ball_mean=np.asarray(seen_at, dtype=float),
+        ball_cov=np.eye(2) * 1e-6,
+        sample_t=t,
+        block_lo=np.asarray(lo, dtype=float),
+        block_hi=np.asarray(hi, dtype=float),
+        block_ratio=ratio,
+    )
+
+
+def test_level_two_findings_reach_the_embedding_once_each(cfg: Config) -> None:
+    """fovea evidence: a belief that saw the ball is a sighting; one that looked at the
+    ball's believed block and saw nothing is a negative finding, which moves the belief
+    out of the block; one without a sample (ratio 1) is nothing; each is used once."""
+    core = ProprioCore(with_proprio(cfg, evidence="fovea"))
+    outputs_of(core, make_state(0.01))  # served: the ball leaves the centre
+    believed = core.ball.m[:2].copy()
+    box = (believed - 0.05, believed + 0.05)
+    core.handle("sensory/belief", level_two_finding(0.01, [1, 0, 0, 0], *box, 0.01))
+    outputs_of(core, make_state(0.02))
+    assert core.ball.misses == 1 and core.ball.sightings == 0
+    outputs_of(core, make_state(0.03))  # the same belief again: not fused twice
+    assert core.ball.misses == 1
+    core.handle("sensory/belief", level_two_finding(0.03, [1, 0, 0, 0], *box, 1.0))
+    outputs_of(core, make_state(0.04))
+    assert core.ball.misses == 1
+    seen = core.ball.m[:2] + 0.001
+    core.handle("sensory/belief", level_two_finding(0.04, [0, 1, 0, 0], *box, 50.0, seen))
+    outputs_of(core, make_state(0.05))
+    assert core.ball.sightings == 1 and core.ball.misses == 1
 
 
 # --- the closed loop with the real world ---------------------------------------------------------

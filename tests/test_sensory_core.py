@@ -50,9 +50,10 @@ def test_the_resting_ball_is_found_and_kept_in_view(rest_run) -> None:
     """While the ball rests at the centre (until 0.3 s; it straddles the four central
     cells), from 0.1 s on every fixation recognises the ball, and the sighting it sends
     level 3 (the ball located from the sample's Haar details) holds it within its stated
-    spread (Mahalanobis d^2 under 11.8, 99.7 %) and within 0.15 m (this small model's
+    spread (Mahalanobis d^2 under 11.8, 99.7 %) and within 0.2 m (this small model's
     choices are coarse looks here, each seeing a quarter of the ball on the corner of four
-    32 px cells, and saying so with a wide spread; fine looks: tests/test_vision_locate)."""
+    32 px cells, and saying so with a wide spread; which of the four it looks at is a
+    near-tie; fine looks: tests/test_vision_locate)."""
     _, _, said = rest_run
     resting = [m for _, m in said if isinstance(m, SensoryBelief) and 0.1 <= m.t <= 0.3]
     truth = next(m for _, m in said if isinstance(m, PhysicsState)).ball[:2]
@@ -60,10 +61,14 @@ def test_the_resting_ball_is_found_and_kept_in_view(rest_run) -> None:
     errors = []
     for b in resting:
         assert np.argmax(b.what) == BALL and b.sample_t <= b.t
+        # The block looked at holds the ball (its centre on the block's corner), and the
+        # finding weighs for it being there.
+        assert np.all(b.block_lo - 1e-9 <= truth) and np.all(truth <= b.block_hi + 1e-9)
+        assert b.block_ratio > 1.0
         e = b.ball_mean - truth
         assert float(e @ np.linalg.solve(b.ball_cov, e)) < 11.8
         errors.append(np.hypot(*e))
-    assert max(errors) < 0.15
+    assert max(errors) < 0.2
 
 
 def test_level_three_prediction_is_read_between_its_horizons() -> None:

@@ -88,13 +88,26 @@ def test_expected_free_energy_by_blocks_equals_dense_brute_force(seed: int) -> N
 
 @pytest.mark.parametrize("seed", [0, 1])
 def test_update_is_exact_bayes_on_the_dense_likelihood(seed: int) -> None:
+    """q(B) r . A against the dense A, with the paddle outcomes' rows set to 1 for every B
+    (a paddle seen says nothing of the ball)."""
     m, q, background, A = random_problem(seed)
+    A = A.copy()
+    A[[PLAYER, OPPONENT]] = 1.0
     rng = np.random.default_rng(seed + 10)
     for L, h in [(5, 1), (12, 3), (9, 4), (30, 5)]:
         r = rng.dirichlet(np.ones(N_CLASSES))
         want = q * (r @ A[:, :, L, h - 1])
         want /= want.sum()
         assert np.abs(m.update(q, L, h, r, background) - want).max() < 1e-14
+
+
+def test_a_paddle_seen_says_nothing_of_the_ball_and_an_empty_look_that_it_is_not_there() -> None:
+    m = model(rows=4, cols=8)
+    for h in range(1, N_ACUITY + 1):
+        assert m.likelihood_ratio(9, h, np.array([0.0, 0.0, 0.0, 1.0])) == pytest.approx(1.0)
+        # Background seen: 1 - recall (0.70 at h = 1 here, 0.98 at h = 3) of a ball there.
+        assert m.likelihood_ratio(9, h, np.array([1.0, 0.0, 0.0, 0.0])) < 0.31
+        assert m.likelihood_ratio(9, h, np.array([0.0, 1.0, 0.0, 0.0])) > 5.0
 
 
 def test_blocks_are_the_aligned_cells_under_the_eye() -> None:

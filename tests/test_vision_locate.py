@@ -20,7 +20,13 @@ from shared import geometry as geo
 from shared import world
 from shared.config import load_config
 from shared.vision import wavelets
-from shared.vision.locate import BALL_RADIUS_PX, BallLocator, coverage, detail_kernels
+from shared.vision.locate import (
+    BALL_RADIUS_PX,
+    BallLocator,
+    PaddleLine,
+    coverage,
+    detail_kernels,
+)
 from shared.vision.render import FrameRenderer
 from shared.vision.wavelets import MODE, WAVELET
 
@@ -215,6 +221,83 @@ def test_locating_against_the_paddle_helps(
     print(f"\npaddle y {paddle_y}, ball y {ball_y}: error {plain:.4f} m -> {against:.4f} m")
     assert against < 0.015
     assert against < plain
+
+
+# --- the opponent's paddle, place unknown, fitted beside the ball -----------------------
+
+OPPONENT_CONTRAST = world.Grey().opponent - world.Grey().table
+OPPONENT_LINE = PaddleLine(OPPONENT_X, PADDLE_HALF, OPPONENT_CONTRAST, world.PADDLE_HALF_Y)
+
+
+def test_rectangles_at_many_places_are_rectangle_at_each(locator: BallLocator) -> None:
+    cells = geo.foveal_cell_array(*geo.world_to_norm(OPPONENT_X - 0.03, 0.1), 1)
+    ys = np.array([-0.2, 0.0, 0.05, 0.11, 0.3])
+    batch = locator.rectangles(cells, OPPONENT_X, ys, PADDLE_HALF, OPPONENT_CONTRAST)
+    for y, got in zip(ys, batch, strict=True):
+        want = locator.rectangle(cells, (OPPONENT_X, y), PADDLE_HALF, OPPONENT_CONTRAST)
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
+    assert np.abs(batch).max() > 0.1  # some of these places do touch the sample
+
+
+def test_paddle_hypotheses_touch_the_sample_and_share_a_flat_prior(locator: BallLocator) -> None:
+    """Every hypothesis but the last (elsewhere, R = 0) touches the sample; the prior sums
+    to 1, each place getting the same share; a sample far from the line has none."""
+    cells = geo.foveal_cell_array(*geo.world_to_norm(OPPONENT_X - 0.03, 0.1), 3)
+    R, ln_prior = locator.paddle_hypotheses(cells, OPPONENT_LINE)
+    assert np.abs(R[:-1]).sum(axis=(1, 2)).min() > 0 and not R[-1].any()
+    assert np.exp(ln_prior).sum() == pytest.approx(1.0)
+    assert np.ptp(ln_prior[:-1]) == 0.0 and ln_prior[-1] > ln_prior[0]
+    far = geo.foveal_cell_array(*geo.world_to_norm(0.0, 0.1), 3)
+    assert len(locator.paddle_hypotheses(far, OPPONENT_LINE)[0]) == 0
+
+
+def test_a_ball_at_the_opponent_face_is_located_against_its_unknown_paddle(
+    scene: Scene, locator: BallLocator
+) -> None:
+    """30 balls within 15 cm of the opponent's face, its paddle near them (place unknown to
+    the locator), h = 3: fitted jointly, RMSE under 1 cm (measured 0.4 cm), where the disk
+    alone is pulled into the paddle (measured 1.5 cm, up to 3.8 cm)."""
+    rng = np.random.default_rng(0)
+    joint, alone = [], []
+    for _ in range(30):
+        x, y = rng.uniform(OPPONENT_X - 0.18, OPPONENT_X - 0.045), rng.uniform(-0.5, 0.5)
+        opponent_y = float(np.clip(y + rng.uniform(-0.2, 0.2), -0.6, 0.6))
+        pyr = render(scene, (x, y), -0.5 if y > 0 else 0.5, opponent_y)
+        sample = sample_on_ball(pyr, x, y, 3)
+        truth = np.array([x, y])
+        joint.append(locator.locate(*sample, free_paddle=OPPONENT_LINE)[0] - truth)
+        alone.append(locator.locate(*sample)[0] - truth)
+    rmse_joint = float(np.sqrt(np.mean(np.sum(np.square(joint), axis=1))))
+    rmse_alone = float(np.sqrt(np.mean(np.sum(np.square(alone), axis=1))))
+    print(f"\nat the opponent's face: RMSE {rmse_alone:.4f} m alone, {rmse_joint:.4f} m jointly")
+    assert rmse_joint < 0.01 and rmse_joint < 0.5 * rmse_alone
+
+
+@pytest.mark.parametrize("h", [1, 3, 4])
+def test_the_bayes_factor_tells_a_ball_beside_the_paddle_from_the_paddle_alone(
+    scene: Scene, locator: BallLocator, h: int
+) -> None:
+    """The same sample place with the ball at the opponent's face and without it (the
+    paddle there either way, its place unknown): ln B above 3 with the ball (measured 4 to
+    270 nats), below 0 without (measured about -2)."""
+    rng = np.random.default_rng(h)
+    for _ in range(10):
+        x, y = rng.uniform(OPPONENT_X - 0.09, OPPONENT_X - 0.045), rng.uniform(-0.5, 0.5)
+        opponent_y = float(np.clip(y + rng.uniform(-0.15, 0.15), -0.6, 0.6))
+        player_y = 0.5 if y < 0 else -0.5
+        cells, coeffs, box_r, box_c = sample_on_ball(
+            render(scene, (x, y), player_y, opponent_y), x, y, h
+        )
+        _, _, with_ball = locator.locate_with_evidence(
+            cells, coeffs, box_r, box_c, free_paddle=OPPONENT_LINE
+        )
+        empty = render(scene, (0.0, -np.sign(y) * 0.6), player_y, opponent_y)
+        nx, ny = geo.cell_centre_norm(geo.Cell(*cells[0]))
+        _, alone = wavelets.foveal_sample(empty, float(nx), float(ny), h)
+        _, _, without = locator.locate_with_evidence(
+            cells, alone, box_r, box_c, free_paddle=OPPONENT_LINE
+        )
+        assert with_ball > 3.0 and without < 0.0, (x, y, opponent_y, with_ball, without)
 
 
 # --- bad input -------------------------------------------------------------------------

@@ -27,7 +27,11 @@ knowledge, from the physics config):
 - surprise: a sighting beyond the chi-square gate of its prediction (an edge hit, a return
   faster than the rules foresee) is dropped once; a second in a row restarts the velocity
   from a wide prior (a change point);
-- late sightings: replayed at their own time through the kept steps.
+- negative findings: a look at a box that did not see the ball (likelihood ratio r of the
+  finding, ball in the box against elsewhere) cuts the belief there, moment-matched
+  (:func:`moment_match_miss`); a look the belief cannot explain (it was sure the ball was
+  there) first widens it, the velocity half kept, half started over;
+- late sightings and findings: replayed at their own time through the kept steps.
 """
 
 from __future__ import annotations
@@ -36,6 +40,7 @@ import math
 from dataclasses import dataclass, replace
 
 import numpy as np
+from scipy.special import ndtr
 
 from shared import world
 from shared.config import PhysicsConfig
@@ -66,6 +71,15 @@ ALTERNATIVE_S = 0.3
 DECIDE_NATS = 3.0
 # Quadrature points per uniform of the serve draw (speed, angle).
 SERVE_NODES = 64
+# A negative finding this unlikely under the belief (ln Z, nats; Z < 0.1: the belief put
+# over 90 % of the ball in the box) means the belief is wrong: it is widened, then cut.
+LOST_LOOK_NATS = math.log(0.1)
+# The weight a belief shown wrong keeps on its old velocity (see BallEmbedding._lost).
+LOST_KEEP = 0.5
+# Gauss-Legendre nodes over a box's x span for its Gaussian moments, and how far (sd) from
+# the mean that span is cut (the mass beyond is below 1e-15).
+_GL_NODES, _GL_WEIGHTS = np.polynomial.legendre.leggauss(32)
+BOX_SPAN_SD = 8.0
 
 
 @dataclass(frozen=True)
@@ -214,6 +228,71 @@ def _neg_log_lik(z: Array, R: Array, H: Array, m: Array, P: Array) -> float:
     return 0.5 * float(nu @ np.linalg.solve(S, nu) + np.linalg.slogdet(S)[1])
 
 
+def box_moments(mu: Array, S: Array, lo: Array, hi: Array) -> tuple[float, Array, Array]:
+    """w = P(lo <= b <= hi) for b ~ N(mu, S) in 2-D, and b's mean (2,) and covariance (2, 2)
+    given that it lies in the box (mu, S themselves when w is 0).
+
+    Exact in y given x: y | x ~ N(a(x), s^2), a = mu_y + (S_xy / S_xx)(x - mu_x), s^2 =
+    S_yy - S_xy^2 / S_xx, whose mass and first two moments over [y0, y1] are closed-form
+    (alpha, beta the standardised ends: Z = Phi(beta) - Phi(alpha), M1 = a Z + s (phi(alpha) -
+    phi(beta)), M2 = (a^2 + s^2) Z + 2 a s (phi(alpha) - phi(beta)) + s^2 (alpha phi(alpha) -
+    beta phi(beta))); x is integrated by Gauss-Legendre over the box's span within
+    BOX_SPAN_SD of mu_x.
+    """
+    sx = math.sqrt(max(float(S[0, 0]), 1e-18))
+    x0 = max(float(lo[0]), float(mu[0]) - BOX_SPAN_SD * sx)
+    x1 = min(float(hi[0]), float(mu[0]) + BOX_SPAN_SD * sx)
+    if x1 <= x0:
+        return 0.0, np.asarray(mu, dtype=float), np.asarray(S, dtype=float)
+    x = 0.5 * (x1 - x0) * _GL_NODES + 0.5 * (x1 + x0)
+    gx = (
+        0.5
+        * (x1 - x0)
+        * _GL_WEIGHTS
+        * np.exp(-0.5 * ((x - mu[0]) / sx) ** 2)
+        / (sx * math.sqrt(2.0 * math.pi))
+    )
+    slope = float(S[0, 1]) / sx**2
+    s = math.sqrt(max(float(S[1, 1]) - slope * float(S[0, 1]), 1e-18))
+    a = mu[1] + slope * (x - mu[0])
+    alpha, beta = (lo[1] - a) / s, (hi[1] - a) / s
+    phi_a, phi_b = _phi(alpha), _phi(beta)
+    M0 = ndtr(beta) - ndtr(alpha)
+    M1 = a * M0 + s * (phi_a - phi_b)
+    M2 = (a**2 + s**2) * M0 + 2.0 * a * s * (phi_a - phi_b) + s**2 * (alpha * phi_a - beta * phi_b)
+    w = float(gx @ M0)
+    if not w > 1e-300:
+        return 0.0, np.asarray(mu, dtype=float), np.asarray(S, dtype=float)
+    mean = np.array([gx @ (x * M0), gx @ M1]) / w
+    xx, xy, yy = gx @ (x * x * M0) / w, gx @ (x * M1) / w, gx @ M2 / w
+    cov = np.array([[xx, xy], [xy, yy]]) - np.outer(mean, mean)
+    return min(w, 1.0), mean, cov
+
+
+def _phi(u: Array) -> Array:
+    return np.exp(-0.5 * u**2) / math.sqrt(2.0 * math.pi)
+
+
+def moment_match_miss(
+    m: Array, P: Array, lo: Array, hi: Array, ratio: float
+) -> tuple[Array, Array, float]:
+    """(m', P', ln Z): the state after a negative finding at the box (see BallEmbedding.miss).
+    Unchanged (ln Z = 0) when the box holds none of the belief."""
+    mu, S = m[:2], P[:2, :2]
+    w, mu_in, S_in = box_moments(mu, S, lo, hi)
+    cut = (1.0 - ratio) * w
+    Z = 1.0 - cut
+    if cut <= 0.0:
+        return m, P, 0.0
+    # Centred on mu, so the subtraction below loses no digits to mu mu'.
+    d_in = mu_in - mu
+    shift = -cut * d_in / Z
+    S_new = (S - cut * (S_in + np.outer(d_in, d_in))) / Z - np.outer(shift, shift)
+    G = P[:, :2] @ np.linalg.inv(S)
+    P_new = P - G @ (S - 0.5 * (S_new + S_new.T)) @ G.T
+    return m + G @ shift, 0.5 * (P_new + P_new.T), math.log(Z)
+
+
 class BallEmbedding:
     """The ball's (position, velocity) from sparse sightings under the game's rules."""
 
@@ -240,6 +319,8 @@ class BallEmbedding:
         self.strikes = 0  # surprising sightings in a row
         self.losses = 0  # beliefs that passed the goal line during a rally
         self.alternatives = 0  # sightings that chose the other outcome at a paddle
+        self.misses = 0  # negative findings fused
+        self.lost_looks = 0  # of them, ones the belief could not explain (it was widened)
         # The other outcome at the last paddle line: (m, P, its rules, its age in s, its
         # log odds against the belief).
         self.alt: tuple[Array, Array, Rules, float, float] | None = None  # + log odds
@@ -358,24 +439,59 @@ class BallEmbedding:
     def update(self, z: Array, R: Array, t_obs: float) -> bool:
         """Fuse a position sighting z (2,) with covariance R (2, 2) taken at t_obs <= t.
 
-        A late sighting is fused where it belongs: the estimate goes back to the newest
-        kept state at or before t_obs, advances to t_obs, takes the sighting, and replays
-        the steps since (so a bounce in between is crossed by the rules, not by a straight
-        line); one from before the ball was last put at rest or served is dropped.
-
         Kalman at t_obs: K = P H' S^-1, S = H P H' + R, H = [I, 0]; m += K (z - H m);
         P = (I - K H) P (I - K H)' + K R K'. With the other outcome at a paddle still
         followed, the sighting first weighs the two. A sighting with d^2 = nu' S^-1 nu
         above the gate is a surprise: the first is dropped as an outlier; a second in a
         row is a change point, which widens P's velocity block before the update (and adds
-        nu nu' to its position's). Returns whether it was a surprise.
+        nu nu' to its position's). Late sightings: see _at. Returns whether it was a
+        surprise.
         """
         z, R = np.asarray(z, dtype=float), np.asarray(R, dtype=float)
         if z.shape != (2,) or not np.all(np.isfinite(z)) or not np.all(np.isfinite(R)):
             return False
+        return bool(self._at(t_obs, lambda: self._fuse(z, R)))
+
+    def miss(self, lo: Array, hi: Array, ratio: float, t_obs: float) -> float:
+        """Fuse a negative finding: a look at the box lo <= (bx, by) <= hi at t_obs that
+        did not see the ball, ratio = p(finding | ball in box) / p(finding | elsewhere).
+
+        The likelihood l(b) = 1 - (1 - ratio) 1_box(b) times N(b; mu, S) (the position's
+        marginal) is moment-matched: with w = P(b in box), (mu_in, S_in) the moments inside
+        it (:func:`box_moments`) and Z = 1 - (1 - ratio) w,
+
+            mu' = (mu - (1 - ratio) w mu_in) / Z,
+            S' = (S + mu mu' - (1 - ratio) w (S_in + mu_in mu_in')) / Z - mu' mu'^T;
+
+        the velocity follows by the regression the prior holds (p(v | b) is untouched by a
+        likelihood on b): m += G (mu' - mu), P -= G (S - S') G', G = P[:, :2] S^-1. Nothing
+        is learnt while the ball rests (the rules place it). Returns ln Z, the finding's
+        log evidence (0: it said nothing; very negative: the belief was sure the ball was
+        there).
+        """
+        lo, hi = np.asarray(lo, dtype=float), np.asarray(hi, dtype=float)
+        if (
+            lo.shape != (2,)
+            or hi.shape != (2,)
+            or not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)))
+            or not np.all(hi > lo)
+            or not 0.0 <= ratio < 1.0
+        ):
+            return 0.0
+        return float(self._at(t_obs, lambda: self._fuse_miss(lo, hi, ratio), default=0.0))
+
+    def _at(self, t_obs: float, fuse, default=False):
+        """Run fuse() with the estimate at t_obs <= t, and return what it returns.
+
+        A late finding is fused where it belongs: the estimate goes back to the newest kept
+        state at or before t_obs, advances to t_obs, takes the finding, and replays the
+        steps since (so a bounce in between is crossed by the rules, not by a straight
+        line); one from before the ball was last put at rest or served is dropped (and
+        ``default`` returned).
+        """
         if t_obs < self.phase_t - TIME_EPS:  # of the ball before it was put at rest or served
             self.stale += 1
-            return False
+            return default
         if self.t is not None and t_obs < self.t - TIME_EPS:
             kept = [
                 i
@@ -388,11 +504,54 @@ class BallEmbedding:
                 self._history = self._history[:i]
                 self._restore(replay[0][2])
                 self.predict(t_obs, replay[0][1])
-                surprise = self._fuse(z, R)
+                result = fuse()
                 for t_step, paddle_y, _ in replay:
                     self.predict(t_step, paddle_y)
-                return surprise
-        return self._fuse(z, R)
+                return result
+        return fuse()
+
+    def _fuse_miss(self, lo: Array, hi: Array, ratio: float) -> float:
+        """The negative finding taken now (see miss). One the belief cannot explain (ln Z
+        below LOST_LOOK_NATS: it was sure the ball was in the box) says the belief is
+        wrong, not merely unlucky: it is widened first (_lost), then cut. With the other
+        outcome at a paddle still followed, the finding weighs the two as a sighting does
+        (by their ln Z)."""
+        if self.resting:
+            return 0.0
+        m, P, ln_z = moment_match_miss(self.m, self.P, lo, hi, ratio)
+        if ln_z < LOST_LOOK_NATS:
+            self.lost_looks += 1
+            m, P, _ = moment_match_miss(*self._lost(hi - lo), lo, hi, ratio)
+        self.m, self.P = m, P
+        if self.alt is not None:
+            am, aP, rules, age, log_odds = self.alt
+            am, aP, ln_z_alt = moment_match_miss(am, aP, lo, hi, ratio)
+            log_odds += ln_z_alt - ln_z
+            self.alt = (am, aP, rules, age, log_odds)
+            if abs(log_odds) > DECIDE_NATS:
+                self._settle(log_odds > 0.0)
+        self.misses += 1
+        return ln_z
+
+    def _lost(self, extent: Array) -> tuple[Array, Array]:
+        """The belief once a look has shown it wrong: the ball kept its velocity (weight
+        LOST_KEEP) or it has done something unforeseen, a velocity N(0, change_var I)
+        (weight 1 - LOST_KEEP), moment-matched: mean rho v, covariance rho P_v + (1 - rho)
+        change_var I + rho (1 - rho) v v'; the position widened by the look's half extent.
+        Keeping the old velocity whole would carry the belief on along the wrong path at
+        full speed while the looks search around it."""
+        rho, v = LOST_KEEP, self.m[2:]
+        m, P = self.m.copy(), self.P.copy()
+        m[2:] = rho * v
+        P[2:, 2:] = (
+            rho * self.P[2:, 2:]
+            + (1.0 - rho) * self.change_var * np.eye(2)
+            + rho * (1.0 - rho) * np.outer(v, v)
+        )
+        P[:2, 2:] *= rho
+        P[2:, :2] *= rho
+        P[:2, :2] += np.diag((extent / 2) ** 2)
+        return m, P
 
     def _fuse(self, z: Array, R: Array) -> bool:
         """The Kalman update of a sighting taken now (see update)."""

@@ -21,6 +21,7 @@ Each tick that finds a new ``physics/state``:
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -58,6 +59,17 @@ EARLY_FRACTION = 0.25
 TIME_EPS = 1e-9
 
 Array = np.ndarray
+
+
+@dataclass(frozen=True)
+class Miss:
+    """A negative finding: level 2 looked at the box lo <= (bx, by) <= hi at sim time t and
+    did not see the ball; ratio = p(finding | ball in box) / p(finding | elsewhere)."""
+
+    lo: Array
+    hi: Array
+    ratio: float
+    t: float
 
 
 class OracleEvidence:
@@ -183,15 +195,17 @@ class ProprioCore:
         elif topic == SENSORY_TOPIC and isinstance(msg, SensoryBelief):
             self.sensory = msg
 
-    def evidence(self, state: PhysicsState) -> tuple[Array, Array, float] | None:
-        """This step's ball sighting (z, R, t_obs), or None.
+    def evidence(self, state: PhysicsState) -> tuple[Array, Array, float] | Miss | None:
+        """This step's ball finding: a sighting (z, R, t_obs), a negative finding
+        (:class:`Miss`), or None.
 
         oracle: the true position, degraded (:class:`OracleEvidence`), R = I / precision,
-        at the state's time. fovea: level 2's newest belief, once, when its fixation saw the
-        ball: the sighting (``ball_mean``, ``ball_cov``: where level 2 located the ball in
+        at the state's time. fovea: level 2's newest belief, once: when its fixation saw the
+        ball, the sighting (``ball_mean``, ``ball_cov``: where level 2 located the ball in
         its sample, the finding's own evidence, free of the prior level 3 gave it) at the
-        time of the frame it was seen in; a fixation without the ball gives none here (its
-        negative finding already shaped q(B) at level 2).
+        time of the frame it was seen in; when it looked and did not, the block it looked
+        at and the finding's likelihood ratio (a ball confidently believed there must be
+        elsewhere).
         """
         if self.cfg.evidence == "oracle":
             z = self.oracle(state.t, state.ball[:2])
@@ -199,10 +213,14 @@ class ProprioCore:
                 return None
             return z, np.eye(2) / self.oracle.precision, state.t
         s = self.sensory
-        if s is None or s.t <= self.sensory_used_t or s.what[1] < SEEN_BALL_P:
+        if s is None or s.t <= self.sensory_used_t:
             return None
         self.sensory_used_t = s.t
-        return s.ball_mean.copy(), s.ball_cov.copy(), float(s.sample_t)
+        if s.what[1] >= SEEN_BALL_P:
+            return s.ball_mean.copy(), s.ball_cov.copy(), float(s.sample_t)
+        if s.block_ratio < 1.0:
+            return Miss(s.block_lo.copy(), s.block_hi.copy(), float(s.block_ratio), s.sample_t)
+        return None
 
     def _follow_rally(self, state: PhysicsState) -> None:
         """The game's rules the scoreboard tells: a new rally puts the ball at rest at the
@@ -261,17 +279,20 @@ class ProprioCore:
         self,
         paddle_y: float,
         paddle_seen_y: float,
-        sighting: tuple[Array, Array, float] | None,
+        finding: tuple[Array, Array, float] | Miss | None,
         t: float,
     ) -> BeliefState:
         """One filter step at sim time t: the ball's embedding advanced to t (and updated
-        by the sighting, if any), then the filter given it and the paddle sense (NaN: not
+        by the finding, if any), then the filter given it and the paddle sense (NaN: not
         sensed; paddle_seen_y: the newest paddle y for the embedding's reflections)."""
         self.ball.predict(t, paddle_seen_y)
-        if sighting is not None:
-            self.last_evidence_t = sighting[2]
-            self.ball.update(*sighting)
-        else:
+        seen = finding is not None and not isinstance(finding, Miss)
+        if isinstance(finding, Miss):
+            self.ball.miss(finding.lo, finding.hi, finding.ratio, finding.t)
+        elif seen:
+            self.last_evidence_t = finding[2]
+            self.ball.update(*finding)
+        if not seen:
             self.blind_steps += 1
         result = self.belief.step(
             paddle_y,
@@ -280,7 +301,7 @@ class ProprioCore:
             self.tracking_target(),
             t=t,
             action_bounds=stop_bounds(paddle_seen_y),
-            ball_seen=sighting is not None,
+            ball_seen=seen,
         )
         self.belief_t = t
         self.steps += 1
@@ -323,5 +344,7 @@ class ProprioCore:
             "believed_bounces": self.belief.bounces,
             "sightings": self.ball.sightings,
             "surprises": self.ball.surprises,
+            "misses": self.ball.misses,
+            "lost_looks": self.ball.lost_looks,
             "reflections": self.ball.reflections,
         }

@@ -32,7 +32,7 @@ from shared import world
 from shared.config import Config
 from shared.messages import EyeCmd, Fovea, Message, ProprioBelief, SensoryBelief
 from shared.service import Output, Subscription
-from shared.vision.locate import BALL_RADIUS_PX, BallLocator
+from shared.vision.locate import BALL_RADIUS_PX, BallLocator, PaddleLine
 from shared.vision.model import WeakModels
 
 from . import mdp
@@ -46,6 +46,8 @@ GRID_LEVEL = 3  # the MDP's grid: 16 x 32 cells of 8 x 8 px
 N_BEST = 5  # G values reported
 # Candidate ball centres reach this far (px) outside the block: a ball overlapping it is seen.
 BALL_REACH_PX = math.ceil(BALL_RADIUS_PX)
+# ln B (nats) beyond which a sample called a paddle holds the ball beside it.
+BALL_BESIDE_PADDLE_NATS = 3.0
 # Due times are k / rate; a tick a hair early still counts.
 TIME_EPS = 1e-9
 
@@ -114,9 +116,19 @@ class SensoryCore:
         self.landed_t = 0.0  # the sim time of its frame
         self.landed_sample: tuple[Array, Array] | None = None  # its (cells, coeffs)
         self.locator = BallLocator.build()
+        # The opponent's paddle: its x and size known, its y not (no level senses it), so
+        # the locator fits it beside the ball wherever a sample may hold it.
+        grey = world.Grey()
+        self.opponent_line = PaddleLine(
+            x=cfg.physics.opponent_x,
+            half=(world.PADDLE_HALF_THICKNESS, world.PADDLE_HALF_LENGTH),
+            contrast=grey.opponent - grey.table,
+            travel=world.PADDLE_HALF_Y,
+        )
         self.next_decision = -math.inf
         self._g_best = np.zeros(0)  # the lowest G of the newest decision
         self.fixations = self.landings = self.ball_seen = 0
+        self.beside_paddle = 0  # samples called a paddle that held the ball beside it
 
     def handle(self, topic: str, msg: Message) -> None:
         if topic == FOVEA_TOPIC and isinstance(msg, Fovea):
@@ -160,13 +172,19 @@ class SensoryCore:
         background = self._paddle_classes()
         if self.fixation is not None:
             L, h = self.fixation
+            mean, cov, log_bf = self._sighting(L, h)
+            if self._ball_beside_paddle(log_bf):
+                self.landed = np.eye(mdp.N_CLASSES)[mdp.BALL]
+                self.beside_paddle += 1
             what = self.landed if self.landed is not None else np.full(mdp.N_CLASSES, np.nan)
-            sighting = self._sighting(L, h)
+            sighting = (mean, cov)
+            ratio = 1.0
             if self.landed is not None:
+                ratio = self.model.likelihood_ratio(L, h, self.landed, background)
                 self.q = self.model.update(self.q, L, h, self.landed, background)
                 self.landings += 1
                 self.ball_seen += int(np.argmax(self.landed) == mdp.BALL)
-            out.append((BELIEF_TOPIC, self._belief(t, what, sighting)))
+            out.append((BELIEF_TOPIC, self._belief(t, what, sighting, ratio)))
         prior = self._prior(t + self.period)
         G = self.model.expected_free_energy(prior, background)
         alpha = self.cfg.alpha if self.cfg.selection == "sample" else None
@@ -210,37 +228,65 @@ class SensoryCore:
         ]
         return mdp.paddle_classes(self.model, self.x_edges, self.y_edges, paddles)
 
-    def _sighting(self, L: int, h: int) -> tuple[Array, Array]:
-        """The fixation's finding as level 3's ball evidence (ball_mean, ball_cov, metres).
-
-        A sample that saw the ball: where in the block it lies, from the Haar details it
-        left (:class:`BallLocator`: the likelihood of the sample's triplets under a disk at
-        each candidate centre, over the block widened by the ball's radius, a flat prior;
-        about 3 mm at fine acuity, 5 cm from an h = 5 gist). It is the finding's own
-        evidence, with nothing of level 3's prediction in it, so level 3 may fuse it as
-        such. Otherwise: the widened block's own moments (a position uniform over it).
-        """
-        # block_h(L) is the level-max(h, 3) cell holding level-3 cell L.
+    def _block_pixels(self, L: int, h: int) -> tuple[slice, slice]:
+        """block_h(L)'s image slices: the level-max(h, 3) cell holding level-3 cell L."""
         k = max(h, GRID_LEVEL)
         row, col = divmod(L, self.model.cols)
         shift = k - GRID_LEVEL
-        r, c = geo.cell_pixel_block(geo.Cell(k, row >> shift, col >> shift))
+        return geo.cell_pixel_block(geo.Cell(k, row >> shift, col >> shift))
+
+    @staticmethod
+    def _pixel_box_world(rows: tuple[int, int], cols: tuple[int, int]) -> tuple[Array, Array]:
+        """World corners (min x, min y), (max x, max y) of a pixel box [rows) x [cols)."""
+        (x0, y0), (x1, y1) = (geo.pixel_to_world(r, c) for r, c in zip(rows, cols, strict=True))
+        return np.array([min(x0, x1), min(y0, y1)]), np.array([max(x0, x1), max(y0, y1)])
+
+    def _block_world(self, L: int, h: int) -> tuple[Array, Array]:
+        """World corners of block_h(L): where a negative finding says the ball is not."""
+        r, c = self._block_pixels(L, h)
+        return self._pixel_box_world((r.start, r.stop), (c.start, c.stop))
+
+    def _sighting(self, L: int, h: int) -> tuple[Array, Array, float]:
+        """The fixation's finding as level 3's ball evidence (ball_mean, ball_cov, metres),
+        and ln B, the sample's log Bayes factor for a ball in the block (-inf: no sample).
+
+        A sample that saw the ball: where in the block it lies, from the Haar details it
+        left (:class:`BallLocator`: the likelihood of the sample's triplets under a disk at
+        each candidate centre, over the block widened by the ball's radius, a flat prior,
+        the felt player's paddle taken off and the opponent's fitted beside; about 3 mm at
+        fine acuity, 5 cm from an h = 5 gist). It is the finding's own evidence, with
+        nothing of level 3's prediction in it, so level 3 may fuse it as such. Otherwise:
+        the widened block's own moments (a position uniform over it).
+        """
+        r, c = self._block_pixels(L, h)
         reach = BALL_REACH_PX
         rows, cols = (r.start - reach, r.stop + reach), (c.start - reach, c.stop + reach)
         if self.landed is not None and self.landed_sample is not None:
             cells, coeffs = self.landed_sample
             try:
-                return self.locator.locate(cells, coeffs, rows, cols, self._player_paddle(cells))
+                return self.locator.locate_with_evidence(
+                    cells, coeffs, rows, cols, self._player_paddle(cells), self.opponent_line
+                )
             except ValueError:  # non-finite triplets (the bus refuses them): the block alone
                 pass
-        (x0, y0), (x1, y1) = (geo.pixel_to_world(r, c) for r, c in zip(rows, cols, strict=True))
-        centre = np.array([(x0 + x1) / 2, (y0 + y1) / 2])
-        return centre, np.diag([(x1 - x0) ** 2 / 12, (y1 - y0) ** 2 / 12])
+        lo, hi = self._pixel_box_world(rows, cols)
+        return (lo + hi) / 2, np.diag((hi - lo) ** 2 / 12), -math.inf
+
+    def _ball_beside_paddle(self, log_bf: float) -> bool:
+        """Whether a sample the weak models call a paddle holds the ball beside it: their
+        labels give a block to its largest object, so a ball at a paddle's face is
+        "paddle" to them; the locator's Bayes factor (ball and paddle against the paddle
+        alone) tells them apart (measured on renders: above 4 nats with the ball there at
+        h <= 4, under -0.8 without)."""
+        landed = self.landed
+        if landed is None or np.argmax(landed) not in (mdp.PLAYER, mdp.OPPONENT):
+            return False
+        return log_bf > BALL_BESIDE_PADDLE_NATS
 
     def _player_paddle(self, cells: Array) -> Array | None:
         """The triplets the player's paddle leaves in these cells, where level 3 has it
         (felt, so known to a millimetre), or None before level 3 speaks. The opponent's is
-        not known this well; a sighting it spoils is level 3's outlier to reject."""
+        not known: the locator fits it (``opponent_line``)."""
         if self.prediction is None:
             return None
         centre = np.array([self._player_x, float(self.prediction.mean[4])])
@@ -248,9 +294,12 @@ class SensoryCore:
         contrast = world.Grey().player - world.Grey().table
         return self.locator.rectangle(cells, centre, half, contrast)
 
-    def _belief(self, t: float, what: Array, sighting: tuple[Array, Array]) -> SensoryBelief:
+    def _belief(
+        self, t: float, what: Array, sighting: tuple[Array, Array], ratio: float
+    ) -> SensoryBelief:
         L, h = self.fixation
         mean, cov = sighting
+        lo, hi = self._block_world(L, h)
         where = self.eye.where_posterior(self.centres)
         cell = int(np.argmax(where))
         return SensoryBelief(
@@ -268,6 +317,9 @@ class SensoryCore:
             ball_mean=mean,
             ball_cov=cov,
             sample_t=self.landed_t if self.landed is not None else t,
+            block_lo=lo,
+            block_hi=hi,
+            block_ratio=float(min(max(ratio, 0.0), 1e12)),
         )
 
     def extra_stats(self) -> dict[str, Any]:
@@ -275,4 +327,5 @@ class SensoryCore:
             "fixations": self.fixations,
             "landings": self.landings,
             "ball_seen": self.ball_seen,
+            "ball_beside_paddle": self.beside_paddle,
         }

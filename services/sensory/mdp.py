@@ -26,7 +26,8 @@ On the level-3 grid (16 x 32 cells of 8 x 8 px; DESIGN.md "Level 1+2 — sensory
 - after the fixation the soft outcome r (the recognised class distribution) updates q(B)
   exactly: q(B) ∝ q(B) p(r | B, L, h), p(r | B) = r . p(what | B, L, h) (SPM's ln(O A)):
   seeing the ball concentrates q(B) in the block, not seeing it empties the block
-  (inhibition of return).
+  (inhibition of return); a paddle seen counts alike for every B (it hides the ball, and
+  the opponent's is only guessed: see SaccadeModel.outcome_likelihoods).
 
 Everything here is pure numpy on (rows, cols) grids; the node and the oculomotor DEM live
 elsewhere.
@@ -158,17 +159,40 @@ class SaccadeModel:
     def update(
         self, q: Array, L: int, h: int, recognised: Array, background: Array | None = None
     ) -> Array:
-        """q(B | r) ∝ q(B) (r . p(what | B, L, h)): the exact posterior after one fixation."""
+        """q(B | r) ∝ q(B) l(B): the exact posterior after one fixation (see
+        outcome_likelihoods for l)."""
         q = np.asarray(q, dtype=float).ravel()
-        r = np.asarray(recognised, dtype=float)
-        inside = self.block_mask(L, h)
-        out_row = self.outside_rows(background)[h - 1, L]
-        lik = np.where(inside, r @ self.R[h - 1, BALL], r @ out_row)
-        post = q * lik
+        lik_in, lik_out = self.outcome_likelihoods(L, h, recognised, background)
+        post = q * np.where(self.block_mask(L, h), lik_in, lik_out)
         total = post.sum()
         if not total > 0 or not np.isfinite(total):
             return q  # an outcome the model calls impossible everywhere: keep the prior
         return post / total
+
+    def outcome_likelihoods(
+        self, L: int, h: int, recognised: Array, background: Array | None = None
+    ) -> tuple[float, float]:
+        """l(B) = r . p(what | B, L, h) for B in block_h(L) and for B outside, the soft
+        outcome r's likelihood (SPM's ln(O A)), with one exception: a paddle class
+        recognised counts the same wherever the ball is (p = 1 in both). A paddle in the
+        block hides the ball (the labels give a block to its largest object), and this
+        level knows the opponent's paddle only as level 3 guesses it, so a paddle seen
+        says nothing of the ball; taking it as "no ball here" would push the belief off a
+        ball at the paddle's face, just when it is about to be returned."""
+        r = np.asarray(recognised, dtype=float)
+        out_row = self.outside_rows(background)[h - 1, L]
+        paddle = r[PLAYER] + r[OPPONENT]
+        seen = (BACKGROUND, BALL)
+        lik_in = float(r[[*seen]] @ self.R[h - 1, BALL][[*seen]]) + paddle
+        return lik_in, float(r[[*seen]] @ out_row[[*seen]]) + paddle
+
+    def likelihood_ratio(
+        self, L: int, h: int, recognised: Array, background: Array | None = None
+    ) -> float:
+        """p(r | B in block_h(L)) / p(r | B outside) (outcome_likelihoods): the finding's
+        weight for the ball being in the block, below 1 for a negative finding."""
+        lik_in, lik_out = self.outcome_likelihoods(L, h, recognised, background)
+        return lik_in / lik_out
 
     def block_mask(self, L: int, h: int) -> Array:
         """Whether each cell lies in block_h(L) (n_cells,) bools."""

@@ -15,6 +15,11 @@ it gives the posterior under a flat prior, moment-matched to a Gaussian in world
 Fine acuity samples many levels and pins the ball to about a pixel; an h = 5 gist
 (one 32 px cell) still tells which quadrant it is in.
 
+A paddle whose x and size are known but whose y is not (the opponent's: the agent does
+not feel it) is fitted jointly: its triplets R(y_o) for y_o on a lattice over its travel
+(flat prior), the ball's posterior marginalised over them. Without it a ball at the
+opponent's face is located several cm into the paddle, and confidently so.
+
 Tables: for each level and each half-pixel phase of the centre, d_k as a function of the
 disk's integer offset from the cell is one cross-correlation of K_k with the coverage
 patch, computed once.
@@ -47,6 +52,20 @@ NOISE_SD = 0.08
 # Variance (px^2) added to every estimate: the disk model is exact only up to the renderer's
 # edge rounding, which leaves fine-acuity estimates about 0.25 px off.
 FLOOR_VAR_PX = 0.3**2
+# Lattice step (px) of an unknown paddle's y: finer than a pixel, so each pixel row's
+# coverage gets its share of the flat prior.
+PADDLE_STEP_PX = 0.25
+
+
+@dataclass(frozen=True)
+class PaddleLine:
+    """A paddle of known x, half extents (m) and contrast whose y is unknown, anywhere in
+    |y| <= travel (m) with a flat prior: the opponent's, which level 3 does not sense."""
+
+    x: float
+    half: tuple[float, float]
+    contrast: float
+    travel: float
 
 
 def detail_kernels(k: int) -> Array:
@@ -105,19 +124,49 @@ class BallLocator:
         centre, half: world (x, y) of its centre and half extents (a paddle, whose place
         level 3 knows): subtracted from the sample so the ball is located against it.
         """
-        out = np.zeros((len(cells), 3))
-        r_lo, c_lo = geo.world_to_pixel(centre[0] - half[0], centre[1] + half[1])
-        r_hi, c_hi = geo.world_to_pixel(centre[0] + half[0], centre[1] - half[1])
+        ys = np.array([float(centre[1])])
+        return self.rectangles(cells, float(centre[0]), ys, half, contrast)[0]
+
+    def rectangles(self, cells: Array, x: float, ys: Array, half: Array, contrast: float) -> Array:
+        """(len(ys), n_cells, 3): :meth:`rectangle` for rectangles centred at (x, y) for each
+        y in ys, at once (the columns covered are the same for all; the rows are not)."""
+        ys = np.asarray(ys, dtype=float)
+        out = np.zeros((len(ys), len(cells), 3))
+        _, c_lo = geo.world_to_pixel(x - half[0], 0.0)
+        _, c_hi = geo.world_to_pixel(x + half[0], 0.0)
+        r_lo, _ = geo.world_to_pixel(0.0, ys + half[1])
+        r_hi, _ = geo.world_to_pixel(0.0, ys - half[1])
         for j, (k, row, col) in enumerate(np.asarray(cells, dtype=int)):
             size = 1 << k
             centres = np.arange(size) + 0.5
-            rr, cc = row * size + centres, col * size + centres
-            inside_r = (rr >= r_lo) & (rr < r_hi)
-            inside_c = (cc >= c_lo) & (cc < c_hi)
-            if inside_r.any() and inside_c.any():
-                a = np.outer(inside_r, inside_c).astype(float)
-                out[j] = np.tensordot(self.kernels[k - 1], a, axes=([1, 2], [0, 1]))
+            cc = col * size + centres
+            inside_c = ((cc >= c_lo) & (cc < c_hi)).astype(float)
+            if not inside_c.any():
+                continue
+            rr = row * size + centres
+            inside_r = (rr[None, :] >= r_lo[:, None]) & (rr[None, :] < r_hi[:, None])
+            per_row = self.kernels[k - 1] @ inside_c  # (3, size): each row's share
+            out[:, j] = inside_r.astype(float) @ per_row.T
         return contrast * out
+
+    def paddle_hypotheses(self, cells: Array, line: PaddleLine) -> tuple[Array, Array]:
+        """(R (n_h, n_cells, 3), ln prior (n_h,)): the triplets of line's paddle at each y on
+        a PADDLE_STEP_PX lattice over its travel that touches the sample, and one
+        hypothesis of none (the paddle elsewhere, R = 0) carrying the rest of the flat
+        prior; (empty, empty) when no place on the travel touches the sample."""
+        step = PADDLE_STEP_PX * geo.METRES_PER_PIXEL
+        ys = np.arange(-line.travel, line.travel + 1e-12, step)
+        R = self.rectangles(cells, line.x, ys, line.half, line.contrast)
+        touches = np.abs(R).sum(axis=(1, 2)) > 0
+        if not touches.any():
+            return np.zeros((0, len(cells), 3)), np.zeros(0)
+        R = R[touches]
+        n_away = int((~touches).sum())
+        ln_prior = np.zeros(len(R))
+        if n_away:
+            R = np.concatenate([R, np.zeros((1, len(cells), 3))])
+            ln_prior = np.append(ln_prior, np.log(n_away))
+        return R, ln_prior - np.logaddexp.reduce(ln_prior)
 
     def predicted(self, cells: Array, rows: Array, cols: Array) -> Array:
         """d_k(p) (n_candidates, n_cells, 3) for candidate centres (rows, cols), continuous
@@ -145,16 +194,42 @@ class BallLocator:
         box_rows: tuple[float, float],
         box_cols: tuple[float, float],
         others: Array | None = None,
+        free_paddle: PaddleLine | None = None,
     ) -> tuple[Array, Array]:
         """Mean (2,) and covariance (2, 2) in world metres (x, y) of the ball's centre, from
         the sample (cells (n, 3) rows (k, row, col), coeffs (n, 3)), with a flat prior over
         the pixel box [box_rows) x [box_cols) (where the ball was seen); others (n, 3): the
-        triplets known objects leave there (:meth:`rectangle`), taken off first. Non-finite
+        triplets known objects leave there (:meth:`rectangle`), taken off first;
+        free_paddle: a paddle whose y is unknown, fitted jointly and marginalised. Non-finite
         coefficients raise ValueError (nothing can be said of where the ball is).
 
-        p(p | v) ∝ exp(-|v - d(p)|^2 / (2 sigma^2)) on the half-pixel lattice; the moments
-        carry the lattice's own spread (STEP^2 / 12 per axis) and FLOOR_VAR_PX, in world metres.
+        p(p | v) ∝ sum_o p(o) exp(-|v - R_o - d(p)|^2 / (2 sigma^2)) on the half-pixel
+        lattice, o the paddle's hypotheses (:meth:`paddle_hypotheses`; one, R = 0, without
+        it); the moments carry the lattice's own spread (STEP^2 / 12 per axis) and
+        FLOOR_VAR_PX, in world metres.
         """
+        mean, cov, _ = self.locate_with_evidence(
+            cells, coeffs, box_rows, box_cols, others, free_paddle
+        )
+        return mean, cov
+
+    def locate_with_evidence(
+        self,
+        cells: Array,
+        coeffs: Array,
+        box_rows: tuple[float, float],
+        box_cols: tuple[float, float],
+        others: Array | None = None,
+        free_paddle: PaddleLine | None = None,
+    ) -> tuple[Array, Array, float]:
+        """:meth:`locate`, and ln B, the log Bayes factor of a ball somewhere in the box
+        (flat prior over the lattice) against none:
+
+            ln B = ln mean_p p(v | p) - ln p(v | no ball),  p(v | no ball) = sum_o p(o)
+            N(v; R_o, sigma^2 I).
+
+        It tells a ball beside a paddle, which the weak models' labels give to the paddle
+        (the larger object), from the paddle alone."""
         r = np.arange(box_rows[0], box_rows[1] + 1e-9, STEP_PX)
         c = np.arange(box_cols[0], box_cols[1] + 1e-9, STEP_PX)
         R, C = np.meshgrid(r, c, indexing="ij")
@@ -164,12 +239,23 @@ class BallLocator:
             raise ValueError("a foveal sample with non-finite coefficients cannot be located")
         if others is not None:
             seen = seen - others
-        resid = seen[None] - self.predicted(cells, R, C)
-        log_lik = -0.5 * np.sum(resid**2, axis=(1, 2)) / self.noise_sd**2
+        D = self.predicted(cells, R, C).reshape(len(R), -1)  # d(p), flattened
+        paddles, ln_prior = (
+            self.paddle_hypotheses(cells, free_paddle) if free_paddle is not None else ((), ())
+        )
+        if not len(paddles):
+            paddles, ln_prior = np.zeros((1, *seen.shape)), np.zeros(1)
+        V = seen.reshape(1, -1) - paddles.reshape(len(paddles), -1)  # (n_h, F)
+        sq_v = (V**2).sum(axis=1)
+        sq = sq_v[None, :] - 2.0 * D @ V.T + (D**2).sum(axis=1)[:, None]
+        scale = 0.5 / self.noise_sd**2
+        log_lik = np.logaddexp.reduce(-scale * sq + ln_prior[None, :], axis=1)
+        log_absent = float(np.logaddexp.reduce(-scale * sq_v + ln_prior))
+        log_bf = float(np.logaddexp.reduce(log_lik)) - np.log(len(log_lik)) - log_absent
         w = np.exp(log_lik - log_lik.max())
         w /= w.sum()
         mean_rc = np.array([w @ R, w @ C])
         d = np.stack([R - mean_rc[0], C - mean_rc[1]])
         cov_rc = (d * w) @ d.T + np.eye(2) * (STEP_PX**2 / 12 + FLOOR_VAR_PX)
         x, y = geo.pixel_to_world(mean_rc[0], mean_rc[1])
-        return np.array([float(x), float(y)]), geo.pixel_cov_to_world(cov_rc)
+        return np.array([float(x), float(y)]), geo.pixel_cov_to_world(cov_rc), log_bf
