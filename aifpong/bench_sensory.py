@@ -3,10 +3,10 @@
 ``sensory_step_ms``: one decision of the saccade MDP, wall time: the prior from a level-3
 prediction integrated over the 512 cells, the paddles' classes of every block, G over all
 2560 (L, h), the choice, the finding's likelihood ratio, the exact update by a soft
-outcome and the sighting for level 3 (the ball located in an h = 3 sample's Haar details at
-the opponent's face, the costliest case: the felt paddle taken off, the opponent's fitted
-beside the ball; the confusions are a fixed stand-in: the cost does not depend on their
-values).
+outcome and the sighting for level 3 (the ball located in an h = 3 sample's Haar details,
+the felt paddle taken off; the confusions are a fixed stand-in: the cost does not depend
+on their values). ``sensory_step_opponent_ms``: the same with the ball at the opponent's
+face, the costliest case, where the locator fits the opponent's paddle beside it.
 
 ``saccade_ms``: the sim time a typical saccade of the oculomotor DEM takes, from the
 target change until the eye is within half a level-3 cell of it.
@@ -97,8 +97,9 @@ def saccade_ms(speed: float = 20.0, rate_hz: float = 250.0, **belief: Any) -> fl
     return float(np.mean([t for t, _ in saccade_times_ms(speed=speed, rate_hz=rate_hz, **belief)]))
 
 
-def sensory_step_ms(repeats: int) -> float:
-    """Median wall time (ms) of one MDP decision (see the module docstring)."""
+def sensory_step_ms(repeats: int, at_opponent: bool = False) -> float:
+    """Median wall time (ms) of one MDP decision (see the module docstring): the ball in
+    mid-table, or at the opponent's face (at_opponent: the costliest case)."""
     import time
 
     from services.sensory import mdp
@@ -111,9 +112,9 @@ def sensory_step_ms(repeats: int) -> float:
     x_edges, y_edges = geo.grid_edges_world(GRID_LEVEL)
     half = (world.PADDLE_HALF_THICKNESS, world.PADDLE_HALF_LENGTH)
     paddles = [(mdp.PLAYER, -1.3, 0.1, *half), (mdp.OPPONENT, 1.3, -0.2, *half)]
-    # The costliest place: the ball at the opponent's face, whose paddle (place unknown
-    # to level 2) the locator fits beside it.
-    mean, cov = np.array([1.2, 0.1]), np.array([[0.01, 0.002], [0.002, 0.005]])
+    # At the opponent's face the locator also fits its paddle (place unknown to level 2).
+    mean = np.array([1.2, 0.1]) if at_opponent else np.array([0.2, 0.1])
+    cov = np.array([[0.01, 0.002], [0.002, 0.005]])
     seen = np.array([0.1, 0.8, 0.05, 0.05])
     locator = BallLocator.build()
     grey = world.Grey()
@@ -121,7 +122,8 @@ def sensory_step_ms(repeats: int) -> float:
     cells = geo.foveal_cell_array(*geo.world_to_norm(*mean), 3)
     row, col = geo.world_to_pixel(*mean)  # the ball there, in its level-3 cell (8 x 8 px)
     coeffs = locator.predicted(cells, np.array([row]), np.array([col]))[0]
-    coeffs = coeffs + locator.rectangle(cells, (1.3, 0.05), half, opponent.contrast)
+    if at_opponent:
+        coeffs = coeffs + locator.rectangle(cells, (1.3, 0.05), half, opponent.contrast)
     r0, c0 = 8 * (int(row) // 8), 8 * (int(col) // 8)
     box = (r0 - 3.0, r0 + 11.0), (c0 - 3.0, c0 + 11.0)
     paddle = (np.array([-1.3, 0.1]), np.array(half), 0.45)
@@ -146,10 +148,12 @@ def sensory_step_ms(repeats: int) -> float:
 
 
 def bench_sensory(cfg, quick: bool) -> dict[str, Any]:
-    """{"sensory_step_ms", "saccade_ms"}; saccade_ms under the config's eye speed and rate
-    (sim time, deterministic: quick changes nothing there)."""
+    """{"sensory_step_ms", "sensory_step_opponent_ms", "saccade_ms"}; saccade_ms under the
+    config's eye speed and rate (sim time, deterministic: quick changes nothing there)."""
     cam = cfg.camera
+    repeats = 50 if quick else 500
     return {
-        "sensory_step_ms": sensory_step_ms(50 if quick else 500),
+        "sensory_step_ms": sensory_step_ms(repeats),
+        "sensory_step_opponent_ms": sensory_step_ms(repeats, at_opponent=True),
         "saccade_ms": saccade_ms(speed=cam.eye_speed, rate_hz=cam.eye_rate_hz),
     }

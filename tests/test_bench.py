@@ -27,6 +27,7 @@ REQUIRED = {
     "proprio_step_us",
     "proprio_filter_step_us",
     "sensory_step_ms",
+    "sensory_step_opponent_ms",
     "saccade_ms",
 }
 

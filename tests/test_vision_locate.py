@@ -22,6 +22,7 @@ from shared.config import load_config
 from shared.vision import wavelets
 from shared.vision.locate import (
     BALL_RADIUS_PX,
+    PADDLE_STEP_PX,
     BallLocator,
     PaddleLine,
     coverage,
@@ -240,13 +241,22 @@ def test_rectangles_at_many_places_are_rectangle_at_each(locator: BallLocator) -
 
 
 def test_paddle_hypotheses_touch_the_sample_and_share_a_flat_prior(locator: BallLocator) -> None:
-    """Every hypothesis but the last (elsewhere, R = 0) touches the sample; the prior sums
-    to 1, each place getting the same share; a sample far from the line has none."""
+    """Every hypothesis but the last (elsewhere, R = 0) touches the sample; the
+    hypotheses leaving given triplets carry the share of the flat lattice prior that leaves
+    them (counted here from rectangles at every lattice place); a sample far from the
+    line has none."""
     cells = geo.foveal_cell_array(*geo.world_to_norm(OPPONENT_X - 0.03, 0.1), 3)
     R, ln_prior = locator.paddle_hypotheses(cells, OPPONENT_LINE)
     assert np.abs(R[:-1]).sum(axis=(1, 2)).min() > 0 and not R[-1].any()
     assert np.exp(ln_prior).sum() == pytest.approx(1.0)
-    assert np.ptp(ln_prior[:-1]) == 0.0 and ln_prior[-1] > ln_prior[0]
+    step = PADDLE_STEP_PX * geo.METRES_PER_PIXEL
+    line = OPPONENT_LINE
+    ys = np.arange(-line.travel, line.travel + 1e-12, step)
+    lattice = locator.rectangles(cells, line.x, ys, line.half, line.contrast)
+    for hypothesis in R:
+        alike = np.all(np.abs(R - hypothesis) < 1e-12, axis=(1, 2))
+        same = np.all(np.abs(lattice - hypothesis) < 1e-12, axis=(1, 2))
+        assert np.exp(ln_prior[alike]).sum() == pytest.approx(same.mean())
     far = geo.foveal_cell_array(*geo.world_to_norm(0.0, 0.1), 3)
     assert len(locator.paddle_hypotheses(far, OPPONENT_LINE)[0]) == 0
 

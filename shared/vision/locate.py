@@ -88,6 +88,13 @@ def coverage(phase: tuple[float, float], radius: float = BALL_RADIUS_PX) -> Arra
     return inside.reshape(n, SUPERSAMPLE, n, SUPERSAMPLE).mean(axis=(1, 3))
 
 
+def _log_sum_exp(a: Array, axis: int) -> Array:
+    """ln sum exp(a) along axis, shifted by the maximum (np.logaddexp.reduce is many times
+    slower on the (candidates x hypotheses) arrays here)."""
+    top = np.max(a, axis=axis, keepdims=True)
+    return np.squeeze(top, axis=axis) + np.log(np.sum(np.exp(a - top), axis=axis))
+
+
 @dataclass(frozen=True)
 class BallLocator:
     """Posterior over the ball's centre from a foveal sample (see the module docstring)."""
@@ -156,13 +163,20 @@ class BallLocator:
         prior; (empty, empty) when no place on the travel touches the sample."""
         step = PADDLE_STEP_PX * geo.METRES_PER_PIXEL
         ys = np.arange(-line.travel, line.travel + 1e-12, step)
-        R = self.rectangles(cells, line.x, ys, line.half, line.contrast)
+        # The pixel rows a place fills (the renderer fills by pixel centres): places that
+        # fill the same rows leave the same triplets, so one hypothesis each, their shares
+        # of the prior summed.
+        top, _ = geo.world_to_pixel(0.0, ys + line.half[1])
+        bottom, _ = geo.world_to_pixel(0.0, ys - line.half[1])
+        rows = np.stack([np.ceil(top - 0.5), np.ceil(bottom - 0.5)], axis=1)
+        _, first, counts = np.unique(rows, axis=0, return_index=True, return_counts=True)
+        R = self.rectangles(cells, line.x, ys[first], line.half, line.contrast)
         touches = np.abs(R).sum(axis=(1, 2)) > 0
         if not touches.any():
             return np.zeros((0, len(cells), 3)), np.zeros(0)
         R = R[touches]
-        n_away = int((~touches).sum())
-        ln_prior = np.zeros(len(R))
+        ln_prior = np.log(counts[touches].astype(float))
+        n_away = int(counts[~touches].sum())
         if n_away:
             R = np.concatenate([R, np.zeros((1, len(cells), 3))])
             ln_prior = np.append(ln_prior, np.log(n_away))
@@ -249,9 +263,9 @@ class BallLocator:
         sq_v = (V**2).sum(axis=1)
         sq = sq_v[None, :] - 2.0 * D @ V.T + (D**2).sum(axis=1)[:, None]
         scale = 0.5 / self.noise_sd**2
-        log_lik = np.logaddexp.reduce(-scale * sq + ln_prior[None, :], axis=1)
-        log_absent = float(np.logaddexp.reduce(-scale * sq_v + ln_prior))
-        log_bf = float(np.logaddexp.reduce(log_lik)) - np.log(len(log_lik)) - log_absent
+        log_lik = _log_sum_exp(-scale * sq + ln_prior[None, :], axis=1)
+        log_absent = float(_log_sum_exp(-scale * sq_v + ln_prior, axis=0))
+        log_bf = float(_log_sum_exp(log_lik, axis=0)) - np.log(len(log_lik)) - log_absent
         w = np.exp(log_lik - log_lik.max())
         w /= w.sum()
         mean_rc = np.array([w @ R, w @ C])
