@@ -8,9 +8,9 @@ Each tick that finds a new ``physics/state``:
    1 / rate_hz of sim time up to the state's t (a state lost on the bus becomes a step
    without evidence, so the belief's clock never drifts from the world's);
 3. the ball evidence, the oracle (:class:`OracleEvidence`: the true position degraded by
-   rate, noise and dropout to emulate vision) or level 2's sighting, updates the
-   embedding, which the filter takes as the ball's generalised data, beside the paddle's
-   y (proprioception);
+   rate, noise and dropout to emulate vision) or level 2's finding (a sighting, or a
+   negative finding: :class:`Miss`), updates the embedding, which the filter takes as the
+   ball's generalised data, beside the paddle's y (proprioception);
 4. the target y* is the believed ball y, clipped to the paddle's travel (tracking; level 4's
    target arrives with it);
 5. it publishes the action a = -dF/da as ``physics/cmd/paddle`` and the belief with ball
