@@ -181,6 +181,22 @@ def test_level_two_findings_reach_the_embedding_once_each(cfg: Config) -> None:
     assert core.ball.sightings == 1 and core.ball.misses == 1
 
 
+def test_negative_findings_off_leaves_only_sightings(cfg: Config) -> None:
+    """proprio.negative_findings = false (the ablation): a look that saw nothing is not
+    fused; a sighting still is."""
+    core = ProprioCore(with_proprio(cfg, evidence="fovea", negative_findings=False))
+    outputs_of(core, make_state(0.01))
+    believed = core.ball.m[:2].copy()
+    box = (believed - 0.05, believed + 0.05)
+    core.handle("sensory/belief", level_two_finding(0.01, [1, 0, 0, 0], *box, 0.01))
+    outputs_of(core, make_state(0.02))
+    assert core.ball.misses == 0
+    seen = core.ball.m[:2] + 0.001
+    core.handle("sensory/belief", level_two_finding(0.02, [0, 1, 0, 0], *box, 50.0, seen))
+    outputs_of(core, make_state(0.03))
+    assert core.ball.sightings == 1
+
+
 # --- the closed loop with the real world ---------------------------------------------------------
 
 

@@ -205,7 +205,7 @@ class ProprioCore:
         its sample, the finding's own evidence, free of the prior level 3 gave it) at the
         time of the frame it was seen in; when it looked and did not, the block it looked
         at and the finding's likelihood ratio (a ball confidently believed there must be
-        elsewhere).
+        elsewhere), unless ``negative_findings`` is off.
         """
         if self.cfg.evidence == "oracle":
             z = self.oracle(state.t, state.ball[:2])
@@ -218,7 +218,7 @@ class ProprioCore:
         self.sensory_used_t = s.t
         if s.what[1] >= SEEN_BALL_P:
             return s.ball_mean.copy(), s.ball_cov.copy(), float(s.sample_t)
-        if s.block_ratio < 1.0:
+        if self.cfg.negative_findings and s.block_ratio < 1.0:
             return Miss(s.block_lo.copy(), s.block_hi.copy(), float(s.block_ratio), s.sample_t)
         return None
 
