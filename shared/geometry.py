@@ -96,6 +96,13 @@ def pixel_to_world(row, col):
     return x, y
 
 
+def pixel_box_world(rows: tuple[float, float], cols: tuple[float, float]):
+    """World corners (min x, min y), (max x, max y) of the pixel box [rows) x [cols) in
+    continuous pixel coordinates (rows run down the y axis)."""
+    (x0, y0), (x1, y1) = (pixel_to_world(r, c) for r, c in zip(rows, cols, strict=True))
+    return np.array([min(x0, x1), min(y0, y1)]), np.array([max(x0, x1), max(y0, y1)])
+
+
 def pixel_cov_to_world(cov_rc: np.ndarray) -> np.ndarray:
     """A covariance over continuous pixel (row, col) as one over world (x, y):
     J C J' with J = d(x, y)/d(row, col) = [[0, m_px], [-m_px, 0]]."""

@@ -121,3 +121,14 @@ def test_a_pixel_covariance_maps_to_world_by_the_jacobian_of_pixel_to_world() ->
     xc, yc = geo.pixel_to_world(r, c + h)
     J = np.array([[xr - x0, xc - x0], [yr - y0, yc - y0]]) / h
     assert geo.pixel_cov_to_world(cov_rc) == pytest.approx(J @ cov_rc @ J.T)
+
+
+def test_pixel_box_world_gives_the_corners_in_world_order() -> None:
+    """The whole image is the whole field; a block's corners come out (min, max)."""
+    lo, hi = geo.pixel_box_world((0, geo.IMAGE_HEIGHT), (0, geo.IMAGE_WIDTH))
+    assert lo == pytest.approx([-geo.FIELD_HALF_X, -geo.FIELD_HALF_Y])
+    assert hi == pytest.approx([geo.FIELD_HALF_X, geo.FIELD_HALF_Y])
+    lo, hi = geo.pixel_box_world((8, 16), (24, 32))
+    x0, y_top = geo.pixel_to_world(8, 24)
+    x1, y_bottom = geo.pixel_to_world(16, 32)
+    assert lo == pytest.approx([x0, y_bottom]) and hi == pytest.approx([x1, y_top])

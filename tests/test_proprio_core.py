@@ -159,15 +159,21 @@ def level_two_finding(t: float, what, lo, hi, ratio: float, seen_at=(0.0, 0.0)) 
     )
 
 
+def served_with_fovea(cfg: Config, negative_findings: bool) -> tuple[ProprioCore, tuple]:
+    """A fovea-evidence core one state into a rally (the ball just served) and the 10 cm
+    box around where it believes the ball."""
+    core = ProprioCore(with_proprio(cfg, evidence="fovea", negative_findings=negative_findings))
+    outputs_of(core, make_state(0.01))  # served: the ball leaves the centre
+    believed = core.ball.m[:2].copy()
+    return core, (believed - 0.05, believed + 0.05)
+
+
 def test_level_two_findings_reach_the_embedding_once_each(cfg: Config) -> None:
     """fovea evidence: a belief that saw the ball is a sighting; one that looked at the
     ball's believed block and saw nothing is a negative finding, which moves the belief
     out of the block; one without a sample (ratio 1) is nothing; each is used once
     (proprio.negative_findings on)."""
-    core = ProprioCore(with_proprio(cfg, evidence="fovea", negative_findings=True))
-    outputs_of(core, make_state(0.01))  # served: the ball leaves the centre
-    believed = core.ball.m[:2].copy()
-    box = (believed - 0.05, believed + 0.05)
+    core, box = served_with_fovea(cfg, negative_findings=True)
     core.handle("sensory/belief", level_two_finding(0.01, [1, 0, 0, 0], *box, 0.01))
     outputs_of(core, make_state(0.02))
     assert core.ball.misses == 1 and core.ball.sightings == 0
@@ -185,10 +191,7 @@ def test_level_two_findings_reach_the_embedding_once_each(cfg: Config) -> None:
 def test_negative_findings_off_leaves_only_sightings(cfg: Config) -> None:
     """proprio.negative_findings = false (the default, as DESIGN.md plans): a look that saw
     nothing is not fused; a sighting still is."""
-    core = ProprioCore(with_proprio(cfg, evidence="fovea", negative_findings=False))
-    outputs_of(core, make_state(0.01))
-    believed = core.ball.m[:2].copy()
-    box = (believed - 0.05, believed + 0.05)
+    core, box = served_with_fovea(cfg, negative_findings=False)
     core.handle("sensory/belief", level_two_finding(0.01, [1, 0, 0, 0], *box, 0.01))
     outputs_of(core, make_state(0.02))
     assert core.ball.misses == 0

@@ -235,16 +235,10 @@ class SensoryCore:
         shift = k - GRID_LEVEL
         return geo.cell_pixel_block(geo.Cell(k, row >> shift, col >> shift))
 
-    @staticmethod
-    def _pixel_box_world(rows: tuple[int, int], cols: tuple[int, int]) -> tuple[Array, Array]:
-        """World corners (min x, min y), (max x, max y) of a pixel box [rows) x [cols)."""
-        (x0, y0), (x1, y1) = (geo.pixel_to_world(r, c) for r, c in zip(rows, cols, strict=True))
-        return np.array([min(x0, x1), min(y0, y1)]), np.array([max(x0, x1), max(y0, y1)])
-
     def _block_world(self, L: int, h: int) -> tuple[Array, Array]:
         """World corners of block_h(L): where a negative finding says the ball is not."""
         r, c = self._block_pixels(L, h)
-        return self._pixel_box_world((r.start, r.stop), (c.start, c.stop))
+        return geo.pixel_box_world((r.start, r.stop), (c.start, c.stop))
 
     def _sighting(self, L: int, h: int) -> tuple[Array, Array, float]:
         """The fixation's finding as level 3's ball evidence (ball_mean, ball_cov, metres),
@@ -269,7 +263,7 @@ class SensoryCore:
                 )
             except ValueError:  # non-finite triplets (the bus refuses them): the block alone
                 pass
-        lo, hi = self._pixel_box_world(rows, cols)
+        lo, hi = geo.pixel_box_world(rows, cols)
         return (lo + hi) / 2, np.diag((hi - lo) ** 2 / 12), -math.inf
 
     def _ball_beside_paddle(self, log_bf: float) -> bool:

@@ -88,6 +88,21 @@ def coverage(phase: tuple[float, float], radius: float = BALL_RADIUS_PX) -> Arra
     return inside.reshape(n, SUPERSAMPLE, n, SUPERSAMPLE).mean(axis=(1, 3))
 
 
+def _filled(lo: Array, hi: Array) -> tuple[Array, Array]:
+    """The pixels [first, stop) a span [lo, hi) (continuous pixel coordinates) fills as the
+    renderer does, by pixel centres (no multisampling): centre i + 1/2 lies in [lo, hi)
+    iff ceil(lo - 1/2) <= i < ceil(hi - 1/2)."""
+    return np.ceil(np.asarray(lo) - 0.5).astype(int), np.ceil(np.asarray(hi) - 0.5).astype(int)
+
+
+def _filled_rows(ys: Array, half_y: float) -> tuple[Array, Array]:
+    """The image rows [first, stop) a rectangle centred at each world y in ys, half_y
+    tall either way, fills (rows run down the y axis)."""
+    top, _ = geo.world_to_pixel(0.0, np.asarray(ys) + half_y)
+    bottom, _ = geo.world_to_pixel(0.0, np.asarray(ys) - half_y)
+    return _filled(top, bottom)
+
+
 def _log_sum_exp(a: Array, axis: int) -> Array:
     """ln sum exp(a) along axis, shifted by the maximum (np.logaddexp.reduce is many times
     slower on the (candidates x hypotheses) arrays here)."""
@@ -141,17 +156,16 @@ class BallLocator:
         out = np.zeros((len(ys), len(cells), 3))
         _, c_lo = geo.world_to_pixel(x - half[0], 0.0)
         _, c_hi = geo.world_to_pixel(x + half[0], 0.0)
-        r_lo, _ = geo.world_to_pixel(0.0, ys + half[1])
-        r_hi, _ = geo.world_to_pixel(0.0, ys - half[1])
+        c_first, c_stop = _filled(c_lo, c_hi)
+        r_first, r_stop = _filled_rows(ys, half[1])
         for j, (k, row, col) in enumerate(np.asarray(cells, dtype=int)):
             size = 1 << k
-            centres = np.arange(size) + 0.5
-            cc = col * size + centres
-            inside_c = ((cc >= c_lo) & (cc < c_hi)).astype(float)
+            cc = col * size + np.arange(size)
+            inside_c = ((cc >= c_first) & (cc < c_stop)).astype(float)
             if not inside_c.any():
                 continue
-            rr = row * size + centres
-            inside_r = (rr[None, :] >= r_lo[:, None]) & (rr[None, :] < r_hi[:, None])
+            rr = row * size + np.arange(size)
+            inside_r = (rr[None, :] >= r_first[:, None]) & (rr[None, :] < r_stop[:, None])
             per_row = self.kernels[k - 1] @ inside_c  # (3, size): each row's share
             out[:, j] = inside_r.astype(float) @ per_row.T
         return contrast * out
@@ -166,9 +180,7 @@ class BallLocator:
         # The pixel rows a place fills (the renderer fills by pixel centres): places that
         # fill the same rows leave the same triplets, so one hypothesis each, their shares
         # of the prior summed.
-        top, _ = geo.world_to_pixel(0.0, ys + line.half[1])
-        bottom, _ = geo.world_to_pixel(0.0, ys - line.half[1])
-        rows = np.stack([np.ceil(top - 0.5), np.ceil(bottom - 0.5)], axis=1)
+        rows = np.stack(_filled_rows(ys, line.half[1]), axis=1)
         _, first, counts = np.unique(rows, axis=0, return_index=True, return_counts=True)
         R = self.rectangles(cells, line.x, ys[first], line.half, line.contrast)
         touches = np.abs(R).sum(axis=(1, 2)) > 0
