@@ -197,6 +197,7 @@ def run_bench(cfg: Config, quick: bool, config_args: list[str], progress: bool) 
         ("generalised filter", lambda: _section("bench_continuous", "bench_continuous")(quick)),
         ("level 3 (proprio)", lambda: _section("bench_proprio", "bench_proprio")(cfg, quick)),
         ("levels 1+2 (sensory)", lambda: _section("bench_sensory", "bench_sensory")(cfg, quick)),
+        ("level 4 (intero)", lambda: _section("bench_intero", "bench_intero")(cfg, quick)),
     ]
     out: dict[str, Any] = {}
     for label, fn in sections:

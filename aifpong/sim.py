@@ -40,6 +40,7 @@ from shared.config import Config, ConfigError, load_config
 from shared.messages import (
     Message,
     MessageError,
+    PhysicsEvent,
     PhysicsState,
     ProprioBelief,
     SensoryBelief,
@@ -188,7 +189,7 @@ class Lockstep:
 
 AIF_AGENT = "aif"
 # The agent levels that exist, bottom-up; `--levels` picks among them.
-LEVELS = ("sensory", "proprio")
+LEVELS = ("sensory", "proprio", "intero")
 VISIONS = ("oracle", "fovea")
 
 
@@ -299,6 +300,33 @@ class BallError:
         return math.sqrt(self.sq[i] / self.n[i]) if self.n[i] else None
 
 
+LEARNING_WINDOW = 50  # rallies in the first and last windows of a learning curve
+
+
+class RallyTap:
+    """A tap: the player's hits in each finished rally (``physics/event``: the player's hits
+    between a serve and the point or timeout that ends its rally)."""
+
+    def __init__(self) -> None:
+        self.hits: list[int] = []
+        self._current = 0
+
+    def __call__(self, topic: str, msg: Message) -> None:
+        if not isinstance(msg, PhysicsEvent):
+            return
+        if msg.kind == "hit" and msg.side == "player":
+            self._current += 1
+        elif msg.kind in ("point", "timeout"):
+            self.hits.append(self._current)
+            self._current = 0
+
+    def window_means(self, k: int = LEARNING_WINDOW) -> tuple[float | None, float | None]:
+        """Mean hits per rally over the first k and the last k rallies (fewer if fewer)."""
+        if not self.hits:
+            return None, None
+        return float(np.mean(self.hits[:k])), float(np.mean(self.hits[-k:]))
+
+
 def agent_cores(
     cfg: Config, agent: str, levels: Sequence[str], vision_model: Any = None
 ) -> list[Core]:
@@ -321,6 +349,10 @@ def agent_cores(
         cores += [CameraCore(cfg), SensoryCore(cfg, model)]
     if "proprio" in levels:
         cores.append(ProprioCore(cfg))
+    if "intero" in levels:
+        from services.intero.core import InteroCore
+
+        cores.append(InteroCore(cfg))
     return cores
 
 
@@ -348,8 +380,8 @@ def simulate(
     cfg = with_seed(cfg, seed)
     physics = PhysicsCore(cfg)
     players = agent_cores(cfg, agent, levels, vision_model)
-    ball_error, gaze = BallError(), GazeTap()
-    taps = [ball_error, gaze] if agent == AIF_AGENT else []
+    ball_error, gaze, rallies = BallError(), GazeTap(), RallyTap()
+    taps = [rallies, ball_error, gaze] if agent == AIF_AGENT else [rallies]
     sched = Lockstep([physics, *players], taps=taps)
     p = cfg.physics
     t_max = serves * (p.rally_timeout_s + p.serve_delay_s + RALLY_SLACK_S)
@@ -360,6 +392,12 @@ def simulate(
             advance(physics.rallies_done)
     wall = time.perf_counter() - start
     result = _summary(physics, agent, seed, serves, wall, sched)
+    first, last = rallies.window_means()
+    result.update(
+        hits_per_rally_first50=first,
+        hits_per_rally_last50=last,
+        hits_per_rally=rallies.hits,
+    )
     if agent == AIF_AGENT:
         result.update(
             levels=list(levels),
@@ -455,6 +493,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "degraded by proprio.oracle_noise_m / oracle_rate_hz / oracle_dropout; fovea = level "
         "2's belief (runs the camera and the sensory level)",
     )
+    parser.add_argument(
+        "--naive",
+        action="store_true",
+        help="level 4 starts from flat Dirichlet counts (intero.naive) and learns from play",
+    )
+    parser.add_argument(
+        "--plot-learning",
+        metavar="FILE.png",
+        default=None,
+        help="write the learning curve (player hits per rally over the rallies) to FILE.png",
+    )
     parser.add_argument("--serves", type=_positive_int, default=200, help="rallies to play")
     parser.add_argument("--seed", type=int, default=0, help="physics seed (baseline: seed + 1)")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
@@ -489,17 +538,70 @@ def run(args: argparse.Namespace) -> int:
                 cfg, proprio=dataclasses.replace(cfg.proprio, evidence=args.vision)
             )
         levels = parse_levels(args.levels, cfg.proprio.evidence)
+        if args.naive:
+            if "intero" not in levels:
+                raise ConfigError("--naive is level 4's: add intero to --levels")
+            cfg = dataclasses.replace(cfg, intero=dataclasses.replace(cfg.intero, naive=True))
+        plot = _plot_path(args.plot_learning)
     except ConfigError as exc:
         print(f"aifpong sim: {exc}", file=sys.stderr)
         return 2
     agent = args.agent or cfg.baseline.agent
     progress = sys.stderr.isatty() if args.progress is None else args.progress
     result = simulate(cfg, agent, args.serves, seed, progress=progress, levels=levels)
+    if plot is not None:
+        plot_learning(result, plot)
     if args.json:
         print(json.dumps(result))
     else:
         _print_table(result)
     return 0
+
+
+def _plot_path(text: str | None):
+    """The figure's path, refused before the run when it cannot be written."""
+    from pathlib import Path
+
+    if text is None:
+        return None
+    path = Path(text)
+    if path.suffix.lower() != ".png":
+        raise ConfigError(f"--plot-learning {text!r}: the figure is a .png file")
+    if not path.parent.exists():
+        raise ConfigError(f"--plot-learning {text!r}: folder {path.parent} does not exist")
+    return path
+
+
+def plot_learning(result: dict[str, Any], path: Any) -> None:
+    """The learning curve: the player's hits in each rally, their moving mean over
+    LEARNING_WINDOW rallies, and the first and last windows' means."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    hits = np.asarray(result["hits_per_rally"], dtype=float)
+    fig, ax = plt.subplots(figsize=(8, 4.5), dpi=120)
+    rally = np.arange(1, len(hits) + 1)
+    ax.plot(rally, hits, ".", color="0.6", markersize=4, label="hits in the rally")
+    k = min(LEARNING_WINDOW, len(hits))
+    if k:
+        mean = np.convolve(hits, np.ones(k) / k, mode="valid")
+        ax.plot(rally[k - 1 :], mean, color="C0", lw=2, label=f"mean of the last {k} rallies")
+    first, last = result["hits_per_rally_first50"], result["hits_per_rally_last50"]
+    if first is not None:
+        ax.axhline(first, color="C3", ls="--", lw=1, label=f"first {k}: {first:.2f}")
+        ax.axhline(last, color="C2", ls="--", lw=1, label=f"last {k}: {last:.2f}")
+    levels = ",".join(result.get("levels", [])) or result["agent"]
+    ax.set(
+        xlabel="rally",
+        ylabel="player hits per rally",
+        title=f"learning curve: {result['agent']} ({levels}), seed {result['seed']}",
+    )
+    ax.legend(loc="upper left", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
 
 
 def _config_of(args: argparse.Namespace) -> Config:

@@ -179,7 +179,10 @@ def _service_names(args: argparse.Namespace, cfg: Config) -> list[str]:
 
 def _check_evidence(names: list[str], cfg: Config) -> None:
     """sensory and proprio.evidence must agree: level 3 listens to level 2 only with
-    fovea evidence, and fovea evidence without level 2 would leave it blind."""
+    fovea evidence, and fovea evidence without level 2 would leave it blind; level 4
+    without level 3 would have nothing to read and nobody to steer."""
+    if "intero" in names and "proprio" not in names:
+        raise UsageError("intero is started without proprio: level 4 reads and steers level 3")
     if "proprio" not in names:
         return
     fovea = cfg.proprio.evidence == "fovea"

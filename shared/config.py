@@ -118,6 +118,8 @@ class ProprioConfig:
     hit_speed_sd: float = rng(0.0, 100.0)
     negative_findings: bool = rng()
     prediction_horizons_s: list = rng()
+    intero_timeout_s: float = rng(0.0, 10.0)
+    tracking_sd_m: float = rng(1e-4, 10.0)
 
 
 @dataclass(frozen=True)
@@ -132,6 +134,27 @@ class SensoryConfig:
     diffusion_stay: float = rng(0.0, 1.0)
     prior_floor: float = rng(0.0, 0.5)
     eye_kappa: float = rng(0.1, 1e5)
+
+
+@dataclass(frozen=True)
+class InteroConfig:
+    rate_hz: float = rng(0.5, 200.0)
+    x_bins: int = rng(2, 64)
+    y_bins: int = rng(2, 64)
+    headings: int = rng(4, 64)
+    paddle_bins: int = rng(2, 64)
+    horizon: int = rng(1, 64)
+    gamma: float = rng(0.0, 1e4)
+    persistence: float = rng(0.0, 0.999)
+    hit_nats: float = rng(0.0, 50.0)
+    miss_nats: float = rng(0.0, 50.0)
+    prior_counts: float = rng(1e-3, 1e6)
+    naive: bool = rng()
+    learn: bool = rng()
+    learning_rate: float = rng(0.0, 100.0)
+    novelty: bool = rng()
+    rule_samples: int = rng(1, 10_000)
+    seed: int = rng(0, 2**31 - 1)
 
 
 @dataclass(frozen=True)
@@ -173,6 +196,7 @@ class Config:
     vision: VisionConfig
     proprio: ProprioConfig
     sensory: SensoryConfig
+    intero: InteroConfig
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

@@ -317,11 +317,12 @@ class ProprioBelief(Message):
     """Level 3's belief at sim time t: the state of the game and where the ball will be.
 
     ``mean`` and ``cov`` are the order-0 posterior moments of x = [bx, by, bvx, bvy, py,
-    pvy, oy, ovy] (m, m/s); ``y_star`` the paddle target in force and where it came from;
-    ``free_energy`` F of the step; ``action`` the paddle velocity sent; ``evidence_age_s``
-    the time since the last ball evidence. ``pred_t`` (sim times, s), ``pred_mean`` (m)
-    and ``pred_cov`` (m^2) predict the ball position at level 2's next fixation times:
-    its empirical prior over the ball cell.
+    pvy, oy, ovy] (m, m/s), the ball's block those of its evidence embedding (the
+    filtering estimate the generalised filter takes as data); ``y_star`` the paddle target
+    in force and where it came from; ``free_energy`` F of the step; ``action`` the paddle
+    velocity sent; ``evidence_age_s`` the time since the last ball evidence. ``pred_t``
+    (sim times, s), ``pred_mean`` (m) and ``pred_cov`` (m^2) predict the ball position at
+    level 2's next fixation times: its empirical prior over the ball cell.
     """
 
     SCHEMA: ClassVar[str] = "proprio.belief"
@@ -343,6 +344,46 @@ class ProprioBelief(Message):
             raise MessageError(f"{self.SCHEMA}: pred_t, pred_mean and pred_cov lengths differ")
         if self.cov.diagonal().min() < 0 or (k and self.pred_cov[:, [0, 1], [0, 1]].min() < 0):
             raise MessageError(f"{self.SCHEMA}: a negative variance in cov or pred_cov")
+
+
+INTERO_OUTCOMES = ("nothing", "hit", "miss")
+MAX_INTERO_STATES = 1 << 16
+MAX_TARGET_BINS = 64
+
+
+@schema
+@dataclass(kw_only=True)
+class InteroBelief(Message):
+    """Level 4's belief at sim time t: the coarse game and the paddle target it chose.
+
+    ``q_ball`` is q(s) over the coarse ball states (flat (ix ny + iy) nh + ih, shape given
+    by ``grid`` = (nx, ny, nh)); ``q_paddle`` q(p) over the paddle bins; ``q_target`` the
+    probability of each target bin (the policy posterior's action marginal), ``y_star`` its
+    Bayesian model average sum_u q(u) y_u (m) and ``y_star_var`` its variance (m^2: the
+    spread of q(u) over the bins plus a bin's own w^2 / 12), level 3's prior on its
+    target; ``G`` and ``q_pi`` per
+    policy (policy u holds target bin u); ``outcome`` the interoceptive outcome of the step;
+    ``free_energy`` F of the state inference.
+    """
+
+    SCHEMA: ClassVar[str] = "intero.belief"
+    grid: np.ndarray = spec(Array("<i4", (3,)))
+    q_ball: np.ndarray = spec(Array("f4", (None,), max_elements=MAX_INTERO_STATES))
+    q_paddle: np.ndarray = spec(Array("f8", (None,), max_elements=MAX_TARGET_BINS))
+    q_target: np.ndarray = spec(Array("f8", (None,), max_elements=MAX_TARGET_BINS))
+    y_star: float = spec(Num(-10.0, 10.0))
+    y_star_var: float = spec(Num(0.0, 100.0))
+    G: np.ndarray = spec(Array("f8", (None,), max_elements=MAX_TARGET_BINS))
+    q_pi: np.ndarray = spec(Array("f8", (None,), max_elements=MAX_TARGET_BINS))
+    outcome: str = spec(Str(INTERO_OUTCOMES))
+    free_energy: float = spec(Num())
+
+    def check_together(self) -> None:
+        if self.grid.min() < 1 or int(np.prod(self.grid)) != len(self.q_ball):
+            raise MessageError(f"{self.SCHEMA}: q_ball does not match grid {self.grid.tolist()}")
+        k = len(self.q_target)
+        if len(self.G) != k or len(self.q_pi) != k or len(self.q_paddle) != k:
+            raise MessageError(f"{self.SCHEMA}: q_paddle, q_target, G and q_pi lengths differ")
 
 
 @schema

@@ -205,6 +205,26 @@ def test_dense_prediction_dedupes_without_changing_G() -> None:
         assert abs(G[p] - g) < 1e-12
 
 
+def test_transitions_as_sparse_operators_give_the_same_G() -> None:
+    """B[f] as one scipy operator per action (sparse matrices, or a LinearOperator) rolls out
+    exactly as the dense (n, n, n_u) array: G agrees to 1e-12."""
+    from scipy import sparse
+    from scipy.sparse.linalg import aslinearoperator
+
+    m = random_model(
+        np.random.default_rng(7), [5, 4, 3], [3, 2, 4], [[0, 2], [1], [0, 1, 2]], [2, 3, 2], 3
+    )
+    qs = dm.infer_states(m.A, m.obs, m.D, A_factor_list=m.A_factor_list).qs
+    dense = dm.expected_free_energy(m.A, m.B, m.C, qs, m.policies, A_factor_list=m.A_factor_list)
+    as_ops = [
+        [sparse.csr_matrix(m.B[0][:, :, u]) for u in range(2)],
+        m.B[1],
+        [aslinearoperator(m.B[2][:, :, u]) for u in range(2)],
+    ]
+    G = dm.expected_free_energy(m.A, as_ops, m.C, qs, m.policies, A_factor_list=m.A_factor_list)
+    assert np.abs(G - dense).max() < 1e-12
+
+
 def test_readme_discrete_example_runs() -> None:
     """The Discrete section's example in shared/aif/README.md runs as written."""
     from pathlib import Path

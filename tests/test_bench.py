@@ -28,6 +28,7 @@ REQUIRED = {
     "proprio_filter_step_us",
     "sensory_step_ms",
     "sensory_step_opponent_ms",
+    "intero_step_ms",
     "saccade_ms",
 }
 

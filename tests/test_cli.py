@@ -155,6 +155,12 @@ def test_up_refuses_a_level_three_that_would_not_hear_level_two(services, eviden
     assert result.stdout == ""
 
 
+def test_up_refuses_level_four_without_level_three() -> None:
+    result = run_aifpong("up", "--services", "physics,intero", "--no-monitor", "--duration", "1")
+    assert result.returncode == 2
+    assert "intero is started without proprio" in result.stderr
+
+
 def test_lazy_subcommands_are_not_imported_for_the_others() -> None:
     code = (
         "import sys; from aifpong import cli; cli.build_parser(['echo']); "

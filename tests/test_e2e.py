@@ -295,6 +295,30 @@ def test_levels_one_to_three_run_over_the_router(
     assert np.median(errors) < 0.1
 
 
+def test_the_whole_hierarchy_plays_over_the_router(
+    cfg: Config, router: str, children: Children, small_vision_model, tmp_path: Path
+) -> None:
+    """All five services as subprocesses (physics, camera, sensory, proprio with fovea
+    evidence, intero): level 4 speaks at its rate, level 3 steers by its target, and the
+    player returns the ball."""
+    model_file = small_vision_model[0].save(tmp_path / "vision.npz")
+    extra = ["--set", f"vision.model_path='{model_file}'", "--set", "proprio.evidence='fovea'"]
+    names = ("physics", "camera", "sensory", "proprio", "intero")
+    procs = [children.start(*GAME, *extra, "run", name, "--connect", router) for name in names]
+    topics = ("intero/belief", "proprio/belief", "physics/event")
+    with own_bus(cfg, router) as bus:
+        taps = {t: bus.tap(t) for t in topics}
+        wait_alive(bus, names, procs)
+        got, elapsed = record(taps)
+    decoded = {topic: [_decode(item[1]) for item in items] for topic, items in got.items()}
+    assert all(m is not None for msgs in decoded.values() for m in msgs)
+    assert len(decoded["intero/belief"]) / elapsed > 0.8 * cfg.intero.rate_hz
+    steered = [b.target_source == "intero" for b in decoded["proprio/belief"]]
+    assert len(steered) > 0.8 * cfg.proprio.rate_hz * elapsed and np.mean(steered) > 0.9
+    hits = [e for e in decoded["physics/event"] if e.kind == "hit" and e.side == "player"]
+    assert hits, "the hierarchy never returned the ball"
+
+
 def _state_at(states: dict, t: float, field: str) -> bool:
     """The field of the physics state stamped t (to the ms), False when none was heard."""
     state = states.get(round(t, 3))

@@ -193,6 +193,31 @@ def test_cli_config_errors_exit_2(capsys, argv):
     assert err.startswith("aifpong sim: ") and ("config key" in err or "seed" in err)
 
 
+def test_level_four_learning_curve_and_its_figure(capsys, tmp_path):
+    """--plot-learning writes a PNG of the per-rally hits that --json reports."""
+    figure = tmp_path / "learning.png"
+    argv = ["--agent", "aif", "--vision", "oracle", "--levels", "proprio,intero", "--naive"]
+    code = sim.main([*argv, "--serves", "3", "--plot-learning", str(figure), "--json"])
+    assert code == 0
+    result = json.loads(capsys.readouterr().out)
+    assert len(result["hits_per_rally"]) == 3 and sum(result["hits_per_rally"]) == result["hits"]
+    assert result["hits_per_rally_first50"] == pytest.approx(np.mean(result["hits_per_rally"]))
+    assert figure.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and figure.stat().st_size > 10_000
+
+
+@pytest.mark.parametrize(
+    ("argv", "words"),
+    [
+        (["--levels", "proprio", "--naive"], "--naive is level 4's"),
+        (["--plot-learning", "curve.jpg"], "a .png file"),
+        (["--plot-learning", "/no/such/folder/curve.png"], "does not exist"),
+    ],
+)
+def test_learning_options_refuse_what_cannot_work(capsys, argv, words):
+    assert sim.main(["--agent", "aif", "--vision", "oracle", "--serves", "1", *argv]) == 2
+    assert words in capsys.readouterr().err
+
+
 def test_add_arguments_leaves_the_callers_config_options_alone():
     parser = argparse.ArgumentParser()
     parser.add_argument("--config", dest="sub_config")
@@ -210,10 +235,11 @@ def test_levels_follow_the_vision_and_refuse_what_cannot_run() -> None:
     assert parse_levels(None, "oracle") == ("proprio",)
     assert parse_levels(None, "fovea") == ("sensory", "proprio")
     assert parse_levels("proprio, sensory", "oracle") == ("sensory", "proprio")
+    assert parse_levels("intero,proprio", "oracle") == ("proprio", "intero")
     for text, evidence, words in [
         ("proprio", "fovea", "needs the sensory level"),
         ("sensory", "oracle", "must include proprio"),
-        ("intero,proprio", "oracle", "unknown"),
+        ("nonsense,proprio", "oracle", "unknown"),
     ]:
         with pytest.raises(ConfigError, match=words):
             parse_levels(text, evidence)

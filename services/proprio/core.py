@@ -11,8 +11,9 @@ Each tick that finds a new ``physics/state``:
    rate, noise and dropout to emulate vision) or level 2's finding (a sighting, or a
    negative finding: :class:`Miss`), updates the embedding, which the filter takes as the
    ball's generalised data, beside the paddle's y (proprioception);
-4. the target y* is the believed ball y, clipped to the paddle's travel (tracking; level 4's
-   target arrives with it);
+4. the target y*: the believed ball y (tracking), fused by precision with level 4's target
+   (``intero/belief``: the Bayesian model average of its target bins and its variance)
+   while that is fresh (``intero_timeout_s``), clipped to the paddle's travel;
 5. it publishes the action a = -dF/da as ``physics/cmd/paddle`` and the belief with ball
    predictions for level 2 (the embedding's, :meth:`BallEmbedding.ahead`) as
    ``proprio/belief``, both stamped with the t of the state used.
@@ -28,7 +29,14 @@ import numpy as np
 
 from shared import world
 from shared.config import Config
-from shared.messages import Message, PaddleCmd, PhysicsState, ProprioBelief, SensoryBelief
+from shared.messages import (
+    InteroBelief,
+    Message,
+    PaddleCmd,
+    PhysicsState,
+    ProprioBelief,
+    SensoryBelief,
+)
 from shared.service import Output, Subscription
 
 from .ball import BallEmbedding
@@ -42,6 +50,7 @@ STATE_TOPIC = "physics/state"
 CMD_TOPIC = "physics/cmd/paddle"
 BELIEF_TOPIC = "proprio/belief"
 SENSORY_TOPIC = "sensory/belief"
+INTERO_TOPIC = "intero/belief"
 # Level 2's what posterior must give the ball at least this to count as having seen it.
 SEEN_BALL_P = 0.5
 # A gap of more steps than this (a restart, a paused world) is not replayed step by step:
@@ -172,10 +181,15 @@ class ProprioCore:
         self.dt = 1.0 / p.rate_hz
         # wake: answer each state as it arrives (as the lockstep run does), not up to a
         # period later.
-        self.subscriptions = {STATE_TOPIC: Subscription(PhysicsState, latest=True, wake=True)}
+        self.subscriptions = {
+            STATE_TOPIC: Subscription(PhysicsState, latest=True, wake=True),
+            INTERO_TOPIC: Subscription(InteroBelief, latest=True),
+        }
         if p.evidence == "fovea":
             self.subscriptions[SENSORY_TOPIC] = Subscription(SensoryBelief, latest=True)
         self.sensory: SensoryBelief | None = None
+        self.intero: InteroBelief | None = None
+        self.target_source = "tracking"  # where the newest y* came from
         self.sensory_used_t = -math.inf
         self.belief = belief_from_config(cfg)
         self.ball = embedding_from_config(cfg)
@@ -194,6 +208,8 @@ class ProprioCore:
             self.state = msg
         elif topic == SENSORY_TOPIC and isinstance(msg, SensoryBelief):
             self.sensory = msg
+        elif topic == INTERO_TOPIC and isinstance(msg, InteroBelief):
+            self.intero = msg
 
     def evidence(self, state: PhysicsState) -> tuple[Array, Array, float] | Miss | None:
         """This step's ball finding: a sighting (z, R, t_obs), a negative finding
@@ -298,7 +314,7 @@ class ProprioCore:
             paddle_y,
             self.ball.m,
             self.ball.P,
-            self.tracking_target(),
+            self.target(t),
             t=t,
             action_bounds=stop_bounds(paddle_seen_y),
             ball_seen=seen,
@@ -307,9 +323,27 @@ class ProprioCore:
         self.steps += 1
         return result
 
+    def target(self, t: float) -> float:
+        """y*, within the paddle's travel: tracking (:meth:`tracking_target`, the believed
+        ball y, taken as N(y_track, tracking_sd_m^2)) and, while level 4's newest belief is
+        at most intero_timeout_s old, its target N(y4, var4) too, the two fused by
+        precision: y* = (y4 / var4 + y_track / var_t) / (1 / var4 + 1 / var_t). A level 4
+        sure of its bin steers; one that cannot tell the targets apart (the ball going
+        away, or meeting the paddle within its step) leaves it to tracking."""
+        y = self.tracking_target()
+        i = self.intero
+        self.target_source = "tracking"
+        if i is not None and 0.0 <= t - i.t <= self.cfg.intero_timeout_s:
+            self.target_source = "intero"
+            precision_t = 1.0 / self.cfg.tracking_sd_m**2
+            precision_4 = 1.0 / max(i.y_star_var, 1e-12)
+            y = (precision_4 * i.y_star + precision_t * y) / (precision_4 + precision_t)
+        return min(max(y, -world.PADDLE_HALF_Y), world.PADDLE_HALF_Y)
+
     def tracking_target(self) -> float:
-        """y* = the ball y believed for the coming step, by + dt bvy, within the paddle's
-        travel (the belief stands one step behind the sample it is about to take)."""
+        """y_track = the ball y believed for the coming step, by + dt bvy, within the
+        paddle's travel (the belief stands one step behind the sample it is about to
+        take)."""
         x = self.belief.gf.x[0]
         y = float(x[BY] + self.dt * x[BVY])
         return min(max(y, -world.PADDLE_HALF_Y), world.PADDLE_HALF_Y)
@@ -322,7 +356,7 @@ class ProprioCore:
             mean=result.mean,
             cov=result.cov,
             y_star=result.y_star,
-            target_source="tracking",
+            target_source=self.target_source,
             free_energy=result.free_energy,
             action=result.action,
             ball_seen=result.ball_seen,

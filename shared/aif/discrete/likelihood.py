@@ -317,7 +317,9 @@ def _contract_rows(
     are products of per-factor actions this costs the distinct beliefs, not the policies.
     """
     n_o = T.shape[0]
-    X = T.reshape(-1, T.shape[-1]) @ rows[-1].T  # (n_o * n_1..n_{k-1}, K_k)
+    # A C-ordered right operand: numpy's matmul against a transposed view of a small
+    # matrix takes a slow path (30x here).
+    X = T.reshape(-1, T.shape[-1]) @ np.ascontiguousarray(rows[-1].T)  # (n_o * n_1.., K_k)
     rest = rows[-1].shape[0]
     for i in range(len(rows) - 2, -1, -1):
         # (batch, n_i, rest) -> (batch, K_i, rest): rows[i] applied to every batch.

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from itertools import product
+from typing import Any
 
 import numpy as np
 
@@ -75,7 +76,8 @@ def rollout(
     b: Sequence[np.ndarray] | None = None,
 ) -> tuple[list[tuple[list[np.ndarray], list[np.ndarray]]], np.ndarray]:
     """Per step t: the distinct q(s_f, t | pi) per factor, (K_f, n_f), and each policy's row;
-    and the B novelty per policy (zeros without Dirichlet counts ``b``).
+    and the B novelty per policy (zeros without Dirichlet counts ``b``). B[f] is a dense
+    (n, n, n_u) array or a list of n_u operators (see :func:`_step_prefixes`).
 
     q(s_f, t+1 | pi) = B_f[:, :, u_f,t] q(s_f, t | pi), one batched matrix-vector product
     per factor and step over the distinct prefixes. The novelty of B (as pymdp's) is
@@ -85,15 +87,17 @@ def rollout(
     novelty = np.zeros(P)
     steps: list[tuple[list[np.ndarray], list[np.ndarray]]] = [([], []) for _ in range(T)]
     for f, plan in enumerate(policies.plan):
-        Bf = np.asarray(B[f], dtype=np.float64)
+        Bf = B[f] if isinstance(B[f], list | tuple) else np.asarray(B[f], dtype=np.float64)
+        if b is not None and isinstance(Bf, list | tuple):
+            raise ValueError("B novelty needs dense transitions (n, n, n_u)")
         Wf = None if b is None else novelty_weights(np.asarray(b[f], dtype=np.float64))
         q_prev = np.asarray(qs[f], dtype=np.float64)[None]
         for t, (u, parent, inv) in enumerate(plan):
-            if t == 0:
+            if t == 0 and not isinstance(Bf, list | tuple):
                 # Every prefix starts from q(s): B_f[:, :, u] q for all u at once, then gather.
                 q_next = (Bf.transpose(0, 2, 1) @ q_prev[0]).T[u]
             else:
-                q_next = np.einsum("iju,uj->ui", Bf[:, :, u], q_prev[parent])
+                q_next = _step_prefixes(Bf, u, q_prev[parent])
             if Wf is not None:
                 gain = np.einsum("ki,ijk,kj->k", q_next, Wf[:, :, u], q_prev[parent])
                 novelty += gain[inv]
@@ -101,6 +105,21 @@ def rollout(
             steps[t][1].append(inv)
             q_prev = q_next
     return steps, novelty
+
+
+def _step_prefixes(Bf: np.ndarray | Sequence[Any], u: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """Rows B_f[:, :, u_k] q_k: one matrix product per distinct action (gathering
+    B_f[:, :, u] per prefix would copy an n x n matrix for each). Bf is a dense (n, n, n_u)
+    array or one operator per action (anything with ``op @ X`` for X (n, k): a scipy
+    sparse matrix or LinearOperator for a large, sparse factor)."""
+    out = np.empty((len(u), q.shape[1]))
+    for action in np.unique(u):
+        rows = u == action
+        if isinstance(Bf, list | tuple):
+            out[rows] = np.asarray(Bf[action] @ q[rows].T).T
+        else:
+            out[rows] = q[rows] @ Bf[:, :, action].T
+    return out
 
 
 def expected_free_energy(

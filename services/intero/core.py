@@ -1,0 +1,178 @@
+"""Level 4 as a core: the game as a discrete decision, the paddle target sent down.
+
+Every 1 / rate_hz of sim time (one step of the model in :mod:`.model`):
+
+1. the step's outcomes: level 3's newest belief as soft outcomes over the coarse ball
+   states and the paddle bins (Bayesian model reduction), and the interoceptive outcome
+   from the world's events since the last step (a player's hit: hit; a point to the
+   opponent: miss; else nothing);
+2. state inference (exact over the joint of ball state and paddle bin), the prior being
+   last step's posterior carried by B (flat for the ball at a new rally: the serve puts it
+   back at the centre, which no transition foresees);
+3. learning: the Dirichlet counts take the step (the hit mapping always, the ball's
+   transition when the step continued a rally);
+4. planning: G of each hold-target policy over the horizon (risk + ambiguity of the
+   interoceptive outcome, minus the hit mapping's novelty when on), q(pi) = softmax(ln E -
+   gamma G) with the habit E leaning to the last step's q(pi), and y* = sum_u q(u) y_u,
+   the Bayesian model average of the target bins;
+5. publishes ``intero/belief`` (level 3 takes y* as its target while it is fresh).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from shared.aif import discrete as dm
+from shared.config import Config
+from shared.messages import InteroBelief, Message, PhysicsEvent, ProprioBelief
+from shared.service import Output, Subscription
+
+from . import model as m
+
+PROPRIO_TOPIC = "proprio/belief"
+EVENT_TOPIC = "physics/event"
+BELIEF_TOPIC = "intero/belief"
+
+Array = np.ndarray
+
+
+def outcome_of(events: list[PhysicsEvent]) -> tuple[int, bool]:
+    """(o_intero, whether a rally ended or began) from the events of one step: a hit by
+    the player is a hit, a point to the opponent a miss (a miss outranks a hit in the
+    same step: the rally ended)."""
+    o = m.NOTHING
+    boundary = False
+    for e in events:
+        if e.kind == "hit" and e.side == "player" and o == m.NOTHING:
+            o = m.HIT
+        elif e.kind == "point":
+            boundary = True
+            if e.side == "opponent":
+                o = m.MISS
+        elif e.kind in ("serve", "timeout"):
+            boundary = True
+    return o, boundary
+
+
+class InteroCore:
+    """Level 4 (see the module docstring)."""
+
+    name = "intero"
+
+    def __init__(self, cfg: Config, counts: m.Counts | None = None) -> None:
+        i = cfg.intero
+        self.cfg = i
+        self.rate_hz = i.rate_hz
+        self.bins = m.Bins.of(cfg.physics, i)
+        self.subscriptions = {
+            PROPRIO_TOPIC: Subscription(ProprioBelief, latest=True),
+            EVENT_TOPIC: Subscription(PhysicsEvent, latest=False),
+        }
+        self.counts = counts if counts is not None else m.Counts.initial(self.bins, cfg.physics, i)
+        self.B_paddle = m.paddle_transitions(self.bins, cfg.physics.paddle_speed)
+        self.C = m.preferences(i.hit_nats, i.miss_nats)
+        self.policies = dm.Policies(m.hold_policies(self.bins.n_paddle, i.horizon))
+        npad = self.bins.n_paddle
+        self.q_ball: Array | None = None  # last step's posterior (None: no step yet)
+        self.q_paddle = np.full(npad, 1.0 / npad)
+        self.q_target = np.full(npad, 1.0 / npad)
+        self.proprio: ProprioBelief | None = None
+        self.events: list[PhysicsEvent] = []
+        self.steps = self.hits = self.misses = 0
+
+    def handle(self, topic: str, msg: Message) -> None:
+        if topic == PROPRIO_TOPIC and isinstance(msg, ProprioBelief):
+            self.proprio = msg
+        elif topic == EVENT_TOPIC and isinstance(msg, PhysicsEvent):
+            self.events.append(msg)
+
+    def tick(self, t: float) -> list[Output]:
+        p = self.proprio
+        if p is None:
+            return []
+        o, boundary = outcome_of(self.events)
+        self.events = []
+        self.hits += o == m.HIT
+        self.misses += o == m.MISS
+        B_ball = self.counts.transitions()
+        q_ball, q_paddle, F = self._infer(p, o, boundary, self.counts.hit_mapping(), B_ball)
+        if self.cfg.learn:
+            before = None if boundary or self.q_ball is None else self.q_ball
+            self.counts.learn(np.eye(3)[o], q_ball, q_paddle, before, self.cfg.learning_rate)
+            B_ball = self.counts.transitions()
+        G, q_pi = self._plan(q_ball, q_paddle, B_ball)
+        self.q_ball, self.q_paddle, self.q_target = q_ball, q_paddle, q_pi
+        self.steps += 1
+        y = self.bins.paddle_y
+        y_star = float(q_pi @ y)
+        y_star_var = float(q_pi @ (y - y_star) ** 2) + self.bins.paddle_width**2 / 12
+        belief = InteroBelief(
+            t=p.t,
+            grid=np.array([self.bins.nx, self.bins.ny, self.bins.headings], dtype="<i4"),
+            q_ball=q_ball.astype(np.float32),
+            q_paddle=q_paddle,
+            q_target=q_pi,
+            y_star=y_star,
+            y_star_var=y_star_var,
+            G=G,
+            q_pi=q_pi,
+            outcome=m.OUTCOMES[o],
+            free_energy=F if math.isfinite(F) else 0.0,
+        )
+        return [(BELIEF_TOPIC, belief)]
+
+    def _infer(
+        self, p: ProprioBelief, o: int, boundary: bool, A_intero: Array, B_ball: m.Transitions
+    ) -> tuple[Array, Array, float]:
+        """(q(s), q(p), F) from the step's outcomes under the prior B q(previous).
+
+        The two factors (n ball states, np paddle bins) make a joint small enough for exact
+        Bayes, so no mean-field iteration is needed: q(s, p) ∝ D_s(s) O_ball(s) D_p(p)
+        O_paddle(p) A_intero[o, s, p] (a soft outcome O under A = I is its own likelihood,
+        SPM's ln(O . A)), its marginals kept, F = -ln of the normaliser (the evidence).
+        """
+        bins = self.bins
+        o_ball = m.discretise(bins, p.mean[:4], p.cov[:4, :4])
+        o_paddle = m.discretise_paddle(bins, float(p.mean[4]), float(p.cov[4, 4]))
+        n = bins.n_states
+        if self.q_ball is None or boundary:
+            prior_ball = np.full(n, 1.0 / n)
+        else:
+            prior_ball = B_ball @ self.q_ball
+        # The paddle went toward the targets as weighted last step.
+        prior_paddle = np.einsum("ijk,j,k->i", self.B_paddle, self.q_paddle, self.q_target)
+        joint = np.outer(prior_ball * o_ball, prior_paddle * o_paddle) * A_intero[o]
+        total = float(joint.sum())
+        if not total > 0 or not math.isfinite(total):
+            # Outcomes the model calls impossible together: keep the priors.
+            return prior_ball, prior_paddle, math.inf
+        joint /= total
+        return joint.sum(axis=1), joint.sum(axis=0), -math.log(total)
+
+    def _plan(self, q_ball: Array, q_paddle: Array, B_ball: m.Transitions) -> tuple[Array, Array]:
+        """G per hold-target policy and q(pi) = softmax(-gamma G)."""
+        B = [[B_ball], self.B_paddle]
+        G = dm.expected_free_energy(
+            [self.counts.hit_mapping()],
+            B,
+            [self.C],
+            [q_ball, q_paddle],
+            self.policies,
+            A_factor_list=[[0, 1]],
+            a=[self.counts.a] if self.cfg.novelty else None,
+        )
+        return G, dm.policy_posterior(G, self.cfg.gamma, self._habit())
+
+    def _habit(self) -> Array:
+        """E, the prior over policies: the last step's q(pi) kept with weight persistence,
+        the rest uniform. Where G does not tell policies apart (the ball meeting the paddle
+        within this step: every policy's future holds the same return) the paddle keeps
+        its target instead of falling back to the travel's centre."""
+        k = self.cfg.persistence
+        return k * self.q_target + (1.0 - k) / len(self.q_target)
+
+    def extra_stats(self) -> dict[str, Any]:
+        return {"steps": self.steps, "hits": self.hits, "misses": self.misses}

@@ -1,0 +1,391 @@
+"""Level 4's generative model: the game as a discrete decision (DESIGN.md "Level 4 — intero").
+
+Hidden factors, one step lasting dt = 1 / rate_hz:
+
+- s, the coarse ball state (ix, iy, ih), flat index s = (ix ny + iy) nh + ih: nx bins along
+  x from the player's contact line to the opponent's, ny bins across the ball's band
+  |y| <= h, and nh sectors of its direction of motion (sector k centred on the angle
+  (k + 1/2) 2 pi / nh from +x, so no sector straddles vx = 0). Not controlled. Its
+  transitions B_s = E[Dir(b)] are learned: the counts b start from the game's rules (a
+  ballistic ball reflected by the walls and returned at both paddle lines, sampled over
+  each state; :func:`rules_transitions`) or flat (naive), and play adds to them;
+- p, the paddle's bin (np bins across its travel), controlled: under action u (the target
+  bin) the paddle moves toward u by its speed limit, paddle_speed dt, at most
+  (:func:`paddle_transitions`; the body is known, not learned).
+
+Outcomes:
+
+- o_ball, the coarse ball state, A = I: level 3's Gaussian belief over (bx, by, bvx, bvy)
+  becomes a soft outcome by Bayesian model reduction against each state's reduced prior
+  (:func:`discretise`);
+- o_paddle, the paddle's bin, A = I, from level 3's paddle belief likewise;
+- o_intero in {nothing, hit, miss} (from the world's events), A[o, s, p] = E[Dir(a)]: the
+  rules' prior says a ball in the first x-bin heading to the player meets the paddle line
+  within the step with probability |vx| dt / wx, and is hit when the paddle in bin p
+  covers it (the fraction of the ball's y-bin within reach of the bin's centre).
+
+Preferences C over o_intero: ln C(hit) = hit_nats, ln C(miss) = -miss_nats (normalised).
+Policies hold one target bin for the horizon (np of them, not np ** horizon). o_ball and
+o_paddle are exact and carry no preference: their information gain is the entropy of
+states no policy is chosen to learn about (under A = I it would reward a paddle whose bin
+is unpredictable), so G is taken over o_intero alone.
+"""
+
+from __future__ import annotations
+
+import math
+import zipfile
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import sparse
+
+from shared import world
+from shared.aif import discrete as dm
+from shared.aif.link import posterior_over_states
+from shared.config import InteroConfig, PhysicsConfig
+
+Array = np.ndarray
+
+NOTHING, HIT, MISS = range(3)
+OUTCOMES = ("nothing", "hit", "miss")
+# Probability floor of an outcome the rules call impossible (nothing is).
+OUTCOME_FLOOR = 1e-3
+# Level 3's belief is read as obtained under this broad full prior (BMR needs one):
+# N(0, diag(sd^2)) over (bx, by, bvx, bvy), far wider than the table and the speeds.
+FULL_PRIOR_SD = np.array([10.0, 10.0, 20.0, 20.0])
+PADDLE_PRIOR_SD = 10.0
+
+
+@dataclass(frozen=True)
+class Bins:
+    """The coarse grid in world metres: ball x and y bin edges, heading sectors, the
+    typical speed that places each heading's reduced prior, the paddle bins' centres."""
+
+    x_edges: Array
+    y_edges: Array
+    headings: int
+    speed: float
+    paddle_y: Array
+    dt: float
+
+    @classmethod
+    def of(cls, physics: PhysicsConfig, intero: InteroConfig) -> Bins:
+        face = world.PADDLE_HALF_THICKNESS + world.BALL_RADIUS
+        x_lo, x_hi = physics.player_x + face, physics.opponent_x - face
+        h, travel = world.BALL_HALF_Y, world.PADDLE_HALF_Y
+        paddle_edges = np.linspace(-travel, travel, intero.paddle_bins + 1)
+        return cls(
+            x_edges=np.linspace(x_lo, x_hi, intero.x_bins + 1),
+            y_edges=np.linspace(-h, h, intero.y_bins + 1),
+            headings=intero.headings,
+            speed=0.5 * (physics.serve_speed_min + physics.serve_speed_max),
+            paddle_y=0.5 * (paddle_edges[:-1] + paddle_edges[1:]),
+            dt=1.0 / intero.rate_hz,
+        )
+
+    @property
+    def nx(self) -> int:
+        return len(self.x_edges) - 1
+
+    @property
+    def ny(self) -> int:
+        return len(self.y_edges) - 1
+
+    @property
+    def n_states(self) -> int:
+        return self.nx * self.ny * self.headings
+
+    @property
+    def n_paddle(self) -> int:
+        return len(self.paddle_y)
+
+    @property
+    def paddle_width(self) -> float:
+        return float(self.paddle_y[1] - self.paddle_y[0]) if self.n_paddle > 1 else 1.0
+
+    def heading_angles(self) -> Array:
+        """Centre angle (rad) of each sector: (k + 1/2) 2 pi / nh."""
+        return (np.arange(self.headings) + 0.5) * 2.0 * math.pi / self.headings
+
+    def index(self, ix: Array, iy: Array, ih: Array) -> Array:
+        """Flat state index s = (ix ny + iy) nh + ih."""
+        return (np.asarray(ix) * self.ny + np.asarray(iy)) * self.headings + np.asarray(ih)
+
+    def unravel(self, s: Array) -> tuple[Array, Array, Array]:
+        """(ix, iy, ih) of flat indices."""
+        rest, ih = np.divmod(np.asarray(s), self.headings)
+        ix, iy = np.divmod(rest, self.ny)
+        return ix, iy, ih
+
+    def state_of(self, x: Array, y: Array, vx: Array, vy: Array) -> Array:
+        """The state holding each point (positions clipped to the grid)."""
+        ix = np.clip(np.searchsorted(self.x_edges, x, side="right") - 1, 0, self.nx - 1)
+        iy = np.clip(np.searchsorted(self.y_edges, y, side="right") - 1, 0, self.ny - 1)
+        angle = np.mod(np.arctan2(vy, vx), 2.0 * math.pi)
+        ih = np.minimum((angle / (2.0 * math.pi) * self.headings).astype(int), self.headings - 1)
+        return self.index(ix, iy, ih)
+
+    def reduced_priors(self) -> tuple[Array, Array]:
+        """Each state's reduced prior N(rE_s, rC) over (bx, by, bvx, bvy): the bin's
+        centre, the heading's velocity at the typical speed; rC the moments of a uniform
+        bin (w^2 / 12) and of the sector's arc (speed 2 pi / nh)^2 / 12 per velocity axis."""
+        xc = 0.5 * (self.x_edges[:-1] + self.x_edges[1:])
+        yc = 0.5 * (self.y_edges[:-1] + self.y_edges[1:])
+        angles = self.heading_angles()
+        s = np.arange(self.n_states)
+        ix, iy, ih = self.unravel(s)
+        means = np.stack(
+            [
+                xc[ix],
+                yc[iy],
+                self.speed * np.cos(angles[ih]),
+                self.speed * np.sin(angles[ih]),
+            ],
+            axis=1,
+        )
+        wx, wy = np.diff(self.x_edges)[0], np.diff(self.y_edges)[0]
+        arc = self.speed * 2.0 * math.pi / self.headings
+        cov = np.diag([wx**2 / 12, wy**2 / 12, arc**2 / 12, arc**2 / 12])
+        return means, cov
+
+
+def discretise(bins: Bins, mean: Array, cov: Array) -> Array:
+    """q(s) from level 3's ball belief N(mean, cov) over (bx, by, bvx, bvy), by Bayesian
+    model reduction: q(s) = softmax(dF_s), dF_s = ln int N(theta; mean, cov) r_s(theta) /
+    p(theta) d theta with r_s the state's reduced prior (:meth:`Bins.reduced_priors`) and p
+    the broad full prior N(0, diag(FULL_PRIOR_SD^2))."""
+    rE, rC = bins.reduced_priors()
+    pC = np.diag(FULL_PRIOR_SD**2)
+    q, _ = posterior_over_states(
+        np.asarray(mean, float), np.asarray(cov, float), np.zeros(4), pC, rE, rC=rC
+    )
+    return q
+
+
+def discretise_paddle(bins: Bins, y: float, var: float) -> Array:
+    """q(p) from level 3's paddle belief N(y, var), by model reduction against each bin's
+    N(centre, w^2 / 12) (as :func:`discretise`)."""
+    w = bins.paddle_width
+    q, _ = posterior_over_states(
+        np.array([y]),
+        np.array([[max(var, 1e-12)]]),
+        np.zeros(1),
+        np.array([[PADDLE_PRIOR_SD**2]]),
+        bins.paddle_y[:, None],
+        rC=np.array([[w**2 / 12]]),
+    )
+    return q
+
+
+def rules_transitions(bins: Bins, physics: PhysicsConfig, samples: int, seed: int) -> Array:
+    """B_s (n, n) from the game's rules, by sampling: per state, ``samples`` balls uniform
+    over its bin and sector with a speed uniform over the serve's range fly dt, reflected
+    by the walls (|y| = h) and at both paddle lines (returned), and are binned again;
+    column s holds where its samples went."""
+    rng = np.random.default_rng(seed)
+    n, k = bins.n_states, samples
+    ix, iy, ih = bins.unravel(np.repeat(np.arange(n), k))
+    x = rng.uniform(bins.x_edges[ix], bins.x_edges[ix + 1])
+    y = rng.uniform(bins.y_edges[iy], bins.y_edges[iy + 1])
+    width = 2.0 * math.pi / bins.headings
+    angle = (ih + rng.uniform(0.0, 1.0, ih.shape)) * width
+    speed = rng.uniform(physics.serve_speed_min, physics.serve_speed_max, ih.shape)
+    vx, vy = speed * np.cos(angle), speed * np.sin(angle)
+    x, vx = _reflect_x(x + vx * bins.dt, vx, bins.x_edges[0], bins.x_edges[-1])
+    y_unfolded = y + vy * bins.dt
+    vy = np.where(world.mirrored(y_unfolded), -vy, vy)
+    y = world.fold(y_unfolded)
+    dest = bins.state_of(x, y, vx, vy)
+    B = np.zeros((n, n))
+    np.add.at(B, (dest, np.repeat(np.arange(n), k)), 1.0 / k)
+    return B
+
+
+def _reflect_x(x: Array, vx: Array, lo: float, hi: float) -> tuple[Array, Array]:
+    """A ball past a paddle line is returned: mirrored back in, vx negated."""
+    low, high = x < lo, x > hi
+    x = np.where(low, 2 * lo - x, np.where(high, 2 * hi - x, x))
+    return x, np.where(low | high, -vx, vx)
+
+
+def paddle_transitions(bins: Bins, paddle_speed: float) -> Array:
+    """B_p (np, np, np): under target u the paddle in bin p moves toward u by r = paddle_speed
+    dt / w bins: floor(r) + 1 bins with probability frac(r), floor(r) bins otherwise, never
+    past u."""
+    n = bins.n_paddle
+    r = paddle_speed * bins.dt / bins.paddle_width
+    whole, frac = math.floor(r), r - math.floor(r)
+    B = np.zeros((n, n, n))
+    for u in range(n):
+        for p in range(n):
+            step = int(np.sign(u - p))
+            for moved, weight in ((whole, 1.0 - frac), (whole + 1, frac)):
+                to = p + step * min(moved, abs(u - p))
+                B[to, p, u] += weight
+    return B
+
+
+def hit_likelihood(bins: Bins) -> Array:
+    """A_intero (3, n, np) from the rules: see the module docstring."""
+    n, npad = bins.n_states, bins.n_paddle
+    ix, iy, ih = bins.unravel(np.arange(n))
+    vx = bins.speed * np.cos(bins.heading_angles()[ih])
+    wx = float(np.diff(bins.x_edges)[0])
+    meets = np.where((ix == 0) & (vx < 0), np.minimum(-vx * bins.dt / wx, 1.0), 0.0)
+    reach = world.PADDLE_HALF_LENGTH + world.BALL_RADIUS
+    y0, y1 = bins.y_edges[iy][:, None], bins.y_edges[iy + 1][:, None]
+    lo, hi = bins.paddle_y[None, :] - reach, bins.paddle_y[None, :] + reach
+    covered = np.clip(np.minimum(y1, hi) - np.maximum(y0, lo), 0.0, None) / (y1 - y0)
+    A = np.empty((3, n, npad))
+    A[HIT] = meets[:, None] * covered
+    A[MISS] = meets[:, None] * (1.0 - covered)
+    A[NOTHING] = 1.0 - meets[:, None]
+    A = (1.0 - 3 * OUTCOME_FLOOR) * A + OUTCOME_FLOOR
+    return A / A.sum(axis=0, keepdims=True)
+
+
+def preferences(hit_nats: float, miss_nats: float) -> Array:
+    """ln C over (nothing, hit, miss), normalised (ln softmax)."""
+    return dm.normalise_C([np.array([0.0, hit_nats, -miss_nats])])[0]
+
+
+def hold_policies(n_paddle: int, horizon: int) -> Array:
+    """Policies (np, horizon, 2): policy u holds target bin u at every step; the ball
+    factor has one (null) action."""
+    policies = np.zeros((n_paddle, horizon, 2), dtype=np.int64)
+    policies[:, :, 1] = np.arange(n_paddle)[:, None]
+    return policies
+
+
+@dataclass(frozen=True)
+class Transitions:
+    """B_s = E[Dir(b)] as an operator: b = sparse counts + a flat pseudo-count c on every
+    entry, B[:, j] = (b[:, j] + c) / (sum_i b[i, j] + n c). ``B @ X`` for X (n,) or (n, k)
+    costs the counts' nonzeros, not n^2 (the ball's transitions are local: a few states per
+    column)."""
+
+    counts: sparse.csc_matrix
+    flat: float
+
+    @property
+    def scale(self) -> Array:
+        """1 / (sum_i b[i, j] + n c) per column j."""
+        n = self.counts.shape[0]
+        return 1.0 / (np.asarray(self.counts.sum(axis=0)).ravel() + n * self.flat)
+
+    def __matmul__(self, X: Array) -> Array:
+        X = np.asarray(X, dtype=float)
+        scale = self.scale
+        w = X * scale if X.ndim == 1 else X * scale[:, None]
+        out = np.asarray(self.counts @ w)
+        return out + self.flat * w.sum(axis=0) if self.flat else out
+
+    def dense(self) -> Array:
+        """The full matrix (small grids and tests only)."""
+        return (self.counts.toarray() + self.flat) * self.scale[None, :]
+
+
+# Entries of q(s) below this fraction of its largest are left out of a learned transition
+# (a soft belief has every state nonzero; its outer product would fill all n^2 counts).
+LEARN_CUTOFF = 1e-3
+
+
+def _support(q: Array) -> tuple[Array, Array]:
+    """(indices, weights) of q's entries above LEARN_CUTOFF of its peak, renormalised."""
+    keep = np.flatnonzero(q >= LEARN_CUTOFF * q.max())
+    w = q[keep]
+    return keep, w / w.sum()
+
+
+@dataclass
+class Counts:
+    """The Dirichlet counts level 4 learns: a (3, n, np) of the hit mapping; the ball's
+    transitions as sparse counts b (n, n; column s: where a ball in s went) with a flat
+    pseudo-count on every entry; and the grid they belong to (a saved file from another
+    grid is refused)."""
+
+    a: Array
+    b: sparse.csc_matrix
+    flat: float
+    shape: tuple[int, int, int, int]  # (nx, ny, headings, paddle bins)
+
+    @classmethod
+    def initial(cls, bins: Bins, physics: PhysicsConfig, intero: InteroConfig) -> Counts:
+        """The rules' prior, prior_counts per column (OUTCOME_FLOOR of them spread flat: no
+        transition impossible); naive: one count per column spread flat, nothing else
+        (everything is then learned from play)."""
+        n, npad = bins.n_states, bins.n_paddle
+        shape = (bins.nx, bins.ny, bins.headings, npad)
+        if intero.naive:
+            return cls(
+                a=np.full((3, n, npad), 1.0 / 3),
+                b=sparse.csc_matrix((n, n)),
+                flat=1.0 / n,
+                shape=shape,
+            )
+        B = rules_transitions(bins, physics, intero.rule_samples, intero.seed)
+        k = intero.prior_counts
+        return cls(
+            a=k * hit_likelihood(bins),
+            b=sparse.csc_matrix(k * (1.0 - OUTCOME_FLOOR) * B),
+            flat=k * OUTCOME_FLOOR / n,
+            shape=shape,
+        )
+
+    def transitions(self) -> Transitions:
+        """B_s = E[Dir(b)]."""
+        return Transitions(self.b, self.flat)
+
+    def hit_mapping(self) -> Array:
+        """A_intero = E[Dir(a)]: normalised over outcomes."""
+        return self.a / self.a.sum(axis=0, keepdims=True)
+
+    def learn(
+        self, o: Array, q_ball: Array, q_paddle: Array, q_ball_before: Array | None, lr: float
+    ) -> None:
+        """a += lr o (x) q(s) (x) q(p); b += lr q(s_t) (x) q(s_t-1) when the step continued
+        the same rally (q_ball_before not None), over the beliefs' supports (LEARN_CUTOFF)."""
+        self.a += lr * np.einsum("o,s,p->osp", o, q_ball, q_paddle)
+        if q_ball_before is not None:
+            (to, w_to), (frm, w_frm) = _support(q_ball), _support(q_ball_before)
+            rows, cols = np.repeat(to, len(frm)), np.tile(frm, len(to))
+            step = sparse.csc_matrix(
+                (lr * np.outer(w_to, w_frm).ravel(), (rows, cols)), shape=self.b.shape
+            )
+            self.b = self.b + step
+
+    def save(self, path: str) -> None:
+        b = self.b.tocoo()
+        np.savez_compressed(
+            path,
+            a=self.a,
+            b_data=b.data,
+            b_row=b.row,
+            b_col=b.col,
+            flat=np.array(self.flat),
+            shape=np.array(self.shape),
+        )
+
+    @classmethod
+    def load(cls, path: str, bins: Bins) -> Counts:
+        """Counts saved by :meth:`save`; refused (ValueError naming the file) when they are
+        unreadable, negative, not finite, or belong to another grid."""
+        want = (bins.nx, bins.ny, bins.headings, bins.n_paddle)
+        n = bins.n_states
+        try:
+            with np.load(path) as f:
+                a, flat = f["a"].astype(float), float(f["flat"])
+                shape = tuple(int(v) for v in f["shape"])
+                data, row, col = f["b_data"], f["b_row"], f["b_col"]
+        except (OSError, KeyError, ValueError, zipfile.BadZipFile) as exc:
+            raise ValueError(f"{path}: not a level 4 counts file ({exc})") from None
+        if shape != want or a.shape != (3, n, want[3]):
+            raise ValueError(f"{path}: counts for grid {shape}, this config has {want}")
+        bad_index = len(row) and (row.min() < 0 or col.min() < 0 or max(row.max(), col.max()) >= n)
+        if bad_index or not (np.isfinite(a).all() and np.isfinite(data).all()):
+            raise ValueError(f"{path}: counts out of range or not finite")
+        if a.min() <= 0 or (len(data) and data.min() < 0) or not flat >= 0:
+            raise ValueError(f"{path}: counts must be positive")
+        b = sparse.csc_matrix((data.astype(float), (row, col)), shape=(n, n))
+        return cls(a=a, b=b, flat=flat, shape=shape)
