@@ -29,6 +29,7 @@ import collections
 import dataclasses
 import json
 import math
+import os
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -504,6 +505,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="write the learning curve (player hits per rally over the rallies) to FILE.png",
     )
+    parser.add_argument(
+        "--compare",
+        action="store_true",
+        help="play every variant on the same serves (baselines, level 3 with and without "
+        "level 4, oracle and fovea, naive) and print one table (or JSON keyed by variant)",
+    )
+    parser.add_argument(
+        "--jobs",
+        type=_positive_int,
+        default=os.cpu_count() or 1,
+        help="--compare: variants played at once, in worker processes (default: the cores)",
+    )
     parser.add_argument("--serves", type=_positive_int, default=200, help="rallies to play")
     parser.add_argument("--seed", type=int, default=0, help="physics seed (baseline: seed + 1)")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
@@ -527,8 +540,82 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
+# --compare: name -> (agent, level 3's evidence, levels, naive level 4), on the same serves.
+VARIANTS: dict[str, tuple[str, str, tuple[str, ...], bool]] = {
+    "random": ("random", "oracle", (), False),
+    "tracker": ("tracker", "oracle", (), False),
+    "intercept": ("intercept", "oracle", (), False),
+    "aif-oracle-no-intero": (AIF_AGENT, "oracle", ("proprio",), False),
+    "aif-oracle": (AIF_AGENT, "oracle", ("proprio", "intero"), False),
+    "aif-fovea-no-intero": (AIF_AGENT, "fovea", ("sensory", "proprio"), False),
+    "aif-fovea": (AIF_AGENT, "fovea", LEVELS, False),
+    "aif-fovea-naive": (AIF_AGENT, "fovea", LEVELS, True),
+}
+
+
+def run_variant(cfg: Config, name: str, serves: int, seed: int) -> dict[str, Any]:
+    """One --compare variant's simulate() result (a top-level function: worker processes
+    run it)."""
+    agent, evidence, levels, naive = VARIANTS[name]
+    cfg = dataclasses.replace(
+        cfg,
+        proprio=dataclasses.replace(cfg.proprio, evidence=evidence),
+        intero=dataclasses.replace(cfg.intero, naive=naive),
+    )
+    return simulate(cfg, agent, serves, seed, levels=levels or ("proprio",))
+
+
+def compare(cfg: Config, serves: int, seed: int, jobs: int, progress: bool) -> dict[str, Any]:
+    """Every variant on the same serves, ``jobs`` at a time in worker processes (each is
+    deterministic, so the order they finish in changes nothing); {name: result}."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    from aifpong.vision import ensure_default_model
+
+    ensure_default_model(cfg)  # trained once here, not by several workers at once
+    results: dict[str, Any] = {}
+    # spawn, not fork: training rendered through EGL in this process, and a forked EGL
+    # context is not a child's to use.
+    spawn = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=jobs, mp_context=spawn) as pool:
+        futures = {pool.submit(run_variant, cfg, name, serves, seed): name for name in VARIANTS}
+        for future in as_completed(futures):
+            name = futures[future]
+            results[name] = future.result()
+            if progress:
+                rate = results[name]["hit_rate"]
+                shown = "-" if rate is None else f"{rate:.1%}"
+                done = f"{len(results)}/{len(VARIANTS)}"
+                print(f"aifpong sim --compare: {name} done ({done}): {shown}", file=sys.stderr)
+    return {name: results[name] for name in VARIANTS}
+
+
+def _print_comparison(results: dict[str, Any], serves: int, seed: int) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title=f"aifpong sim --compare: {serves} serves, seed {seed}")
+    for column in ("variant", "hit rate", "hits", "misses", "hits/rally", "ball RMSE", "gaze"):
+        table.add_column(column, justify="left" if column == "variant" else "right")
+    for name, r in results.items():
+        rate, rmse, gaze = r["hit_rate"], r.get("ball_rmse_m"), r.get("gaze_on_ball_rate")
+        table.add_row(
+            name,
+            "-" if rate is None else f"{rate:.1%}",
+            str(r["hits"]),
+            str(r["misses"]),
+            f"{r['mean_hits_per_rally'] or 0.0:.2f}",
+            "-" if rmse is None else f"{rmse * 100:.1f} cm",
+            "-" if gaze is None else f"{gaze:.1%}",
+        )
+    Console().print(table)
+
+
 def run(args: argparse.Namespace) -> int:
     """`aifpong sim`: play, then print the summary (JSON or a table); 2 on config errors."""
+    if getattr(args, "compare", False):
+        return _run_compare(args)
     try:
         cfg = _config_of(args)
         seed = args.seed
@@ -555,6 +642,36 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps(result))
     else:
         _print_table(result)
+    return 0
+
+
+def _run_compare(args: argparse.Namespace) -> int:
+    """`aifpong sim --compare`: every variant on the same serves; one table or JSON."""
+    try:
+        cfg = _config_of(args)
+        with_seed(cfg, args.seed)
+        chosen = [
+            flag
+            for flag, value in (
+                ("--agent", args.agent),
+                ("--levels", args.levels),
+                ("--vision", args.vision),
+                ("--naive", args.naive or None),
+                ("--plot-learning", args.plot_learning),
+            )
+            if value is not None
+        ]
+        if chosen:
+            raise ConfigError(f"--compare runs its own variants: drop {', '.join(chosen)}")
+    except ConfigError as exc:
+        print(f"aifpong sim: {exc}", file=sys.stderr)
+        return 2
+    progress = sys.stderr.isatty() if args.progress is None else args.progress
+    results = compare(cfg, args.serves, args.seed, args.jobs, progress)
+    if args.json:
+        print(json.dumps(results))
+    else:
+        _print_comparison(results, args.serves, args.seed)
     return 0
 
 

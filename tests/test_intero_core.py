@@ -139,7 +139,7 @@ def test_learning_from_flat_counts_converges_to_the_frequencies_of_recorded_play
         counts = m.Counts.initial(bins, cfg.physics, cfg.intero)
         eye = np.eye(n)
         for a, b in pairs[:upto]:
-            counts.learn(np.eye(3)[m.NOTHING], eye[b], np.eye(bins.n_paddle)[0], eye[a], 1.0)
+            counts.learn(np.eye(3)[m.NOTHING], eye[a], np.eye(bins.n_paddle)[0], eye[b], 1.0)
         B = counts.transitions().dense()
         freq = empirical[:, often] / visits[often]
         return float(0.5 * np.abs(B[:, often] - freq).sum(axis=0).max())

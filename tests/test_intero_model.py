@@ -186,7 +186,8 @@ def test_with_known_transitions_the_planner_picks_where_the_ball_will_cross(
 def test_counts_save_and_load_and_refuse_a_foreign_grid(cfg, tmp_path) -> None:
     bins = m.Bins.of(cfg.physics, cfg.intero)
     counts = m.Counts.initial(bins, cfg.physics, cfg.intero)
-    counts.learn(np.eye(3)[m.HIT], np.full(bins.n_states, 1 / bins.n_states), np.eye(8)[2], None, 1)
+    uniform = np.full(bins.n_states, 1 / bins.n_states)
+    counts.learn(np.eye(3)[m.HIT], uniform, np.eye(8)[2], None, 1)
     path = tmp_path / "counts.npz"
     counts.save(str(path))
     back = m.Counts.load(str(path), bins)

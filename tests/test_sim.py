@@ -11,6 +11,7 @@ import pytest
 
 from aifpong import sim
 from aifpong.sim import Lockstep, simulate
+from shared.config import load_config
 from shared.messages import Message, PaddleCmd
 from shared.service import Subscription
 
@@ -216,6 +217,32 @@ def test_level_four_learning_curve_and_its_figure(capsys, tmp_path):
 def test_learning_options_refuse_what_cannot_work(capsys, argv, words):
     assert sim.main(["--agent", "aif", "--vision", "oracle", "--serves", "1", *argv]) == 2
     assert words in capsys.readouterr().err
+
+
+def test_compare_plays_every_variant_on_the_same_serves(capsys, tmp_path):
+    """--compare --json: one object keyed by variant, each holding the fields of sim --json
+    (a tiny vision model trained first, into a file of the test's own)."""
+    tiny = [
+        f"vision.model_path='{tmp_path / 'vision.npz'}'",
+        "vision.train_frames=200",
+        "vision.segment_frames=100",
+        "vision.test_frames=20",
+    ]
+    argv = ["--compare", "--serves", "1", "--jobs", "2", "--json", "--no-progress"]
+    assert sim.main([*argv, *[x for item in tiny for x in ("--set", item)]]) == 0
+    results = json.loads(capsys.readouterr().out)
+    assert list(results) == list(sim.VARIANTS)
+    single = set(simulate(load_config(), "tracker", serves=1, seed=0))
+    for name, result in results.items():
+        assert set(result) >= single and result["serves"] == 1, name
+    assert results["aif-fovea"]["levels"] == ["sensory", "proprio", "intero"]
+    assert results["aif-oracle-no-intero"]["levels"] == ["proprio"]
+    assert results["tracker"]["hits"] == simulate(load_config(), "tracker", 1, seed=0)["hits"]
+
+
+def test_compare_refuses_the_options_it_sets_itself(capsys):
+    assert sim.main(["--compare", "--agent", "tracker", "--serves", "1"]) == 2
+    assert "--compare runs its own variants: drop --agent" in capsys.readouterr().err
 
 
 def test_add_arguments_leaves_the_callers_config_options_alone():

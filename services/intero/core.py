@@ -6,16 +6,18 @@ Every 1 / rate_hz of sim time (one step of the model in :mod:`.model`):
    states and the paddle bins (Bayesian model reduction), and the interoceptive outcome
    from the world's events since the last step (a player's hit: hit; a point to the
    opponent: miss; else nothing);
-2. state inference (exact over the joint of ball state and paddle bin), the prior being
-   last step's posterior carried by B (flat for the ball at a new rally: the serve puts it
-   back at the centre, which no transition foresees);
-3. learning: the Dirichlet counts take the step (the hit mapping always, the ball's
+2. state inference (exact: A = I for both), the prior being last step's posterior
+   carried by B (flat for the ball at a new rally: the serve puts it back at the centre,
+   which no transition foresees);
+3. learning: the Dirichlet counts take the step just past, from its start's states (the
+   hit mapping always: its outcome is what happened during the step; the ball's
    transition when the step continued a rally);
 4. planning: G of each hold-target policy over the horizon (risk + ambiguity of the
    interoceptive outcome, minus the hit mapping's novelty when on), q(pi) = softmax(ln E -
-   gamma G) with the habit E leaning to the last step's q(pi), and y* = sum_u q(u) y_u,
-   the Bayesian model average of the target bins;
-5. publishes ``intero/belief`` (level 3 takes y* as its target while it is fresh).
+   gamma G) with the habit E leaning to the last step's q(pi) (uniform by default), and
+   y* = sum_u q(u) y_u, the Bayesian model average of the target bins, with its variance;
+5. publishes ``intero/belief``: level 3 fuses y* with its own tracking by precision while
+   it is fresh, so a level 4 sure of its bin steers and an undecided one does not.
 """
 
 from __future__ import annotations
@@ -98,10 +100,15 @@ class InteroCore:
         self.hits += o == m.HIT
         self.misses += o == m.MISS
         B_ball = self.counts.transitions()
-        q_ball, q_paddle, F = self._infer(p, o, boundary, self.counts.hit_mapping(), B_ball)
-        if self.cfg.learn:
-            before = None if boundary or self.q_ball is None else self.q_ball
-            self.counts.learn(np.eye(3)[o], q_ball, q_paddle, before, self.cfg.learning_rate)
+        q_ball, q_paddle, F = self._infer(p, boundary, B_ball)
+        if self.cfg.learn and self.q_ball is not None:
+            self.counts.learn(
+                np.eye(3)[o],
+                self.q_ball,
+                self.q_paddle,
+                q_ball_after=None if boundary else q_ball,
+                lr=self.cfg.learning_rate,
+            )
             B_ball = self.counts.transitions()
         G, q_pi = self._plan(q_ball, q_paddle, B_ball)
         self.q_ball, self.q_paddle, self.q_target = q_ball, q_paddle, q_pi
@@ -125,14 +132,16 @@ class InteroCore:
         return [(BELIEF_TOPIC, belief)]
 
     def _infer(
-        self, p: ProprioBelief, o: int, boundary: bool, A_intero: Array, B_ball: m.Transitions
+        self, p: ProprioBelief, boundary: bool, B_ball: m.Transitions
     ) -> tuple[Array, Array, float]:
-        """(q(s), q(p), F) from the step's outcomes under the prior B q(previous).
+        """(q(s), q(p), F) from the step's exact outcomes under the prior B q(previous).
 
-        The two factors (n ball states, np paddle bins) make a joint small enough for exact
-        Bayes, so no mean-field iteration is needed: q(s, p) ∝ D_s(s) O_ball(s) D_p(p)
-        O_paddle(p) A_intero[o, s, p] (a soft outcome O under A = I is its own likelihood,
-        SPM's ln(O . A)), its marginals kept, F = -ln of the normaliser (the evidence).
+        q(s) ∝ D_s(s) O_ball(s) and q(p) ∝ D_p(p) O_paddle(p) (a soft outcome O under A = I
+        is its own likelihood, SPM's ln(O . A)); F = -ln of the two normalisers (the
+        evidence). The interoceptive outcome of this tick is not among them: it tells of
+        the step just past (the ball met the paddle line during it), so it is learned
+        against the previous step's states (:meth:`.model.Counts.learn`), as the hit
+        mapping predicts it in planning: from the states at a step's start.
         """
         bins = self.bins
         o_ball = m.discretise(bins, p.mean[:4], p.cov[:4, :4])
@@ -144,13 +153,19 @@ class InteroCore:
             prior_ball = B_ball @ self.q_ball
         # The paddle went toward the targets as weighted last step.
         prior_paddle = np.einsum("ijk,j,k->i", self.B_paddle, self.q_paddle, self.q_target)
-        joint = np.outer(prior_ball * o_ball, prior_paddle * o_paddle) * A_intero[o]
-        total = float(joint.sum())
-        if not total > 0 or not math.isfinite(total):
-            # Outcomes the model calls impossible together: keep the priors.
-            return prior_ball, prior_paddle, math.inf
-        joint /= total
-        return joint.sum(axis=1), joint.sum(axis=0), -math.log(total)
+        F = 0.0
+        posteriors = []
+        for prior, outcome in ((prior_ball, o_ball), (prior_paddle, o_paddle)):
+            joint = prior * outcome
+            total = float(joint.sum())
+            if not total > 0 or not math.isfinite(total):
+                # An outcome the model calls impossible: keep the prior.
+                posteriors.append(prior / prior.sum())
+                F = math.inf
+                continue
+            posteriors.append(joint / total)
+            F -= math.log(total)
+        return posteriors[0], posteriors[1], F
 
     def _plan(self, q_ball: Array, q_paddle: Array, B_ball: m.Transitions) -> tuple[Array, Array]:
         """G per hold-target policy and q(pi) = softmax(-gamma G)."""

@@ -60,7 +60,8 @@ PADDLE_PRIOR_SD = 10.0
 @dataclass(frozen=True)
 class Bins:
     """The coarse grid in world metres: ball x and y bin edges, heading sectors, the
-    typical speed that places each heading's reduced prior, the paddle bins' centres."""
+    typical speed that places each heading's reduced prior, the paddle bins' centres
+    (evenly spaced from stop to stop; a bin's width is their spacing)."""
 
     x_edges: Array
     y_edges: Array
@@ -74,13 +75,14 @@ class Bins:
         face = world.PADDLE_HALF_THICKNESS + world.BALL_RADIUS
         x_lo, x_hi = physics.player_x + face, physics.opponent_x - face
         h, travel = world.BALL_HALF_Y, world.PADDLE_HALF_Y
-        paddle_edges = np.linspace(-travel, travel, intero.paddle_bins + 1)
         return cls(
             x_edges=np.linspace(x_lo, x_hi, intero.x_bins + 1),
             y_edges=np.linspace(-h, h, intero.y_bins + 1),
             headings=intero.headings,
             speed=0.5 * (physics.serve_speed_min + physics.serve_speed_max),
-            paddle_y=0.5 * (paddle_edges[:-1] + paddle_edges[1:]),
+            # The end bins sit at the travel's stops: a ball crossing by a wall is reached
+            # only from there (half a bin inside, the paddle would miss it by millimetres).
+            paddle_y=np.linspace(-travel, travel, intero.paddle_bins),
             dt=1.0 / intero.rate_hz,
         )
 
@@ -342,13 +344,20 @@ class Counts:
         return self.a / self.a.sum(axis=0, keepdims=True)
 
     def learn(
-        self, o: Array, q_ball: Array, q_paddle: Array, q_ball_before: Array | None, lr: float
+        self,
+        o: Array,
+        q_ball: Array,
+        q_paddle: Array,
+        q_ball_after: Array | None,
+        lr: float,
     ) -> None:
-        """a += lr o (x) q(s) (x) q(p); b += lr q(s_t) (x) q(s_t-1) when the step continued
-        the same rally (q_ball_before not None), over the beliefs' supports (LEARN_CUTOFF)."""
+        """One step learned from its start's beliefs q(s), q(p): a += lr o (x) q(s) (x) q(p),
+        o the outcome of the step (what happened during it); b += lr q(s') (x) q(s) when the
+        step continued the same rally (q_ball_after = q(s'), its end's belief; None: not),
+        over the beliefs' supports (LEARN_CUTOFF)."""
         self.a += lr * np.einsum("o,s,p->osp", o, q_ball, q_paddle)
-        if q_ball_before is not None:
-            (to, w_to), (frm, w_frm) = _support(q_ball), _support(q_ball_before)
+        if q_ball_after is not None:
+            (to, w_to), (frm, w_frm) = _support(q_ball_after), _support(q_ball)
             rows, cols = np.repeat(to, len(frm)), np.tile(frm, len(to))
             step = sparse.csc_matrix(
                 (lr * np.outer(w_to, w_frm).ravel(), (rows, cols)), shape=self.b.shape
