@@ -55,6 +55,13 @@ services:
       - ../.cache:/app/.cache:ro
     profiles: ["vision"]
 
+  intero:
+    <<: *service
+    # Level 4 (the paddle's target by expected free energy) over level 3; add it with
+    #   docker compose -f docker/compose.yaml --profile intero up
+    command: ["run", "intero", "--connect", "tcp/router:7447"]
+    profiles: ["intero"]
+
   baseline:
     <<: *service
     command: ["run", "baseline", "--connect", "tcp/router:7447"]

@@ -24,7 +24,7 @@ from shared.config import Config, load_config
 ROOT = Path(__file__).resolve().parent.parent
 DOCKER = ROOT / "docker"
 ROUTER_JSON5 = ROOT / "configs" / "zenoh" / "router.json5"
-NODE_SERVICES = ("physics", "camera", "proprio", "sensory", "baseline")
+NODE_SERVICES = ("physics", "camera", "proprio", "sensory", "intero", "baseline")
 # Services that command the player's paddle: only one of them may start by default.
 PLAYERS = ("proprio", "baseline")
 
@@ -105,7 +105,10 @@ def _compose_by_lines(text: str) -> dict:
 
 
 def test_compose_wires_every_service_to_the_router() -> None:
+    from aifpong.cli import known_services
+
     services = _compose()["services"]
+    assert sorted(NODE_SERVICES) == known_services()  # a new service needs its container
     assert set(services) == {"router", *NODE_SERVICES}
     router = services["router"]
     assert router["image"].startswith("eclipse/zenoh")
