@@ -18,8 +18,10 @@ and reproducible (DESIGN.md section 5). The scheduler mirrors the bus:
 ``aifpong sim`` plays an agent against the world for a number of serves and reports hits,
 misses and the score; the same seed gives the same result. The agent is a baseline
 (random, tracker, intercept) or ``aif``: the active inference levels named by ``--levels``
-(today level 3, ``proprio``, with the oracle as its vision), which also reports
-``ball_rmse_m``, level 3's believed ball position against the truth.
+(sensory, proprio, intero; by default those the vision needs), which also reports
+``ball_rmse_m`` (level 3's believed ball position against the truth) and, with the sensory
+level, ``gaze_on_ball_rate``. Every run reports the player's hits per rally (a learning
+curve: ``--plot-learning``); ``--compare`` plays every variant on the same serves.
 """
 
 from __future__ import annotations

@@ -23,6 +23,7 @@ def test_defaults_load_and_every_section_is_present() -> None:
         "vision",
         "proprio",
         "sensory",
+        "intero",
     }
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import msgpack
@@ -81,6 +82,19 @@ def sample_messages() -> list[m.Message]:
             block_hi=np.array([0.39, 0.19]),
             block_ratio=0.02,
         ),
+        m.InteroBelief(
+            t=4.0,
+            grid=np.array([2, 2, 4], dtype="<i4"),
+            q_ball=np.full(16, 1 / 16, np.float32),
+            q_paddle=np.array([0.7, 0.2, 0.1]),
+            q_target=np.array([0.1, 0.3, 0.6]),
+            y_star=0.25,
+            y_star_var=0.02,
+            G=np.array([3.0, 2.5, 2.0]),
+            q_pi=np.array([0.1, 0.3, 0.6]),
+            outcome="hit",
+            free_energy=1.5,
+        ),
         m.Stats(
             t=3.0,
             service="physics",
@@ -104,6 +118,18 @@ def test_round_trip(msg: m.Message) -> None:
             assert np.array_equal(got, value)
         else:
             assert got == value
+
+
+def test_level_four_beliefs_must_agree_with_their_grid_and_policies() -> None:
+    sample = next(x for x in sample_messages() if isinstance(x, m.InteroBelief))
+    for field, value, words in [
+        ("q_ball", np.full(15, 1 / 15, np.float32), "does not match grid"),
+        ("G", np.array([1.0, 2.0]), "lengths differ"),
+        ("outcome", "scored", "not one of"),
+    ]:
+        bad = dataclasses.replace(sample, **{field: value})
+        with pytest.raises(m.MessageError, match=words):
+            m.encode(bad)
 
 
 def test_every_schema_is_covered_by_the_samples() -> None:
