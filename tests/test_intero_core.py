@@ -182,3 +182,15 @@ def test_the_habit_keeps_the_last_policies_where_g_is_flat() -> None:
     assert dm.policy_posterior(flat, cfg.intero.gamma, core._habit()) == pytest.approx(
         core._habit()
     )
+
+
+def test_a_stale_level_three_belief_makes_no_step(with_level_four) -> None:
+    """Level 4 steps only on a belief newer than its last one: a level 3 that went quiet
+    teaches no standing ball and sends no target built on old news."""
+    core = InteroCore(load_config())
+    belief = next(b for b in with_level_four[1] if isinstance(b, ProprioBelief))
+    core.handle("proprio/belief", belief)
+    assert len(core.tick(belief.t)) == 1
+    b_before = core.counts.b.copy()
+    assert core.tick(belief.t + 0.2) == []
+    assert core.steps == 1 and (core.counts.b != b_before).nnz == 0

@@ -82,6 +82,7 @@ class InteroCore:
         self.q_paddle = np.full(npad, 1.0 / npad)
         self.q_target = np.full(npad, 1.0 / npad)
         self.proprio: ProprioBelief | None = None
+        self.belief_t = -math.inf  # sim time of the level 3 belief the last step used
         self.events: list[PhysicsEvent] = []
         self.steps = self.hits = self.misses = 0
 
@@ -93,8 +94,11 @@ class InteroCore:
 
     def tick(self, t: float) -> list[Output]:
         p = self.proprio
-        if p is None:
+        if p is None or p.t <= self.belief_t:
+            # Nothing new from level 3 (not yet, or it stopped): no step, nothing learned
+            # from a stale belief (it would teach that the ball stands still).
             return []
+        self.belief_t = p.t
         o, boundary = outcome_of(self.events)
         self.events = []
         self.hits += o == m.HIT
