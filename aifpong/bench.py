@@ -208,6 +208,20 @@ def run_bench(cfg: Config, quick: bool, config_args: list[str], progress: bool) 
     return {key: _round(value) for key, value in out.items()}
 
 
+def replay_seconds(core: Any, topic: str, schema: type, payloads: list[bytes]) -> float:
+    """Mean wall seconds per payload for a core fed recorded messages: decode, handle,
+    tick at the message's t, encode what it returns (a level's whole step)."""
+    from shared.messages import decode, encode
+
+    start = time.perf_counter()
+    for payload in payloads:
+        msg = decode(payload, schema)
+        core.handle(topic, msg)
+        for _topic, out in core.tick(msg.t):
+            encode(out)
+    return (time.perf_counter() - start) / len(payloads)
+
+
 def _section(module: str, function: str) -> Callable[..., dict[str, Any]]:
     """A bench section of its own module (imported late: pymdp and jax are heavy)."""
     return getattr(importlib.import_module(f"aifpong.{module}"), function)

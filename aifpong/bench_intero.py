@@ -9,13 +9,12 @@ figure is the median over rounds of the mean time per step.
 
 from __future__ import annotations
 
-import time
 from typing import Any
 
 import numpy as np
 
 from shared.config import Config
-from shared.messages import Message, ProprioBelief, decode, encode
+from shared.messages import Message, ProprioBelief, encode
 
 
 def record_beliefs(cfg: Config, seconds: float) -> list[bytes]:
@@ -39,16 +38,10 @@ def record_beliefs(cfg: Config, seconds: float) -> list[bytes]:
 
 def replay_ms(cfg: Config, payloads: list[bytes]) -> float:
     """Mean milliseconds per step for a fresh core: decode, handle, tick, encode."""
+    from aifpong.bench import replay_seconds
     from services.intero.core import PROPRIO_TOPIC, InteroCore
 
-    core = InteroCore(cfg)
-    start = time.perf_counter()
-    for payload in payloads:
-        belief = decode(payload, ProprioBelief)
-        core.handle(PROPRIO_TOPIC, belief)
-        for _topic, msg in core.tick(belief.t):
-            encode(msg)
-    return (time.perf_counter() - start) / len(payloads) * 1e3
+    return replay_seconds(InteroCore(cfg), PROPRIO_TOPIC, ProprioBelief, payloads) * 1e3
 
 
 def bench_intero(cfg: Config, quick: bool) -> dict[str, Any]:

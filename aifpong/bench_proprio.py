@@ -9,13 +9,12 @@ median over rounds of the mean time per state.
 
 from __future__ import annotations
 
-import time
 from typing import Any
 
 import numpy as np
 
 from shared.config import Config
-from shared.messages import Message, PhysicsState, decode, encode
+from shared.messages import Message, PhysicsState, encode
 
 
 def record_states(cfg: Config, seconds: float) -> list[bytes]:
@@ -36,16 +35,10 @@ def record_states(cfg: Config, seconds: float) -> list[bytes]:
 
 def replay_us(cfg: Config, payloads: list[bytes]) -> float:
     """Mean microseconds per state for a fresh core: decode, handle, tick, encode."""
+    from aifpong.bench import replay_seconds
     from services.proprio.core import STATE_TOPIC, ProprioCore
 
-    core = ProprioCore(cfg)
-    start = time.perf_counter()
-    for payload in payloads:
-        state = decode(payload, PhysicsState)
-        core.handle(STATE_TOPIC, state)
-        for _topic, msg in core.tick(state.t):
-            encode(msg)
-    return (time.perf_counter() - start) / len(payloads) * 1e6
+    return replay_seconds(ProprioCore(cfg), STATE_TOPIC, PhysicsState, payloads) * 1e6
 
 
 def bench_proprio(cfg: Config, quick: bool) -> dict[str, Any]:

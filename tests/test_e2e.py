@@ -254,6 +254,30 @@ def test_level_three_plays_over_the_router(cfg: Config, router: str, children: C
     assert len(errors) > 0.8 * len(beliefs) and np.median(errors) < 0.01
 
 
+def play_with_vision(
+    cfg: Config,
+    router: str,
+    children: Children,
+    model: Any,
+    tmp_path: Path,
+    names: tuple[str, ...],
+    topics: tuple[str, ...],
+) -> tuple[dict[str, list], float]:
+    """Start ``names`` as subprocesses with fovea evidence, the sensory node reading
+    ``model`` from a file; once all are alive, what ``topics`` carried over MEASURE_S,
+    decoded (every payload must decode), and the seconds it took."""
+    model_file = model.save(tmp_path / "vision.npz")
+    extra = ["--set", f"vision.model_path='{model_file}'", "--set", "proprio.evidence='fovea'"]
+    procs = [children.start(*GAME, *extra, "run", name, "--connect", router) for name in names]
+    with own_bus(cfg, router) as bus:
+        taps = {t: bus.tap(t) for t in topics}
+        wait_alive(bus, names, procs)
+        got, elapsed = record(taps)
+    decoded = {topic: [_decode(item[1]) for item in items] for topic, items in got.items()}
+    assert all(m is not None for msgs in decoded.values() for m in msgs)
+    return decoded, elapsed
+
+
 def test_levels_one_to_three_run_over_the_router(
     cfg: Config, router: str, children: Children, small_vision_model, tmp_path: Path
 ) -> None:
@@ -262,17 +286,11 @@ def test_levels_one_to_three_run_over_the_router(
     at 250 Hz, the camera follows its acuity, level 3 hears from it, and the gaze follows
     the ball: over half the fixations in play find it, and level 3's believed ball lies
     within 0.1 m of the true one (median over its beliefs in play, matched by sim time)."""
-    model_file = small_vision_model[0].save(tmp_path / "vision.npz")
-    extra = ["--set", f"vision.model_path='{model_file}'", "--set", "proprio.evidence='fovea'"]
     names = ("physics", "camera", "sensory", "proprio")
-    procs = [children.start(*GAME, *extra, "run", name, "--connect", router) for name in names]
     topics = ("sensory/belief", "camera/cmd/eye", "camera/fovea", "proprio/belief", "physics/state")
-    with own_bus(cfg, router) as bus:
-        taps = {t: bus.tap(t) for t in topics}
-        wait_alive(bus, names, procs)
-        got, elapsed = record(taps)
-    decoded = {topic: [_decode(item[1]) for item in items] for topic, items in got.items()}
-    assert all(m is not None for msgs in decoded.values() for m in msgs)
+    decoded, elapsed = play_with_vision(
+        cfg, router, children, small_vision_model[0], tmp_path, names, topics
+    )
     assert len(decoded["sensory/belief"]) / elapsed > 0.8 * cfg.sensory.mdp_rate_hz
     assert len(decoded["camera/cmd/eye"]) / elapsed > 0.8 * cfg.sensory.rate_hz
     chosen = {b.acuity for b in decoded["sensory/belief"]}
@@ -301,17 +319,11 @@ def test_the_whole_hierarchy_plays_over_the_router(
     """All five services as subprocesses (physics, camera, sensory, proprio with fovea
     evidence, intero): level 4 speaks at its rate, level 3 steers by its target, and the
     player returns the ball."""
-    model_file = small_vision_model[0].save(tmp_path / "vision.npz")
-    extra = ["--set", f"vision.model_path='{model_file}'", "--set", "proprio.evidence='fovea'"]
     names = ("physics", "camera", "sensory", "proprio", "intero")
-    procs = [children.start(*GAME, *extra, "run", name, "--connect", router) for name in names]
     topics = ("intero/belief", "proprio/belief", "physics/event")
-    with own_bus(cfg, router) as bus:
-        taps = {t: bus.tap(t) for t in topics}
-        wait_alive(bus, names, procs)
-        got, elapsed = record(taps)
-    decoded = {topic: [_decode(item[1]) for item in items] for topic, items in got.items()}
-    assert all(m is not None for msgs in decoded.values() for m in msgs)
+    decoded, elapsed = play_with_vision(
+        cfg, router, children, small_vision_model[0], tmp_path, names, topics
+    )
     assert len(decoded["intero/belief"]) / elapsed > 0.8 * cfg.intero.rate_hz
     steered = [b.target_source == "intero" for b in decoded["proprio/belief"]]
     assert len(steered) > 0.8 * cfg.proprio.rate_hz * elapsed and np.mean(steered) > 0.9
