@@ -142,6 +142,26 @@ def test_hit_mapping_from_the_rules(cfg) -> None:
     assert A[m.HIT, s, near] > A[m.MISS, s, near] and A[m.MISS, s, far] > 10 * A[m.HIT, s, far]
 
 
+def test_the_hit_mapping_is_tied_across_the_sectors_of_a_cell(cfg) -> None:
+    """States that differ only in their heading's sector (same x- and y-bin, same sign of
+    vx) share one Dirichlet: they see the same A, the rules' mean over them; a contact
+    learned from one state teaches its whole cell and nothing else."""
+    bins = m.Bins.of(cfg.physics, cfg.intero)
+    counts = m.Counts.initial(bins, cfg.physics, cfg.intero)
+    A, rules = counts.hit_mapping(), m.hit_likelihood(bins)
+    cells = bins.hit_cell(np.arange(bins.n_states))
+    assert cells.max() + 1 == bins.n_hit_cells == 2 * bins.nx * bins.ny
+    s = int(bins.state_of(bins.x_edges[0] + 0.05, 0.1, -1.6, 0.3))
+    mates = np.flatnonzero(cells == cells[s])
+    assert len(mates) == bins.headings // 2
+    assert np.allclose(A[:, mates], A[:, [s]])
+    assert np.allclose(A[:, s], rules[:, mates].mean(axis=1))
+    before = counts.a.copy()
+    counts.learn(np.eye(3)[m.MISS], np.eye(bins.n_states)[s], np.eye(bins.n_paddle)[2], None, 1)
+    changed = np.argwhere(counts.a != before)
+    assert changed.tolist() == [[m.MISS, cells[s], 2]]
+
+
 def plan_for(cfg, ball: np.ndarray) -> tuple[m.Bins, np.ndarray]:
     """q(target) for a sharp ball belief, the paddle at the centre, the rules' counts."""
     bins = m.Bins.of(cfg.physics, cfg.intero)

@@ -18,17 +18,21 @@ Every 1 / rate_hz of sim time (one step of the model in :mod:`.model`):
    y* = sum_u q(u) y_u, the Bayesian model average of the target bins, with its variance;
 5. publishes ``intero/belief``: level 3 fuses y* with its own tracking by precision while
    it is fresh, so a level 4 sure of its bin steers and an undecided one does not.
+
+The counts start from intero.load_counts when set and are written to intero.save_counts
+when the run ends (:meth:`InteroCore.close`).
 """
 
 from __future__ import annotations
 
 import math
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from shared.aif import discrete as dm
-from shared.config import Config
+from shared.config import Config, repo_path
 from shared.messages import InteroBelief, Message, PhysicsEvent, ProprioBelief
 from shared.service import Output, Subscription
 
@@ -73,7 +77,7 @@ class InteroCore:
             PROPRIO_TOPIC: Subscription(ProprioBelief, latest=True),
             EVENT_TOPIC: Subscription(PhysicsEvent, latest=False),
         }
-        self.counts = counts if counts is not None else m.Counts.initial(self.bins, cfg.physics, i)
+        self.counts = counts if counts is not None else initial_counts(cfg, self.bins)
         self.B_paddle = m.paddle_transitions(self.bins, cfg.physics.paddle_speed)
         self.C = m.preferences(i.hit_nats, i.miss_nats)
         self.policies = dm.Policies(m.hold_policies(self.bins.n_paddle, i.horizon))
@@ -181,7 +185,7 @@ class InteroCore:
             [q_ball, q_paddle],
             self.policies,
             A_factor_list=[[0, 1]],
-            a=[self.counts.a] if self.cfg.novelty else None,
+            a=[self.counts.state_counts()] if self.cfg.novelty else None,
         )
         return G, dm.policy_posterior(G, self.cfg.gamma, self._habit())
 
@@ -195,3 +199,20 @@ class InteroCore:
 
     def extra_stats(self) -> dict[str, Any]:
         return {"steps": self.steps, "hits": self.hits, "misses": self.misses}
+
+    def close(self) -> Path | None:
+        """The run is over: write the counts to intero.save_counts (if set); its path."""
+        if not self.cfg.save_counts:
+            return None
+        path = repo_path(self.cfg.save_counts)
+        self.counts.save(path)
+        return path
+
+
+def initial_counts(cfg: Config, bins: m.Bins) -> m.Counts:
+    """The counts to start from: intero.load_counts when set (ValueError naming the file
+    when it is missing, unreadable or from another grid), else the rules' prior (flat when
+    naive)."""
+    if cfg.intero.load_counts:
+        return m.Counts.load(repo_path(cfg.intero.load_counts), bins)
+    return m.Counts.initial(bins, cfg.physics, cfg.intero)

@@ -19,10 +19,15 @@ Outcomes:
   becomes a soft outcome by Bayesian model reduction against each state's reduced prior
   (:func:`discretise`);
 - o_paddle, the paddle's bin, A = I, from level 3's paddle belief likewise;
-- o_intero in {nothing, hit, miss} (from the world's events), A[o, s, p] = E[Dir(a)]: the
-  rules' prior says a ball in the first x-bin heading to the player meets the paddle line
-  within the step with probability |vx| dt / wx, and is hit when the paddle in bin p
-  covers it (the fraction of the ball's y-bin within reach of the bin's centre).
+- o_intero in {nothing, hit, miss} (from the world's events), A[o, s, p] = E[Dir(a)] with
+  one Dirichlet per hit cell c(s) = (ix, iy, whether the ball comes toward the player) and
+  paddle bin: states that differ only in the sector of their heading share it (parameter
+  tying: what a paddle in bin p does to a ball arriving in y-bin iy hardly depends on the
+  angle it arrives at, and 2 nx ny cells are learned from a few hundred contacts, nx ny
+  nh of them would not be). The rules' prior: a ball in the first x-bin heading to the
+  player meets the paddle line within the step with probability |vx| dt / wx (averaged
+  over the cell's sectors), and is hit when the paddle in bin p covers it (the fraction of
+  the ball's y-bin within reach of the bin's centre).
 
 Preferences C over o_intero: ln C(hit) = hit_nats, ln C(miss) = -miss_nats (normalised).
 Policies hold one target bin for the horizon (np of them, not np ** horizon). o_ball and
@@ -34,8 +39,10 @@ is unpredictable), so G is taken over o_intero alone.
 from __future__ import annotations
 
 import math
+import os
 import zipfile
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 from scipy import sparse
@@ -105,6 +112,17 @@ class Bins:
     @property
     def paddle_width(self) -> float:
         return float(self.paddle_y[1] - self.paddle_y[0]) if self.n_paddle > 1 else 1.0
+
+    @property
+    def n_hit_cells(self) -> int:
+        return self.nx * self.ny * 2
+
+    def hit_cell(self, s: Array) -> Array:
+        """c(s) = 2 (ix ny + iy) + [vx < 0]: the cell of the tied hit mapping holding each
+        state (the sector's centre decides the sign of vx; none straddles vx = 0)."""
+        ix, iy, ih = self.unravel(s)
+        toward = np.cos(self.heading_angles()[ih]) < 0
+        return 2 * (np.asarray(ix) * self.ny + np.asarray(iy)) + toward
 
     def heading_angles(self) -> Array:
         """Centre angle (rad) of each sector: (k + 1/2) 2 pi / nh."""
@@ -229,7 +247,8 @@ def paddle_transitions(bins: Bins, paddle_speed: float) -> Array:
 
 
 def hit_likelihood(bins: Bins) -> Array:
-    """A_intero (3, n, np) from the rules: see the module docstring."""
+    """The rules' p(o_intero | s, p) per state (3, n, np), before tying: see the module
+    docstring."""
     n, npad = bins.n_states, bins.n_paddle
     ix, iy, ih = bins.unravel(np.arange(n))
     vx = bins.speed * np.cos(bins.heading_angles()[ih])
@@ -245,6 +264,15 @@ def hit_likelihood(bins: Bins) -> Array:
     A[NOTHING] = 1.0 - meets[:, None]
     A = (1.0 - 3 * OUTCOME_FLOOR) * A + OUTCOME_FLOOR
     return A / A.sum(axis=0, keepdims=True)
+
+
+def tie(bins: Bins, per_state: Array) -> Array:
+    """(3, n, np) per state -> (3, cells, np): each hit cell's mean over its states."""
+    cells = bins.hit_cell(np.arange(bins.n_states))
+    total = np.zeros((per_state.shape[0], bins.n_hit_cells, per_state.shape[2]))
+    np.add.at(total, (slice(None), cells), per_state)
+    size = np.bincount(cells, minlength=bins.n_hit_cells)
+    return total / size[None, :, None]
 
 
 def preferences(hit_nats: float, miss_nats: float) -> Array:
@@ -302,15 +330,16 @@ def _support(q: Array) -> tuple[Array, Array]:
 
 @dataclass
 class Counts:
-    """The Dirichlet counts level 4 learns: a (3, n, np) of the hit mapping; the ball's
-    transitions as sparse counts b (n, n; column s: where a ball in s went) with a flat
-    pseudo-count on every entry; and the grid they belong to (a saved file from another
-    grid is refused)."""
+    """The Dirichlet counts level 4 learns: a (3, cells, np) of the tied hit mapping (one
+    per hit cell and paddle bin: :meth:`Bins.hit_cell`); the ball's transitions as sparse
+    counts b (n, n; column s: where a ball in s went) with a flat pseudo-count on every
+    entry; and the grid they belong to (a saved file from another grid is refused)."""
 
     a: Array
     b: sparse.csc_matrix
     flat: float
     shape: tuple[int, int, int, int]  # (nx, ny, headings, paddle bins)
+    cells: Array  # c(s) of every state
 
     @classmethod
     def initial(cls, bins: Bins, physics: PhysicsConfig, intero: InteroConfig) -> Counts:
@@ -319,29 +348,37 @@ class Counts:
         (everything is then learned from play)."""
         n, npad = bins.n_states, bins.n_paddle
         shape = (bins.nx, bins.ny, bins.headings, npad)
+        cells = bins.hit_cell(np.arange(n))
         if intero.naive:
             return cls(
-                a=np.full((3, n, npad), 1.0 / 3),
+                a=np.full((3, bins.n_hit_cells, npad), 1.0 / 3),
                 b=sparse.csc_matrix((n, n)),
                 flat=1.0 / n,
                 shape=shape,
+                cells=cells,
             )
         B = rules_transitions(bins, physics, intero.rule_samples, intero.seed)
         k = intero.prior_counts
         return cls(
-            a=k * hit_likelihood(bins),
+            a=k * tie(bins, hit_likelihood(bins)),
             b=sparse.csc_matrix(k * (1.0 - OUTCOME_FLOOR) * B),
             flat=k * OUTCOME_FLOOR / n,
             shape=shape,
+            cells=cells,
         )
 
     def transitions(self) -> Transitions:
         """B_s = E[Dir(b)]."""
         return Transitions(self.b, self.flat)
 
+    def state_counts(self) -> Array:
+        """a as seen by each state (3, n, np): its cell's counts (what novelty weighs)."""
+        return self.a[:, self.cells, :]
+
     def hit_mapping(self) -> Array:
-        """A_intero = E[Dir(a)]: normalised over outcomes."""
-        return self.a / self.a.sum(axis=0, keepdims=True)
+        """A_intero[o, s, p] = E[Dir(a)] of s's cell: normalised over outcomes."""
+        a = self.state_counts()
+        return a / a.sum(axis=0, keepdims=True)
 
     def learn(
         self,
@@ -351,11 +388,13 @@ class Counts:
         q_ball_after: Array | None,
         lr: float,
     ) -> None:
-        """One step learned from its start's beliefs q(s), q(p): a += lr o (x) q(s) (x) q(p),
-        o the outcome of the step (what happened during it); b += lr q(s') (x) q(s) when the
-        step continued the same rally (q_ball_after = q(s'), its end's belief; None: not),
-        over the beliefs' supports (LEARN_CUTOFF)."""
-        self.a += lr * np.einsum("o,s,p->osp", o, q_ball, q_paddle)
+        """One step learned from its start's beliefs q(s), q(p): a[:, c] += lr o (x) q(c)
+        (x) q(p) with q(c) = sum_{s in c} q(s), o the outcome of the step (what happened
+        during it); b += lr q(s') (x) q(s) when the step continued the same rally
+        (q_ball_after = q(s'), its end's belief; None: not), over the beliefs' supports
+        (LEARN_CUTOFF)."""
+        q_cell = np.bincount(self.cells, weights=q_ball, minlength=self.a.shape[1])
+        self.a += lr * np.einsum("o,c,p->ocp", o, q_cell, q_paddle)
         if q_ball_after is not None:
             (to, w_to), (frm, w_frm) = _support(q_ball_after), _support(q_ball)
             rows, cols = np.repeat(to, len(frm)), np.tile(frm, len(to))
@@ -364,24 +403,35 @@ class Counts:
             )
             self.b = self.b + step
 
-    def save(self, path: str) -> None:
+    def save(self, path: str | os.PathLike) -> None:
+        """Write the counts to ``path`` (npz) whole or not at all: into a temporary file
+        beside it, then renamed over it (a run stopped mid-write leaves the old file)."""
+        path = Path(path)
         b = self.b.tocoo()
-        np.savez_compressed(
-            path,
-            a=self.a,
-            b_data=b.data,
-            b_row=b.row,
-            b_col=b.col,
-            flat=np.array(self.flat),
-            shape=np.array(self.shape),
-        )
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+        try:
+            with open(tmp, "wb") as f:
+                np.savez_compressed(
+                    f,
+                    a=self.a,
+                    b_data=b.data,
+                    b_row=b.row,
+                    b_col=b.col,
+                    flat=np.array(self.flat),
+                    shape=np.array(self.shape),
+                )
+            os.replace(tmp, path)
+        finally:
+            tmp.unlink(missing_ok=True)
 
     @classmethod
-    def load(cls, path: str, bins: Bins) -> Counts:
+    def load(cls, path: str | os.PathLike, bins: Bins) -> Counts:
         """Counts saved by :meth:`save`; refused (ValueError naming the file) when they are
         unreadable, negative, not finite, or belong to another grid."""
         want = (bins.nx, bins.ny, bins.headings, bins.n_paddle)
         n = bins.n_states
+        if not Path(path).is_file():
+            raise ValueError(f"{path}: no such counts file")
         try:
             with np.load(path) as f:
                 a, flat = f["a"].astype(float), float(f["flat"])
@@ -389,7 +439,7 @@ class Counts:
                 data, row, col = f["b_data"], f["b_row"], f["b_col"]
         except (OSError, KeyError, ValueError, zipfile.BadZipFile) as exc:
             raise ValueError(f"{path}: not a level 4 counts file ({exc})") from None
-        if shape != want or a.shape != (3, n, want[3]):
+        if shape != want or a.shape != (3, bins.n_hit_cells, want[3]):
             raise ValueError(f"{path}: counts for grid {shape}, this config has {want}")
         bad_index = len(row) and (row.min() < 0 or col.min() < 0 or max(row.max(), col.max()) >= n)
         if bad_index or not (np.isfinite(a).all() and np.isfinite(data).all()):
@@ -397,4 +447,4 @@ class Counts:
         if a.min() <= 0 or (len(data) and data.min() < 0) or not flat >= 0:
             raise ValueError(f"{path}: counts must be positive")
         b = sparse.csc_matrix((data.astype(float), (row, col)), shape=(n, n))
-        return cls(a=a, b=b, flat=flat, shape=shape)
+        return cls(a=a, b=b, flat=flat, shape=shape, cells=bins.hit_cell(np.arange(n)))
