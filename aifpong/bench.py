@@ -12,18 +12,25 @@
   router with physics and baseline as subprocesses, matched by the sim-time stamp t the
   command carries back; measured by the physics node (wall time from the state's put to the
   command's arrival).
+- the level sections' figures (their own modules: ``bench_vision``, ``bench_discrete``,
+  ``bench_continuous``, ``bench_proprio``, ``bench_sensory``, ``bench_intero``) and
+  ``latency_<hop>_ms_p50/p99`` along the whole hierarchy in real time
+  (``bench_hierarchy``: physics state -> camera -> sensory -> proprio -> the command in
+  force, and level 4's loop).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import dataclasses
 import importlib
 import json
 import os
 import subprocess
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
 import numpy as np
@@ -123,26 +130,41 @@ def bench_camera(cfg: Config, frames: int, samples: int) -> dict[str, float]:
     return {"render_ms": render_ms, "wavedec_ms": wavedec_ms, "fovea_sample_us": fovea_us}
 
 
-def bench_bus_loop(cfg: Config, seconds: float, config_args: list[str]) -> dict[str, Any]:
-    """Loop latency physics -> baseline -> physics over a real router (subprocesses)."""
+@contextlib.contextmanager
+def running_services(cfg: Config, names: Sequence[str], config_args: list[str]) -> Iterator[Any]:
+    """A router in this process and ``names`` as ``aifpong run`` subprocesses connected to
+    it; yields this process's Bus on it. Everything is stopped at the end."""
     from shared.bus import Bus, open_router, open_session
-    from shared.messages import Stats
-    from shared.service import Subscription
 
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
     router = open_router(cfg.bus, listen=[endpoint])
     session = open_session(cfg.bus, connect=[endpoint])
     bus = Bus(session, cfg.bus.prefix, "bench")
-    stats_inbox = bus.subscribe("physics/stats", Subscription(Stats, latest=True))
     procs = [
         subprocess.Popen(
             [sys.executable, "-m", "aifpong.cli", *config_args, "run", name, "--connect", endpoint],
             stdout=subprocess.DEVNULL,
             start_new_session=True,
         )
-        for name in ("physics", "baseline")
+        for name in names
     ]
     try:
+        yield bus
+    finally:
+        for proc in procs:
+            _stop(proc)
+        bus.close()
+        session.close()
+        router.close()
+
+
+def bench_bus_loop(cfg: Config, seconds: float, config_args: list[str]) -> dict[str, Any]:
+    """Loop latency physics -> baseline -> physics over a real router (subprocesses)."""
+    from shared.messages import Stats
+    from shared.service import Subscription
+
+    with running_services(cfg, ("physics", "baseline"), config_args) as bus:
+        stats_inbox = bus.subscribe("physics/stats", Subscription(Stats, latest=True))
         time.sleep(seconds)
         last: Stats | None = None
         deadline = time.monotonic() + 3 * cfg.bus.stats_period_s + 2
@@ -152,19 +174,13 @@ def bench_bus_loop(cfg: Config, seconds: float, config_args: list[str]) -> dict[
                 last = got[-1][0]
                 break
             time.sleep(0.05)
-        if last is None:
-            raise RuntimeError("no physics/stats arrived: did the physics service start?")
-        return {
-            "bus_loop_latency_ms_p50": last.extra.get("loop_latency_ms_p50"),
-            "bus_loop_latency_ms_p99": last.extra.get("loop_latency_ms_p99"),
-            "bus_physics_rate_hz": last.rate_hz,
-        }
-    finally:
-        for proc in procs:
-            _stop(proc)
-        bus.close()
-        session.close()
-        router.close()
+    if last is None:
+        raise RuntimeError("no physics/stats arrived: did the physics service start?")
+    return {
+        "bus_loop_latency_ms_p50": last.extra.get("loop_latency_ms_p50"),
+        "bus_loop_latency_ms_p99": last.extra.get("loop_latency_ms_p99"),
+        "bus_physics_rate_hz": last.rate_hz,
+    }
 
 
 def _stop(proc: subprocess.Popen) -> None:
@@ -198,6 +214,10 @@ def run_bench(cfg: Config, quick: bool, config_args: list[str], progress: bool) 
         ("level 3 (proprio)", lambda: _section("bench_proprio", "bench_proprio")(cfg, quick)),
         ("levels 1+2 (sensory)", lambda: _section("bench_sensory", "bench_sensory")(cfg, quick)),
         ("level 4 (intero)", lambda: _section("bench_intero", "bench_intero")(cfg, quick)),
+        (
+            "the hierarchy in real time (latency)",
+            lambda: _section("bench_hierarchy", "bench_hierarchy")(cfg, quick, config_args),
+        ),
     ]
     out: dict[str, Any] = {}
     for label, fn in sections:
@@ -206,6 +226,12 @@ def run_bench(cfg: Config, quick: bool, config_args: list[str], progress: bool) 
         out.update(fn())
     out["physics_vs_raw"] = out["physics_steps_per_s"] / out["raw_mujoco_steps_per_s"]
     return {key: _round(value) for key, value in out.items()}
+
+
+def oracle_evidence(cfg: Config) -> Config:
+    """cfg with level 3 on the true ball (proprio.evidence = oracle): the level benches
+    record real play without the camera and level 2."""
+    return dataclasses.replace(cfg, proprio=dataclasses.replace(cfg.proprio, evidence="oracle"))
 
 
 def replay_seconds(core: Any, topic: str, schema: type, payloads: list[bytes]) -> float:

@@ -45,6 +45,9 @@ def replay_ms(cfg: Config, payloads: list[bytes]) -> float:
 
 
 def bench_intero(cfg: Config, quick: bool) -> dict[str, Any]:
+    from aifpong.bench import oracle_evidence
+
+    cfg = oracle_evidence(cfg)
     payloads = record_beliefs(cfg, 4.0 if quick else 20.0)
     rounds = [replay_ms(cfg, payloads) for _ in range(2 if quick else 5)]
     return {"intero_step_ms": float(np.median(rounds))}

@@ -42,6 +42,9 @@ def replay_us(cfg: Config, payloads: list[bytes]) -> float:
 
 
 def bench_proprio(cfg: Config, quick: bool) -> dict[str, Any]:
+    from aifpong.bench import oracle_evidence
+
+    cfg = oracle_evidence(cfg)
     payloads = record_states(cfg, 2.0 if quick else 10.0)
     rounds = [replay_us(cfg, payloads) for _ in range(2 if quick else 5)]
     return {"proprio_step_us": float(np.median(rounds))}
