@@ -18,7 +18,7 @@ and reproducible (DESIGN.md section 5). The scheduler mirrors the bus:
 ``aifpong sim`` plays an agent against the world for a number of serves and reports hits,
 misses and the score; the same seed gives the same result. The agent is a baseline
 (random, tracker, intercept) or ``aif``: the active inference levels named by ``--levels``
-(sensory, proprio, intero; by default those the vision needs), which also reports
+(sensory, proprio, intero; by default the whole hierarchy from vision), which also reports
 ``ball_rmse_m`` (level 3's believed ball position against the truth) and, with the sensory
 level, ``gaze_on_ball_rate``. Every run reports the player's hits per rally (a learning
 curve: ``--plot-learning``); ``--compare`` plays every variant on the same serves.
@@ -210,10 +210,11 @@ def with_seed(cfg: Config, seed: int) -> Config:
 
 
 def parse_levels(text: str | None, evidence: str = "oracle") -> tuple[str, ...]:
-    """``sensory,proprio`` -> the named levels in bottom-up order. None: every level the
-    evidence needs (oracle: proprio; fovea: sensory and proprio)."""
+    """``sensory,proprio`` -> the named levels in bottom-up order. None: the whole
+    hierarchy the evidence allows (fovea: every level; oracle: proprio and intero, the
+    sensory level having nothing to do)."""
     if text is None:
-        return ("sensory", "proprio") if evidence == "fovea" else ("proprio",)
+        return LEVELS if evidence == "fovea" else ("proprio", "intero")
     names = [n.strip() for n in text.split(",") if n.strip()]
     unknown = [n for n in names if n not in LEVELS]
     if unknown or not names:
@@ -365,10 +366,12 @@ def simulate(
     serves: int,
     seed: int,
     progress: bool = False,
-    levels: Sequence[str] = ("proprio",),
+    levels: Sequence[str] | None = None,
     vision_model: Any = None,
 ) -> dict[str, Any]:
-    """Play ``serves`` complete rallies of an agent against the world.
+    """Play ``serves`` complete rallies of an agent against the world (``aif``: the
+    ``levels`` given, checked against proprio.evidence by :func:`parse_levels`; None: the
+    whole hierarchy that evidence allows).
 
     Returns hits (player returns), misses (balls past the player's goal line), hit_rate =
     hits / (hits + misses) (None without either), the score, mean player hits per rally,
@@ -381,6 +384,7 @@ def simulate(
     if serves < 1:
         raise ValueError("serves must be at least 1")
     cfg = with_seed(cfg, seed)
+    levels = parse_levels(None if levels is None else ",".join(levels), cfg.proprio.evidence)
     physics = PhysicsCore(cfg)
     players = agent_cores(cfg, agent, levels, vision_model)
     ball_error, gaze, rallies = BallError(), GazeTap(), RallyTap()
@@ -394,6 +398,10 @@ def simulate(
             sched.step()
             advance(physics.rallies_done)
     wall = time.perf_counter() - start
+    for core in players:
+        close = getattr(core, "close", None)  # a level that keeps what it learned
+        if close is not None:
+            close()
     result = _summary(physics, agent, seed, serves, wall, sched)
     first, last = rallies.window_means()
     result.update(
@@ -486,7 +494,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=None,
         metavar="LIST",
         help="comma-separated levels for --agent aif, of "
-        f"{','.join(LEVELS)} (default: those the vision needs)",
+        f"{','.join(LEVELS)} (default: the whole hierarchy; with --vision oracle, proprio,intero)",
     )
     parser.add_argument(
         "--vision",
@@ -499,7 +507,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--naive",
         action="store_true",
-        help="level 4 starts from flat Dirichlet counts (intero.naive) and learns from play",
+        help="learn the game from scratch: level 4 starts from flat Dirichlet counts "
+        "(intero.naive) and steers level 3 alone (proprio.fuse_tracking=false)",
+    )
+    parser.add_argument(
+        "--load-counts",
+        metavar="FILE.npz",
+        default=None,
+        help="level 4 starts from these learned counts (intero.load_counts)",
+    )
+    parser.add_argument(
+        "--save-counts",
+        metavar="FILE.npz",
+        default=None,
+        help="write level 4's learned counts here at the end (intero.save_counts)",
     )
     parser.add_argument(
         "--plot-learning",
@@ -559,12 +580,22 @@ def run_variant(cfg: Config, name: str, serves: int, seed: int) -> dict[str, Any
     """One --compare variant's simulate() result (a top-level function: worker processes
     run it)."""
     agent, evidence, levels, naive = VARIANTS[name]
-    cfg = dataclasses.replace(
-        cfg,
-        proprio=dataclasses.replace(cfg.proprio, evidence=evidence),
-        intero=dataclasses.replace(cfg.intero, naive=naive),
-    )
+    cfg = dataclasses.replace(cfg, proprio=dataclasses.replace(cfg.proprio, evidence=evidence))
+    if naive:
+        cfg = naive_agent(cfg)
     return simulate(cfg, agent, serves, seed, levels=levels or ("proprio",))
+
+
+def naive_agent(cfg: Config) -> Config:
+    """cfg for an agent that learns the game from scratch (``--naive``): level 4's counts
+    start flat (intero.naive) and level 3 steers by level 4 alone while it speaks
+    (proprio.fuse_tracking off: no tracking reflex to lean on, so what it plays is what
+    it has learned)."""
+    return dataclasses.replace(
+        cfg,
+        intero=dataclasses.replace(cfg.intero, naive=True),
+        proprio=dataclasses.replace(cfg.proprio, fuse_tracking=False),
+    )
 
 
 def compare(cfg: Config, serves: int, seed: int, jobs: int, progress: bool) -> dict[str, Any]:
@@ -627,10 +658,13 @@ def run(args: argparse.Namespace) -> int:
                 cfg, proprio=dataclasses.replace(cfg.proprio, evidence=args.vision)
             )
         levels = parse_levels(args.levels, cfg.proprio.evidence)
+        cfg = _with_counts_files(cfg, args, levels)
         if args.naive:
             if "intero" not in levels:
                 raise ConfigError("--naive is level 4's: add intero to --levels")
-            cfg = dataclasses.replace(cfg, intero=dataclasses.replace(cfg.intero, naive=True))
+            if cfg.intero.load_counts:
+                raise ConfigError("--naive starts from flat counts: drop --load-counts")
+            cfg = naive_agent(cfg)
         plot = _plot_path(args.plot_learning)
     except ConfigError as exc:
         print(f"aifpong sim: {exc}", file=sys.stderr)
@@ -647,6 +681,28 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _with_counts_files(cfg: Config, args: argparse.Namespace, levels: Sequence[str]) -> Config:
+    """cfg with --load-counts / --save-counts as intero.load_counts / save_counts; a file
+    to load is checked now (ConfigError naming it: missing, unreadable, another grid)."""
+    changes = {
+        key: value
+        for key, value in (("load_counts", args.load_counts), ("save_counts", args.save_counts))
+        if value is not None
+    }
+    if changes and "intero" not in levels:
+        raise ConfigError("--load-counts and --save-counts are level 4's: add intero to --levels")
+    cfg = dataclasses.replace(cfg, intero=dataclasses.replace(cfg.intero, **changes))
+    if cfg.intero.load_counts and "intero" in levels:
+        from services.intero.core import initial_counts
+        from services.intero.model import Bins
+
+        try:
+            initial_counts(cfg, Bins.of(cfg.physics, cfg.intero))
+        except ValueError as exc:
+            raise ConfigError(f"intero.load_counts: {exc}") from None
+    return cfg
+
+
 def _run_compare(args: argparse.Namespace) -> int:
     """`aifpong sim --compare`: every variant on the same serves; one table or JSON."""
     try:
@@ -660,6 +716,8 @@ def _run_compare(args: argparse.Namespace) -> int:
                 ("--vision", args.vision),
                 ("--naive", args.naive or None),
                 ("--plot-learning", args.plot_learning),
+                ("--load-counts", args.load_counts),
+                ("--save-counts", args.save_counts),
             )
             if value is not None
         ]

@@ -1,14 +1,13 @@
 # aif-pong in containers: a zenohd router and one container per service.
 #   docker compose -f docker/compose.yaml up --build
 # Watch from the host:  aifpong monitor --connect tcp/127.0.0.1:7447
-# The player is the active inference agent (proprio, by default with the oracle as its
-# vision); a baseline plays instead with:
-#   docker compose -f docker/compose.yaml --profile baseline up
-# (then stop proprio: only one agent may command the paddle). The full vision loop, levels
-# 1+2 (where to look, how the eye gets there) feeding level 3, runs with:
-#   AIFPONG_EVIDENCE=fovea docker compose -f docker/compose.yaml --profile vision up
+# The player is the whole active inference hierarchy: levels 1+2 (sensory: where to look,
+# how the eye gets there) feed level 3 (proprio: the paddle), steered by level 4 (intero).
 # Levels 1+2 read the vision model the host trained (`aifpong vision train` writes
-# .cache/vision_model.npz, mounted read-only below).
+# .cache/vision_model.npz, mounted read-only below). Level 3 alone on the true ball:
+#   AIFPONG_EVIDENCE=oracle docker compose -f docker/compose.yaml up physics proprio
+# A baseline plays instead (stop proprio first: one agent commands the paddle):
+#   docker compose -f docker/compose.yaml --profile baseline up baseline
 name: aifpong
 
 x-service: &service
@@ -45,22 +44,19 @@ services:
 
   proprio:
     <<: *service
-    # oracle (the true ball from physics/state) or fovea (level 2's sightings).
-    command: ["--set", "proprio.evidence='${AIFPONG_EVIDENCE:-oracle}'", "run", "proprio", "--connect", "tcp/router:7447"]
+    # fovea (level 2's sightings) or oracle (the true ball from physics/state).
+    command: ["--set", "proprio.evidence='${AIFPONG_EVIDENCE:-fovea}'", "run", "proprio", "--connect", "tcp/router:7447"]
 
   sensory:
     <<: *service
     command: ["run", "sensory", "--connect", "tcp/router:7447"]
     volumes:
       - ../.cache:/app/.cache:ro
-    profiles: ["vision"]
 
   intero:
     <<: *service
-    # Level 4 (the paddle's target by expected free energy) over level 3; add it with
-    #   docker compose -f docker/compose.yaml --profile intero up
+    # Level 4: the paddle's target by expected free energy, sent down to level 3.
     command: ["run", "intero", "--connect", "tcp/router:7447"]
-    profiles: ["intero"]
 
   baseline:
     <<: *service

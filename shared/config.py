@@ -120,6 +120,7 @@ class ProprioConfig:
     prediction_horizons_s: list = rng()
     intero_timeout_s: float = rng(0.0, 10.0)
     tracking_sd_m: float = rng(1e-4, 10.0)
+    fuse_tracking: bool = rng()
 
 
 @dataclass(frozen=True)
@@ -155,6 +156,8 @@ class InteroConfig:
     novelty: bool = rng()
     rule_samples: int = rng(1, 10_000)
     seed: int = rng(0, 2**31 - 1)
+    load_counts: str = rng()
+    save_counts: str = rng()
 
 
 @dataclass(frozen=True)
@@ -267,6 +270,7 @@ def _check_consistency(cfg: Config) -> None:
     if not cfg.bus.prefix or "*" in cfg.bus.prefix or cfg.bus.prefix.endswith("/"):
         raise ConfigError("config key 'bus.prefix' must be a non-empty key without '*' or '/'")
     _check_proprio(cfg.proprio)
+    _check_intero(cfg.intero)
 
 
 def _positive_numbers(key: str, values: list, length: int | None, hi: float) -> None:
@@ -285,6 +289,14 @@ def _check_proprio(p: ProprioConfig) -> None:
         raise ConfigError("config key 'proprio.prediction_horizons_s' holds more than 16 times")
     if p.oracle_rate_hz > p.rate_hz:
         raise ConfigError("config key 'proprio.oracle_rate_hz' exceeds proprio.rate_hz")
+
+
+def _check_intero(i: InteroConfig) -> None:
+    if i.naive and i.load_counts:
+        raise ConfigError(
+            "config keys 'intero.naive' and 'intero.load_counts' both set: naive starts from "
+            "flat counts, load_counts from a file; choose one"
+        )
 
 
 def parse_override(text: str) -> tuple[list[str], Any]:

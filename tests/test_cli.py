@@ -161,6 +161,38 @@ def test_up_refuses_level_four_without_level_three() -> None:
     assert "intero is started without proprio" in result.stderr
 
 
+def test_the_intero_node_refuses_counts_it_cannot_use(tmp_path: Path) -> None:
+    cut = tmp_path / "cut.npz"
+    cut.write_bytes(b"PK\x03\x04 not a whole zip")
+    for path, words in ((tmp_path / "none.npz", "no such counts file"), (cut, "not a level 4")):
+        result = run_aifpong(
+            "--set", f"intero.load_counts='{path}'", "run", "intero", "--duration", "1"
+        )
+        assert result.returncode != 0
+        assert f"intero: cannot start from the counts: {path}" in result.stderr
+        assert words in result.stderr and "Traceback" not in result.stderr
+
+
+def test_the_intero_node_writes_its_counts_when_it_stops(router: str, tmp_path: Path) -> None:
+    """Stopped by SIGTERM, level 4 leaves its counts at intero.save_counts, loadable."""
+    from services.intero import model as m
+
+    path = tmp_path / "counts.npz"
+    save = f"intero.save_counts='{path}'"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "aifpong.cli", "--set", save, "run", "intero", "--connect", router],
+        cwd=ROOT,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    wait_line(proc.stderr, "intero running")
+    proc.terminate()
+    _, err = proc.communicate(timeout=30)
+    assert proc.returncode == 0, err
+    cfg = load_config()
+    assert m.Counts.load(path, m.Bins.of(cfg.physics, cfg.intero)).a.sum() > 0
+
+
 def test_lazy_subcommands_are_not_imported_for_the_others() -> None:
     code = (
         "import sys; from aifpong import cli; cli.build_parser(['echo']); "

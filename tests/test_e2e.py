@@ -30,7 +30,9 @@ from shared.service import Subscription
 pytestmark = pytest.mark.e2e
 
 ROOT = Path(__file__).resolve().parent.parent
-SERVICES = ("physics", "camera", "proprio")  # up's default: the world, the eye, level 3
+# The world, the eye and level 3 on the true ball: what the tests of the plumbing run.
+SERVICES = ("physics", "camera", "proprio")
+ORACLE = ["--set", "proprio.evidence='oracle'"]
 START_TIMEOUT_S = 60.0
 MEASURE_S = 10.0
 # A slow opponent misses now and then, so the score moves within the measured window.
@@ -96,7 +98,7 @@ def leftovers(marker: str) -> list[str]:
 
 
 def test_services_play_over_the_router(cfg: Config, router: str, children: Children) -> None:
-    procs = [children.start(*GAME, "run", name, "--connect", router) for name in SERVICES]
+    procs = [children.start(*GAME, *ORACLE, "run", name, "--connect", router) for name in SERVICES]
     with own_bus(cfg, router) as bus:
         taps = {
             topic: bus.tap(topic)
@@ -146,13 +148,15 @@ def _decode(payload: bytes):
 # --- aifpong up ------------------------------------------------------------------------
 
 
-def _up_args(port: int, duration: float) -> list[str]:
+def _up_args(port: int, duration: float, settings: list[str], up: list[str]) -> list[str]:
     endpoint = f"tcp/127.0.0.1:{port}"
     return [
         "--set",
         f'bus.connect=["{endpoint}"]',
         *GAME,
+        *settings,
         "up",
+        *up,
         "--duration",
         str(duration),
         "--no-monitor",
@@ -177,9 +181,15 @@ def _assert_no_leftovers(port: int) -> None:
     assert leftovers(str(port)) == []
 
 
-def test_up_runs_for_its_duration_and_prints_a_summary(children: Children) -> None:
+def test_up_runs_for_its_duration_and_prints_a_summary(
+    cfg: Config, children: Children, small_vision_model, tmp_path: Path
+) -> None:
+    """`aifpong up` with its defaults: the world and the whole hierarchy from vision (the
+    sensory node reading a small model from a file)."""
     port = free_port()
-    proc = children.start(*_up_args(port, 8), stdout=subprocess.PIPE)
+    model_file = small_vision_model[0].save(tmp_path / "vision.npz")
+    settings = ["--set", f"vision.model_path='{model_file}'"]
+    proc = children.start(*_up_args(port, 8, settings, []), stdout=subprocess.PIPE)
     summary, err = _summary(proc, timeout=START_TIMEOUT_S + 40)
 
     assert summary["ok"] is True
@@ -188,7 +198,8 @@ def test_up_runs_for_its_duration_and_prints_a_summary(children: Children) -> No
     assert summary["score"]["player"] + summary["score"]["opponent"] >= 1  # a point in 8 s
     assert summary["hits"] >= 1
     assert 0.0 <= summary["hit_rate"] <= 1.0
-    assert set(summary["services"]) == set(SERVICES)
+    whole = ["physics", "camera", "sensory", "proprio", "intero"]
+    assert sorted(summary["services"]) == sorted(cfg.up.services) == sorted(whole)
     for name, service in summary["services"].items():
         assert service["alive"] is True, name
         assert service["restarts"] == 0, (name, err[-2000:])
@@ -208,7 +219,8 @@ def test_up_runs_for_its_duration_and_prints_a_summary(children: Children) -> No
 
 def test_up_restarts_a_killed_service(cfg: Config, children: Children) -> None:
     port = free_port()
-    proc = children.start(*_up_args(port, 14), stdout=subprocess.PIPE)
+    up = ["--services", ",".join(SERVICES)]
+    proc = children.start(*_up_args(port, 14, ORACLE, up), stdout=subprocess.PIPE)
     with own_bus(cfg, f"tcp/127.0.0.1:{port}", retry_s=20) as bus:
         stats = bus.subscribe("physics/stats", Subscription(Stats, latest=True))
         deadline = time.monotonic() + START_TIMEOUT_S
@@ -237,7 +249,7 @@ def test_level_three_plays_over_the_router(cfg: Config, router: str, children: C
     """physics + proprio as subprocesses: level 3 alone returns balls, its belief comes at the
     state rate and holds the ball within a centimetre, and its commands reach the world fresh."""
     names = ("physics", "proprio")
-    procs = [children.start(*GAME, "run", name, "--connect", router) for name in names]
+    procs = [children.start(*GAME, *ORACLE, "run", name, "--connect", router) for name in names]
     with own_bus(cfg, router) as bus:
         taps = {t: bus.tap(t) for t in ("physics/state", "physics/event", "proprio/belief")}
         wait_alive(bus, names, procs)

@@ -42,7 +42,7 @@ def approaches(serves: int = 12, seed: int = 3):
     """Play ``serves`` rallies with level 3 (oracle evidence) and level 4: every message,
     and for each level 4 belief while the ball heads to the player, (time to arrival,
     y*, where the ball will cross the player's line, the ball's y now)."""
-    cfg = load_config(overrides=[f"physics.seed={seed}"])
+    cfg = load_config(overrides=[f"physics.seed={seed}", "proprio.evidence='oracle'"])
     physics = PhysicsCore(cfg)
     said: list[Message] = []
     Lockstep([physics, ProprioCore(cfg), InteroCore(cfg)], taps=[lambda _, m: said.append(m)]).run(

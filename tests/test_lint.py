@@ -117,10 +117,10 @@ def test_compose_wires_every_service_to_the_router() -> None:
         command = services[name]["command"]
         assert command[-4:] == ["run", name, "--connect", "tcp/router:7447"], name
         assert services[name]["environment"].get("MUJOCO_GL") == "egl", name
-    # proprio's evidence comes from AIFPONG_EVIDENCE (oracle unless asked): a valid override.
+    # proprio's evidence comes from AIFPONG_EVIDENCE (fovea unless asked): a valid override.
     assert services["proprio"]["command"][:2] == [
         "--set",
-        "proprio.evidence='${AIFPONG_EVIDENCE:-oracle}'",
+        "proprio.evidence='${AIFPONG_EVIDENCE:-fovea}'",
     ]
     assert all(len(services[n]["command"]) == 4 for n in NODE_SERVICES if n != "proprio")
     for value in ("oracle", "fovea"):
@@ -128,10 +128,12 @@ def test_compose_wires_every_service_to_the_router() -> None:
         assert cfg.proprio.evidence == value
 
 
-def test_compose_starts_one_player_by_default() -> None:
+def test_compose_starts_one_player_and_the_whole_hierarchy_by_default() -> None:
     services = _compose()["services"]
     default = [name for name in PLAYERS if not services[name].get("profiles")]
     assert default == ["proprio"]
+    started = {name for name, spec in services.items() if not spec.get("profiles")}
+    assert {"physics", "camera", "sensory", "proprio", "intero"} <= started
 
 
 def test_compose_mounts_the_router_config_that_exists() -> None:

@@ -21,7 +21,7 @@ from services.proprio.core import (
     ProprioCore,
 )
 from shared import world
-from shared.config import Config
+from shared.config import Config, load_config
 from shared.messages import (
     Message,
     PaddleCmd,
@@ -31,6 +31,12 @@ from shared.messages import (
     decode,
     encode,
 )
+
+
+@pytest.fixture
+def cfg() -> Config:
+    """Level 3 on the true ball (oracle evidence) unless a test asks for level 2's."""
+    return load_config(overrides=["proprio.evidence='oracle'"])
 
 
 def with_proprio(cfg: Config, **changes) -> Config:
@@ -318,8 +324,8 @@ def test_a_diverging_belief_is_reset_and_never_reaches_the_wire(cfg: Config) -> 
 def test_aif_agent_plays_reproducibly_in_the_lockstep_runner(cfg: Config) -> None:
     """10 serves: most balls returned (over 60 %, the tracker's regime), level 3's ball
     belief within 5 mm in play, and the same seed giving the same game."""
-    a = simulate(cfg, "aif", serves=10, seed=5)
-    b = simulate(cfg, "aif", serves=10, seed=5)
+    a = simulate(cfg, "aif", serves=10, seed=5, levels=("proprio",))
+    b = simulate(cfg, "aif", serves=10, seed=5, levels=("proprio",))
     assert a["hit_rate"] > 0.6
     assert a["ball_rmse_in_play_m"] < 0.005
     assert a["agent_stats"]["proprio"]["resets"] == 0

@@ -212,11 +212,51 @@ def test_level_four_learning_curve_and_its_figure(capsys, tmp_path):
         (["--levels", "proprio", "--naive"], "--naive is level 4's"),
         (["--plot-learning", "curve.jpg"], "a .png file"),
         (["--plot-learning", "/no/such/folder/curve.png"], "does not exist"),
+        (["--levels", "proprio", "--save-counts", "c.npz"], "are level 4's"),
+        (["--load-counts", "/no/such/counts.npz"], "no such counts file"),
+        (["--naive", "--load-counts", "/no/such/counts.npz"], "no such counts file"),
     ],
 )
 def test_learning_options_refuse_what_cannot_work(capsys, argv, words):
     assert sim.main(["--agent", "aif", "--vision", "oracle", "--serves", "1", *argv]) == 2
     assert words in capsys.readouterr().err
+
+
+def test_the_defaults_run_the_whole_hierarchy_from_vision() -> None:
+    """`sim --agent aif` with nothing else: every level, fovea evidence (the config's)."""
+    from aifpong.sim import parse_levels
+
+    cfg = load_config()
+    assert cfg.proprio.evidence == "fovea" and cfg.proprio.fuse_tracking
+    assert parse_levels(None, cfg.proprio.evidence) == sim.LEVELS
+    assert cfg.up.services == ["physics", "camera", "sensory", "proprio", "intero"]
+    naive = sim.naive_agent(cfg)
+    assert naive.intero.naive and not naive.proprio.fuse_tracking
+
+
+def test_learned_counts_are_saved_and_a_run_starts_from_them(capsys, tmp_path):
+    """--save-counts writes what two rallies taught (more than the rules' prior held);
+    --load-counts starts from it and, learning off, leaves it as it was; a file from
+    another grid is refused, naming the file."""
+    from services.intero import model as m
+
+    saved, again = tmp_path / "counts.npz", tmp_path / "again.npz"
+    argv = ["--agent", "aif", "--vision", "oracle", "--serves", "2", "--json"]
+    assert sim.main([*argv, "--save-counts", str(saved)]) == 0
+    cfg = load_config()
+    bins = m.Bins.of(cfg.physics, cfg.intero)
+    prior = m.Counts.initial(bins, cfg.physics, cfg.intero)
+    learned = m.Counts.load(saved, bins)
+    assert learned.a.sum() > prior.a.sum() and learned.b.sum() > prior.b.sum()
+    frozen = ["--set", "intero.learn=false"]
+    assert sim.main([*argv, *frozen, "--load-counts", str(saved), "--save-counts", str(again)]) == 0
+    kept = m.Counts.load(again, bins)
+    assert np.array_equal(kept.a, learned.a) and (kept.b != learned.b).nnz == 0
+    capsys.readouterr()
+    other = ["--set", "intero.x_bins=4", "--load-counts", str(saved)]
+    assert sim.main([*argv, *other]) == 2
+    err = capsys.readouterr().err
+    assert "intero.load_counts" in err and str(saved) in err and "grid" in err
 
 
 def test_compare_plays_every_variant_on_the_same_serves(capsys, tmp_path):
@@ -259,8 +299,8 @@ def test_levels_follow_the_vision_and_refuse_what_cannot_run() -> None:
     from aifpong.sim import parse_levels
     from shared.config import ConfigError
 
-    assert parse_levels(None, "oracle") == ("proprio",)
-    assert parse_levels(None, "fovea") == ("sensory", "proprio")
+    assert parse_levels(None, "oracle") == ("proprio", "intero")
+    assert parse_levels(None, "fovea") == ("sensory", "proprio", "intero")
     assert parse_levels("proprio, sensory", "oracle") == ("sensory", "proprio")
     assert parse_levels("intero,proprio", "oracle") == ("proprio", "intero")
     for text, evidence, words in [

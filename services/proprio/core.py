@@ -329,12 +329,16 @@ class ProprioCore:
         at most intero_timeout_s old, its target N(y4, var4) too, the two fused by
         precision: y* = (y4 / var4 + y_track / var_t) / (1 / var4 + 1 / var_t). A level 4
         sure of its bin steers; one that cannot tell the targets apart (the ball going
-        away, or meeting the paddle within its step) leaves it to tracking."""
+        away, or meeting the paddle within its step) leaves it to tracking. With
+        fuse_tracking off (a naive agent: no reflex built in), a fresh level 4 steers
+        alone: y* = y4."""
         y = self.tracking_target()
         i = self.intero
         self.target_source = "tracking"
         if i is not None and 0.0 <= t - i.t <= self.cfg.intero_timeout_s:
             self.target_source = "intero"
+            if not self.cfg.fuse_tracking:
+                return min(max(i.y_star, -world.PADDLE_HALF_Y), world.PADDLE_HALF_Y)
             precision_t = 1.0 / self.cfg.tracking_sd_m**2
             precision_4 = 1.0 / max(i.y_star_var, 1e-12)
             y = (precision_4 * i.y_star + precision_t * y) / (precision_4 + precision_t)
