@@ -413,6 +413,7 @@ def simulate(
         result.update(
             levels=list(levels),
             evidence=cfg.proprio.evidence,
+            naive="intero" in levels and cfg.intero.naive,
             ball_rmse_m=ball_error.rmse(),
             ball_rmse_in_play_m=ball_error.rmse(in_play=True),
             gaze_on_ball_rate=gaze.rate(),
@@ -769,11 +770,13 @@ def plot_learning(result: dict[str, Any], path: Any) -> None:
     if first is not None:
         ax.axhline(first, color="C3", ls="--", lw=1, label=f"first {k}: {first:.2f}")
         ax.axhline(last, color="C2", ls="--", lw=1, label=f"last {k}: {last:.2f}")
-    levels = ",".join(result.get("levels", [])) or result["agent"]
+    what = [",".join(result.get("levels", [])) or result["agent"]]
+    what += [result["evidence"]] if result.get("evidence") else []
+    what += ["naive"] if result.get("naive") else []
     ax.set(
         xlabel="rally",
         ylabel="player hits per rally",
-        title=f"learning curve: {result['agent']} ({levels}), seed {result['seed']}",
+        title=f"learning curve: {result['agent']} ({', '.join(what)}), seed {result['seed']}",
     )
     ax.legend(loc="upper left", fontsize=8)
     fig.tight_layout()

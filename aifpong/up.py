@@ -372,7 +372,13 @@ def realtime_ratio(physics: dict[str, Any]) -> float | None:
 
 
 def run(args: argparse.Namespace, cfg: Config) -> int:
-    """`aifpong up`: run, then print the JSON summary; exit 1 if the start failed."""
-    summary = Run(args, cfg).execute()
+    """`aifpong up`: run, then print the JSON summary; exit 1 if the start failed. Levels
+    1+2 need the vision model: it is trained first when missing (about a minute, once)."""
+    run = Run(args, cfg)
+    if "sensory" in run.names:
+        from aifpong.vision import ensure_default_model
+
+        ensure_default_model(cfg)
+    summary = run.execute()
     print(json.dumps(summary), flush=True)
     return 0 if summary.get("ok") else 1
