@@ -63,6 +63,11 @@ def test_bad_values_are_refused_naming_the_key(override: str, key: str, words: s
     assert key in str(info.value) and words in str(info.value)
 
 
+def test_naive_level_four_cannot_also_load_counts() -> None:
+    with pytest.raises(ConfigError, match="'intero.naive' and 'intero.load_counts' both set"):
+        load_config(overrides=["intero.naive=true", "intero.load_counts='counts.npz'"])
+
+
 def test_bad_files_are_refused(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match="not found"):
         load_config(tmp_path / "missing.toml")
