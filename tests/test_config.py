@@ -64,7 +64,7 @@ def test_bad_values_are_refused_naming_the_key(override: str, key: str, words: s
 
 
 def test_naive_level_four_cannot_also_load_counts() -> None:
-    with pytest.raises(ConfigError, match="'intero.naive' and 'intero.load_counts' both set"):
+    with pytest.raises(ConfigError, match="both set: naive starts from flat counts"):
         load_config(overrides=["intero.naive=true", "intero.load_counts='counts.npz'"])
 
 
