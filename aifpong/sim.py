@@ -579,9 +579,15 @@ VARIANTS: dict[str, tuple[str, str, tuple[str, ...], bool]] = {
 
 def run_variant(cfg: Config, name: str, serves: int, seed: int) -> dict[str, Any]:
     """One --compare variant's simulate() result (a top-level function: worker processes
-    run it)."""
+    run it). Level 4 starts from the rules' counts (flat when naive), never from a file,
+    and writes none: the variants are what their names say, and would overwrite each
+    other's file."""
     agent, evidence, levels, naive = VARIANTS[name]
-    cfg = dataclasses.replace(cfg, proprio=dataclasses.replace(cfg.proprio, evidence=evidence))
+    cfg = dataclasses.replace(
+        cfg,
+        proprio=dataclasses.replace(cfg.proprio, evidence=evidence),
+        intero=dataclasses.replace(cfg.intero, naive=False, load_counts="", save_counts=""),
+    )
     if naive:
         cfg = naive_agent(cfg)
     return simulate(cfg, agent, serves, seed, levels=levels or ("proprio",))
