@@ -816,6 +816,11 @@ def _print_table(result: dict[str, Any]) -> None:
             f"{result['score']['player']} : {result['score']['opponent']}",
         ),
         ("mean hits per rally", f"{result['mean_hits_per_rally'] or 0.0:.2f}"),
+        (
+            f"hits per rally, first / last {LEARNING_WINDOW}",
+            f"{result['hits_per_rally_first50'] or 0.0:.2f} / "
+            f"{result['hits_per_rally_last50'] or 0.0:.2f}",
+        ),
         ("timeouts", str(result["timeouts"])),
         ("sim seconds", f"{result['sim_seconds']:.1f}"),
         *_aif_rows(result),
