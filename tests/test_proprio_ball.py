@@ -387,3 +387,35 @@ def test_a_miss_the_belief_cannot_explain_widens_it_before_the_cut(cfg: Config) 
     assert e.m[2:] == pytest.approx(LOST_KEEP * np.array([1.0, 0.3]), abs=0.05)
     w, _, _ = box_moments(e.m[:2], e.P[:2, :2], lo, hi)
     assert w < 0.5 and np.sqrt(np.diag(e.P)[:2]).min() > 0.047
+
+
+# --- a touch the paddle feels ------------------------------------------------------------------
+
+
+def test_a_felt_touch_places_a_belief_that_was_elsewhere_at_the_paddle_leaving(cfg) -> None:
+    """The belief lost mid-table, still coming in at 1.2 m/s, when the paddle (at y 0.4)
+    feels the ball: it is placed at the face within the paddle's reach, leaving at the
+    restituted speed with the surprise spread; what came before is not replayed into it."""
+    e = flying(cfg, [-0.3, 0.5, -1.2, 0.1], change_sd=1.0)
+    assert e.felt_hit(0.005, 0.4) is True
+    line, reach = Rules.of(cfg.physics).player_line, Rules.of(cfg.physics).reach
+    assert e.m == pytest.approx([line, 0.4, RESTITUTION * 1.2, 0.1])
+    assert e.P[1, 1] == pytest.approx(reach**2 / 3) and e.P[2, 2] == pytest.approx(1.0)
+    assert e.t == 0.005 and e.alt is None and e.touch_placements == e.touches == 1
+
+
+def test_a_felt_touch_only_refines_a_belief_that_agrees(cfg) -> None:
+    """A belief already leaving the face (it foresaw the return) keeps its velocity; its y
+    moves toward the paddle's centre by the touch's weight, never past it."""
+    line = Rules.of(cfg.physics).player_line
+    e = flying(cfg, [line + 0.02, 0.3, 1.5, -0.2], P=np.diag([1e-4, 0.01, 0.04, 0.04]))
+    assert e.felt_hit(0.0, 0.4) is False
+    assert 0.3 < e.m[1] < 0.4 and e.m[2:] == pytest.approx([1.5, -0.2], abs=1e-9)
+    assert e.touches == 1 and e.touch_placements == 0
+
+
+def test_a_ball_at_rest_feels_no_touch(cfg) -> None:
+    e = embedding(cfg)
+    e.rest_at_centre(0.0)
+    assert e.felt_hit(0.1, 0.0) is False and e.touches == 0
+    assert np.allclose(e.m, 0.0)

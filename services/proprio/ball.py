@@ -24,6 +24,9 @@ knowledge, from the physics config):
   fact returned (the scoreboard would have said otherwise): turned back, widened;
 - a paddle's outcome: at either paddle's line the other outcome (returned or missed) is
   followed beside, the sightings weighing the two until one is DECIDE_NATS likelier;
+- a touch: when the player's paddle feels the ball (the scoreboard counts the hit), the ball
+  is at the paddle's face within its reach, leaving; a belief elsewhere, or still coming
+  in, is placed there (its speed kept, its velocity widened by the surprise spread);
 - surprise: a sighting beyond the chi-square gate of its prediction (an edge hit, a return
   faster than the rules foresee) is dropped once; a second in a row restarts the velocity
   from a wide prior (a change point);
@@ -76,6 +79,12 @@ SERVE_NODES = 64
 LOST_LOOK_NATS = math.log(0.1)
 # The weight a belief shown wrong keeps on its old velocity (see BallEmbedding._lost).
 LOST_KEEP = 0.5
+# A touch the player's paddle feels puts the ball at its face, leaving; a belief within this
+# (m) of the face and leaving agrees with it (it is only updated by where the touch was).
+TOUCH_NEAR_M = 0.1
+# Standard deviation (m) of the ball's x at a felt touch: the state comes within a physics
+# step of the contact (0.01 s at up to 2.7 m/s).
+TOUCH_X_SD = 0.03
 # Gauss-Legendre nodes over a box's x span for its Gaussian moments, and how far (sd) from
 # the mean that span is cut (the mass beyond is below 1e-15).
 _GL_NODES, _GL_WEIGHTS = np.polynomial.legendre.leggauss(32)
@@ -320,6 +329,8 @@ class BallEmbedding:
         self.losses = 0  # beliefs that passed the goal line during a rally
         self.alternatives = 0  # sightings that chose the other outcome at a paddle
         self.misses = 0  # negative findings fused
+        self.touches = 0  # hits the player's paddle felt
+        self.touch_placements = 0  # of them, ones that placed a belief that was elsewhere
         self.lost_looks = 0  # of them, ones the belief could not explain (it was widened)
         # The other outcome at the last paddle line: (m, P, its rules, its age in s, its
         # log odds against the belief).
@@ -350,6 +361,34 @@ class BallEmbedding:
         self.P = np.zeros((4, 4))
         self.P[:2, :2] = np.eye(2) * CENTRE_VAR
         self.P[2:, 2:] = cov
+
+    def felt_hit(self, t: float, paddle_y: float) -> bool:
+        """The player's paddle felt the ball at t: it is at the face x = player_line, its y
+        within reach r of the paddle's centre (uniform: N(paddle_y, r^2 / 3)), leaving (vx >
+        0). A belief leaving within TOUCH_NEAR_M of the face agrees: it is updated by that
+        position. Any other (the ball lost and believed elsewhere, or still coming in) is
+        placed there: vx = e |vx| and vy kept, each widened by the surprise variance, the
+        other outcome and the replay history dropped (nothing before the touch can undo
+        it). Returns whether the belief was placed anew."""
+        if self.resting or self.t is None or not math.isfinite(paddle_y):
+            return False
+        self.touches += 1
+        self.predict(t, paddle_y)
+        line = self.rules.player_line
+        z = np.array([line, paddle_y])
+        R = np.diag([TOUCH_X_SD**2, self.rules.reach**2 / 3.0])
+        if self.m[2] > 0 and abs(self.m[0] - line) < TOUCH_NEAR_M:
+            self.m, self.P = _kalman(self.m, self.P, z, R, np.eye(2, 4))
+            return False
+        vx, vy, vy_var = RESTITUTION * abs(self.m[2]), self.m[3], self.P[3, 3]
+        self.m = np.array([line, paddle_y, vx, vy])
+        self.P = np.zeros((4, 4))
+        self.P[:2, :2] = R
+        self.P[2, 2] = self.change_var
+        self.P[3, 3] = vy_var + self.change_var
+        self.alt, self._history, self.strikes = None, [], 0
+        self.touch_placements += 1
+        return True
 
     # -- filtering --------------------------------------------------------------------------
     def predict(self, t: float, paddle_y: float) -> None:

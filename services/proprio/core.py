@@ -3,7 +3,8 @@
 Each tick that finds a new ``physics/state``:
 
 1. the scoreboard's rules first: a new rally puts the ball at rest at the centre, the serve
-   launches it (:class:`.ball.BallEmbedding`, the ball's evidence embedding);
+   launches it, and a hit of the player's is a touch the paddle felt, the ball at its face
+   and leaving (:class:`.ball.BallEmbedding`, the ball's evidence embedding);
 2. the embedding and the filter (:class:`GameBelief`) advance by whole steps of dt =
    1 / rate_hz of sim time up to the state's t (a state lost on the bus becomes a step
    without evidence, so the belief's clock never drifts from the world's);
@@ -193,7 +194,7 @@ class ProprioCore:
         self.sensory_used_t = -math.inf
         self.belief = belief_from_config(cfg)
         self.ball = embedding_from_config(cfg)
-        self.rally: tuple[int, bool] | None = None  # (serve number, in play) last seen
+        self.rally: tuple[int, bool, int] | None = None  # (serve, in play, rally_hits) last seen
         self.oracle = OracleEvidence(
             p.oracle_rate_hz, p.oracle_noise_m, p.oracle_dropout, p.ball_sd_m, p.oracle_seed
         )
@@ -240,12 +241,17 @@ class ProprioCore:
 
     def _follow_rally(self, state: PhysicsState) -> None:
         """The game's rules the scoreboard tells: a new rally puts the ball at rest at the
-        centre; the serve (the rally coming into play) launches it."""
-        now = (state.serve, state.in_play)
-        if self.rally is None or now[0] != self.rally[0] or (not now[1] and self.rally[1]):
+        centre; the serve (the rally coming into play) launches it; a hit of the player's
+        in the rally (rally_hits up by one) is a touch the paddle felt (see
+        :meth:`.ball.BallEmbedding.felt_hit`)."""
+        now = (state.serve, state.in_play, state.rally_hits)
+        before = self.rally
+        if before is None or now[0] != before[0] or (not now[1] and before[1]):
             self.ball.rest_at_centre(state.t)
-        if now[1] and (self.rally is None or not self.rally[1]):
+        if now[1] and (before is None or not before[1]):
             self.ball.launch(state.t, state.serve)
+        elif before is not None and now[:2] == before[:2] and now[1] and now[2] > before[2]:
+            self.ball.felt_hit(state.t, float(state.player[1]))
         self.rally = now
 
     def tick(self, t: float) -> list[Output]:
@@ -385,4 +391,6 @@ class ProprioCore:
             "misses": self.ball.misses,
             "lost_looks": self.ball.lost_looks,
             "reflections": self.ball.reflections,
+            "touches": self.ball.touches,
+            "touch_placements": self.ball.touch_placements,
         }
