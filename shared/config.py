@@ -116,6 +116,7 @@ class ProprioConfig:
     surprise_gate: float = rng(0.1, 1e6)
     surprise_speed_sd: float = rng(0.0, 100.0)
     hit_speed_sd: float = rng(0.0, 100.0)
+    corner_speed_sd: float = rng(0.0, 100.0)
     negative_findings: bool = rng()
     prediction_horizons_s: list = rng()
     intero_timeout_s: float = rng(0.0, 10.0)

@@ -18,6 +18,7 @@ from services.proprio.ball import (
     BallEmbedding,
     Rules,
     box_moments,
+    corner_probability,
     moment_match_miss,
     propagate,
     serve_moments,
@@ -141,6 +142,34 @@ def test_the_player_paddle_returns_a_ball_it_covers_and_lets_one_it_misses(cfg: 
             assert e.m[2] == pytest.approx(RESTITUTION * 1.5)
             assert e.m[0] == pytest.approx(line + RESTITUTION * 1.5 * 0.1, abs=1e-9)
         assert e.alt is not None and bool(e.alt[0][2] > 0) is not returned
+
+
+@pytest.mark.parametrize(("offset", "sd"), [(0.0, 0.02), (0.07, 0.03), (0.12, 0.01), (0.1, 0.2)])
+def test_corner_probability_equals_sampling_the_ball_at_the_face(cfg: Config, offset, sd) -> None:
+    """p(|d| > f | |d| <= r) for d = by - paddle_y ~ N(offset, sd^2), against 400,000 draws."""
+    rules = Rules.of(cfg.physics)
+    d = np.random.default_rng(0).normal(offset, sd, 400_000)
+    covered = np.abs(d) <= rules.reach
+    want = np.mean(np.abs(d[covered]) > rules.flat_reach)
+    m, P = np.array([rules.player_line, 0.3 + offset, -1.0, 0.0]), np.diag([0.0, sd**2, 0.0, 0.0])
+    assert corner_probability(m, P, rules, 0.3) == pytest.approx(want, abs=3e-3)
+
+
+def test_a_hit_near_the_paddles_end_widens_the_velocity_a_central_one_does_not(cfg) -> None:
+    """The world deflects a ball meeting the paddle's end (and reflects one at its centre
+    specularly): with corner_sd the return's vy variance grows by p_corner corner_sd^2, the
+    mean untouched; a central hit adds only hit_sd^2."""
+    line = Rules.of(cfg.physics).player_line
+    P0 = np.diag([1e-6, 1e-6, 1e-4, 1e-4])
+    vy_var = {}
+    for name, ball_y in (("centre", 0.0), ("end", 0.13)):
+        e = flying(cfg, [line + 0.15, ball_y, -1.5, 0.0], P0, q=0.0, hit_sd=0.1, corner_sd=0.8)
+        for k in range(1, 21):
+            e.predict(k * DT, 0.0)
+        assert e.m[2] > 0 and e.m[1] == pytest.approx(ball_y)
+        vy_var[name] = e.P[3, 3]
+    assert vy_var["centre"] == pytest.approx(1e-4 + 0.1**2, rel=0.01)
+    assert vy_var["end"] > vy_var["centre"] + 0.9 * 0.8**2
 
 
 def test_a_sighting_picks_the_outcome_that_happened(cfg: Config) -> None:
@@ -387,6 +416,29 @@ def test_a_miss_the_belief_cannot_explain_widens_it_before_the_cut(cfg: Config) 
     assert e.m[2:] == pytest.approx(LOST_KEEP * np.array([1.0, 0.3]), abs=0.05)
     w, _, _ = box_moments(e.m[:2], e.P[:2, :2], lo, hi)
     assert w < 0.5 and np.sqrt(np.diag(e.P)[:2]).min() > 0.047
+
+
+def test_a_lost_look_long_after_the_last_sighting_searches_the_whole_table(cfg) -> None:
+    """Unseen for 0.5 s in play, a look where the belief is sure the ball is finds nothing:
+    the belief starts over from the table's moments (centre, uniform variances, any
+    velocity), cut where the look was. A sighting in between keeps it to a widening."""
+    rules = Rules.of(cfg.physics)
+    e = flying(cfg, [0.2, 0.1, 1.0, 0.3], np.diag([4e-6, 4e-6, 1e-4, 1e-4]), q=0.0)
+    for k in range(1, 51):
+        e.predict(k * DT, 0.0)
+    lo, hi = e.m[:2] - 0.047, e.m[:2] + 0.047
+    assert e.miss(lo, hi, 0.02, 50 * DT) < np.log(0.1)
+    assert e.searches == 1 and e.alt is None
+    width = np.array([rules.opponent_line - rules.player_line, 2 * rules.wall_h])
+    assert np.sqrt(np.diag(e.P)[:2]) == pytest.approx(width / np.sqrt(12), rel=0.05)
+    assert np.abs(e.m[:2]).max() < 0.05 and np.abs(e.m[2:]).max() < 0.05
+    seen = flying(cfg, [0.2, 0.1, 1.0, 0.3], np.diag([4e-6, 4e-6, 1e-4, 1e-4]), q=0.0)
+    for k in range(1, 51):
+        seen.predict(k * DT, 0.0)
+        if k == 45:
+            seen.update(seen.m[:2].copy(), np.eye(2) * 1e-6, k * DT)
+    seen.miss(seen.m[:2] - 0.047, seen.m[:2] + 0.047, 0.02, 50 * DT)
+    assert seen.lost_looks == 1 and seen.searches == 0
 
 
 # --- a touch the paddle feels ------------------------------------------------------------------

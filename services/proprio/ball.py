@@ -17,7 +17,9 @@ knowledge, from the physics config):
 - walls: specular reflection at |by| = h (by mirrored, bvy negated), exact between steps;
 - paddles: reflection at the paddle's face, bvx -> -e bvx, at the player's only when the
   sensed paddle covers the ball's y there, at the opponent's always (it is not sensed, and
-  a miss ends the rally, which the scoreboard tells); each adds velocity variance;
+  a miss ends the rally, which the scoreboard tells); each adds velocity variance, and a
+  hit near the player's paddle's end (beyond FLAT_FRACTION of its half length, where the
+  world deflects the ball) adds the corner variance by its probability;
 - the serve: a new rally puts the ball at rest at the centre; the launch gives it the serve
   distribution's velocity moments (speed and angle uniform, toward the player);
 - the goal: a ball believed past a goal line while the rally goes on was in
@@ -33,7 +35,10 @@ knowledge, from the physics config):
 - negative findings: a look at a box that did not see the ball (likelihood ratio r of the
   finding, ball in the box against elsewhere) cuts the belief there, moment-matched
   (:func:`moment_match_miss`); a look the belief cannot explain (it was sure the ball was
-  there) first widens it, the velocity half kept, half started over;
+  there) first widens it, the velocity half kept, half started over; one that comes after
+  LOST_RESET_S without a sighting says the ball is nowhere the belief can reach: it starts
+  over from the table's moments (anywhere between the paddles, any velocity), so level 2's
+  looks, led by it, search the whole table;
 - late sightings and findings: replayed at their own time through the kept steps.
 """
 
@@ -79,12 +84,21 @@ SERVE_NODES = 64
 LOST_LOOK_NATS = math.log(0.1)
 # The weight a belief shown wrong keeps on its old velocity (see BallEmbedding._lost).
 LOST_KEEP = 0.5
+# Unseen this long (s) in play when a look shows the belief wrong: the ball has gone where
+# widening cannot follow (a deflection along a paddle's face, a return the rules did not
+# foresee), and the belief starts over from the whole table (BallEmbedding._anywhere). In
+# play a ball is seen about 20 times a second: a gap of 0.4 s is a loss, not bad luck.
+LOST_RESET_S = 0.4
 # A touch the player's paddle feels puts the ball at its face, leaving; a belief within this
 # (m) of the face and leaving agrees with it (it is only updated by where the touch was).
 TOUCH_NEAR_M = 0.1
 # Standard deviation (m) of the ball's x at a felt touch: the state comes within a physics
 # step of the contact (0.01 s at up to 2.7 m/s).
 TOUCH_X_SD = 0.03
+# The part of a paddle's half length within which a hit is specular: measured in the world
+# (200 serves, tracker), the ball's vy changes by 0.00 m/s RMS when it meets the face within
+# 0.55 of the half length from the centre and by 0.3-2 m/s beyond (the paddle's end).
+FLAT_FRACTION = 0.55
 # Gauss-Legendre nodes over a box's x span for its Gaussian moments, and how far (sd) from
 # the mean that span is cut (the mass beyond is below 1e-15).
 _GL_NODES, _GL_WEIGHTS = np.polynomial.legendre.leggauss(32)
@@ -94,12 +108,14 @@ BOX_SPAN_SD = 8.0
 @dataclass(frozen=True)
 class Rules:
     """Where the ball turns: the wall line h, the paddle faces' x lines, the reach of the
-    player's paddle about its centre (half length + ball radius)."""
+    player's paddle about its centre (half length + ball radius), and the flat part of that
+    reach, where a hit is specular."""
 
     wall_h: float
     player_line: float
     opponent_line: float
     reach: float
+    flat_reach: float
     goal_x: float
     player_returns: bool | None = None  # None: when the paddle covers the ball
     opponent_returns: bool = True  # the opponent is not sensed: assumed to return
@@ -112,6 +128,7 @@ class Rules:
             player_line=physics.player_x + face,
             opponent_line=physics.opponent_x - face,
             reach=world.PADDLE_HALF_LENGTH + world.BALL_RADIUS,
+            flat_reach=FLAT_FRACTION * world.PADDLE_HALF_LENGTH,
             goal_x=physics.goal_x,
         )
 
@@ -196,12 +213,36 @@ def _next_turn(m: Array, rules: Rules, paddle_y: float, horizon: float):
     return best
 
 
+def corner_probability(m: Array, P: Array, rules: Rules, paddle_y: float) -> float:
+    """p(corner | covered) for a ball at the player's line: with d = by - paddle_y ~
+    N(mu, s^2), mu = m_y - paddle_y, s^2 = P_yy, f the flat reach and r the reach,
+
+        p = 1 - [Phi((f - mu)/s) - Phi((-f - mu)/s)] / [Phi((r - mu)/s) - Phi((-r - mu)/s)].
+    """
+    mu, s = m[1] - paddle_y, math.sqrt(max(P[1, 1], 1e-12))
+    f, r = rules.flat_reach, rules.reach
+    covered = float(ndtr((r - mu) / s) - ndtr((-r - mu) / s))
+    if covered < 1e-12:  # the mean alone said it covers; the edge is where it would meet
+        return 1.0
+    flat = float(ndtr((f - mu) / s) - ndtr((-f - mu) / s))
+    return min(max(1.0 - flat / covered, 0.0), 1.0)
+
+
 def propagate(
-    m: Array, P: Array, tau: float, q: float, rules: Rules, paddle_y: float, hit_var: float
+    m: Array,
+    P: Array,
+    tau: float,
+    q: float,
+    rules: Rules,
+    paddle_y: float,
+    hit_var: float,
+    corner_var: float = 0.0,
 ) -> tuple[Array, Array, int, list[tuple[str, bool]]]:
     """tau seconds of the ball under the rules: flight between events, each reflection
     exact at its time (walls specular; paddles with restitution e and hit_var added to the
-    velocity's variance). Returns (m, P, reflections, paddle events (side, reflected))."""
+    velocity's variance, at the player's paddle also p_corner corner_var, p_corner from
+    :func:`corner_probability`). Returns (m, P, reflections, paddle events (side,
+    reflected))."""
     turns, events = 0, []
     while turns + len(events) < MAX_REFLECTIONS:
         nxt = _next_turn(m, rules, paddle_y, tau)
@@ -214,10 +255,14 @@ def propagate(
             events.append((side, reflects))
         if not reflects:
             continue
+        if axis == 0:
+            extra = hit_var
+            if side == "player" and corner_var > 0.0:
+                extra += corner_probability(m, P, rules, paddle_y) * corner_var
         m, P = _mirror(m, P, axis, line, 1.0 if axis == 1 else RESTITUTION)
         if axis == 0:
-            P[2, 2] += hit_var
-            P[3, 3] += hit_var
+            P[2, 2] += extra
+            P[3, 3] += extra
         turns += 1
     m, P = flight(m, P, max(tau, 0.0), q)
     return m, P, turns, events
@@ -312,14 +357,16 @@ class BallEmbedding:
         gate: float = 13.8,
         change_sd: float = 1.0,
         hit_sd: float = 0.2,
+        corner_sd: float = 0.0,
     ) -> None:
         """q: random acceleration (m^2/s^3); gate: chi^2 (2 dof) beyond which a sighting is
         a surprise (13.8: p = 0.001); change_sd: the velocity's standard deviation after a
-        surprise (m/s); hit_sd: velocity noise a paddle reflection adds (m/s)."""
+        surprise (m/s); hit_sd: velocity noise a paddle reflection adds (m/s); corner_sd:
+        what a hit near the end of the player's paddle adds (m/s)."""
         self.physics = physics
         self.rules = Rules.of(physics)
         self.q, self.gate = q, gate
-        self.change_var, self.hit_var = change_sd**2, hit_sd**2
+        self.change_var, self.hit_var, self.corner_var = change_sd**2, hit_sd**2, corner_sd**2
         self.t: float | None = None
         self.resting = False  # at the centre before the serve: known exactly, nothing to learn
         self.m = np.zeros(4)
@@ -332,6 +379,8 @@ class BallEmbedding:
         self.touches = 0  # hits the player's paddle felt
         self.touch_placements = 0  # of them, ones that placed a belief that was elsewhere
         self.lost_looks = 0  # of them, ones the belief could not explain (it was widened)
+        self.searches = 0  # of those, ones long unseen: the belief started over (whole table)
+        self.seen_t = -math.inf  # when a sighting was last fused (or the ball put by the rules)
         # The other outcome at the last paddle line: (m, P, its rules, its age in s, its
         # log odds against the belief).
         self.alt: tuple[Array, Array, Rules, float, float] | None = None  # + log odds
@@ -348,7 +397,7 @@ class BallEmbedding:
         self.resting = True
         self.alt = None
         self._history = []  # nothing before the rally is replayed into it
-        self.phase_t = t
+        self.phase_t = self.seen_t = t
         self.rallies += 1
 
     def launch(self, t: float, serve: int) -> None:
@@ -356,7 +405,7 @@ class BallEmbedding:
         mean, cov = serve_moments(self.physics, serve)
         self.t, self.resting, self.alt = t, False, None
         self._history = []  # a sighting of the ball at rest says nothing of its flight
-        self.phase_t = t
+        self.phase_t = self.seen_t = t
         self.m = np.array([0.0, 0.0, *mean])
         self.P = np.zeros((4, 4))
         self.P[:2, :2] = np.eye(2) * CENTRE_VAR
@@ -387,6 +436,7 @@ class BallEmbedding:
         self.P[2, 2] = self.change_var
         self.P[3, 3] = vy_var + self.change_var
         self.alt, self._history, self.strikes = None, [], 0
+        self.seen_t = t
         self.touch_placements += 1
         return True
 
@@ -403,7 +453,7 @@ class BallEmbedding:
             y = paddle_y if math.isfinite(paddle_y) else math.inf
             m0, P0 = self.m, self.P
             self.m, self.P, turns, events = propagate(
-                m0, P0, tau, self.q, self.rules, y, self.hit_var
+                m0, P0, tau, self.q, self.rules, y, self.hit_var, self.corner_var
             )
             self.reflections += turns
             self.t = t
@@ -432,7 +482,9 @@ class BallEmbedding:
         them apart (see _weigh) or ALTERNATIVE_S runs out (the likelier one stays)."""
         if self.alt is not None:
             am, aP, rules, age, log_odds = self.alt
-            am, aP, _, _ = propagate(am, aP, tau, self.q, rules, paddle_y, self.hit_var)
+            am, aP, _, _ = propagate(
+                am, aP, tau, self.q, rules, paddle_y, self.hit_var, self.corner_var
+            )
             self.alt = (am, aP, rules, age + tau, log_odds)
             if age + tau >= ALTERNATIVE_S:
                 self._settle(log_odds > 0.0)
@@ -442,7 +494,9 @@ class BallEmbedding:
                 rules = replace(self.rules, player_returns=not reflected)
             else:
                 rules = replace(self.rules, opponent_returns=not reflected)
-            am, aP, _, _ = propagate(m0, P0, tau, self.q, rules, paddle_y, self.hit_var)
+            am, aP, _, _ = propagate(
+                m0, P0, tau, self.q, rules, paddle_y, self.hit_var, self.corner_var
+            )
             self.alt = (am, aP, rules, 0.0, 0.0)
 
     def _weigh(self, z: Array, R: Array, H: Array) -> bool:
@@ -560,7 +614,12 @@ class BallEmbedding:
         m, P, ln_z = moment_match_miss(self.m, self.P, lo, hi, ratio)
         if ln_z < LOST_LOOK_NATS:
             self.lost_looks += 1
-            m, P, _ = moment_match_miss(*self._lost(hi - lo), lo, hi, ratio)
+            if self.t - self.seen_t > LOST_RESET_S:
+                self.searches += 1
+                self.alt = None
+                m, P, _ = moment_match_miss(*self._anywhere(), lo, hi, ratio)
+            else:
+                m, P, _ = moment_match_miss(*self._lost(hi - lo), lo, hi, ratio)
         self.m, self.P = m, P
         if self.alt is not None:
             am, aP, rules, age, log_odds = self.alt
@@ -592,6 +651,17 @@ class BallEmbedding:
         P[:2, :2] += np.diag((extent / 2) ** 2)
         return m, P
 
+    def _anywhere(self) -> tuple[Array, Array]:
+        """The belief of a ball that could be anywhere in play: the moments of a uniform
+        position between the paddle lines and the walls (mean at the centre, variance
+        width^2 / 12 per axis) and a velocity N(0, change_var I)."""
+        r = self.rules
+        width = np.array([r.opponent_line - r.player_line, 2.0 * r.wall_h])
+        m = np.zeros(4)
+        m[0] = 0.5 * (r.opponent_line + r.player_line)
+        P = np.diag([*(width**2 / 12.0), self.change_var, self.change_var])
+        return m, P
+
     def _fuse(self, z: Array, R: Array) -> bool:
         """The Kalman update of a sighting taken now (see update)."""
         if self.resting:  # where a resting ball is, the rules already say
@@ -618,6 +688,7 @@ class BallEmbedding:
         self.strikes = 0
         self.m, self.P = _kalman(self.m, self.P, z, R, H)
         self.sightings += 1
+        self.seen_t = max(self.seen_t, self.t)
         return surprise
 
     def ahead(self, horizons: Array, paddle_y: float) -> tuple[Array, Array]:
@@ -625,6 +696,8 @@ class BallEmbedding:
         means, covs = np.empty((len(horizons), 2)), np.empty((len(horizons), 2, 2))
         y = paddle_y if math.isfinite(paddle_y) else math.inf
         for i, tau in enumerate(horizons):
-            m, P, _, _ = propagate(self.m, self.P, float(tau), self.q, self.rules, y, self.hit_var)
+            m, P, _, _ = propagate(
+                self.m, self.P, float(tau), self.q, self.rules, y, self.hit_var, self.corner_var
+            )
             means[i], covs[i] = m[:2], P[:2, :2]
         return means, covs

@@ -148,6 +148,7 @@ def embedding_from_config(cfg: Config) -> BallEmbedding:
         gate=p.surprise_gate,
         change_sd=p.surprise_speed_sd,
         hit_sd=p.hit_speed_sd,
+        corner_sd=p.corner_speed_sd,
     )
 
 
@@ -390,6 +391,7 @@ class ProprioCore:
             "surprises": self.ball.surprises,
             "misses": self.ball.misses,
             "lost_looks": self.ball.lost_looks,
+            "searches": self.ball.searches,
             "reflections": self.ball.reflections,
             "touches": self.ball.touches,
             "touch_placements": self.ball.touch_placements,
