@@ -195,8 +195,8 @@ def test_level_two_findings_reach_the_embedding_once_each(cfg: Config) -> None:
 
 
 def test_negative_findings_off_leaves_only_sightings(cfg: Config) -> None:
-    """proprio.negative_findings = false (the default, as DESIGN.md plans): a look that saw
-    nothing is not fused; a sighting still is."""
+    """proprio.negative_findings = false (sightings only, as DESIGN.md first planned): a
+    look that saw nothing is not fused; a sighting still is."""
     core, box = served_with_fovea(cfg, negative_findings=False)
     core.handle("sensory/belief", level_two_finding(0.01, [1, 0, 0, 0], *box, 0.01))
     outputs_of(core, make_state(0.02))

@@ -35,10 +35,10 @@ knowledge, from the physics config):
 - negative findings: a look at a box that did not see the ball (likelihood ratio r of the
   finding, ball in the box against elsewhere) cuts the belief there, moment-matched
   (:func:`moment_match_miss`); a look the belief cannot explain (it was sure the ball was
-  there) first widens it, the velocity half kept, half started over; one that comes after
-  LOST_RESET_S without a sighting says the ball is nowhere the belief can reach: it starts
-  over from the table's moments (anywhere between the paddles, any velocity), so level 2's
-  looks, led by it, search the whole table;
+  there) first widens it, the velocity half kept, half started over; a look that misses
+  after LOST_RESET_S without a sighting says the ball is nowhere the belief can reach: it
+  starts over from the table's moments (anywhere between the paddles, any velocity; at most
+  once per LOST_RESET_S), so level 2's looks, led by it, search the whole table;
 - late sightings and findings: replayed at their own time through the kept steps.
 """
 
@@ -84,8 +84,8 @@ SERVE_NODES = 64
 LOST_LOOK_NATS = math.log(0.1)
 # The weight a belief shown wrong keeps on its old velocity (see BallEmbedding._lost).
 LOST_KEEP = 0.5
-# Unseen this long (s) in play when a look shows the belief wrong: the ball has gone where
-# widening cannot follow (a deflection along a paddle's face, a return the rules did not
+# Unseen this long (s) in play when a look misses it: the ball has gone where widening
+# cannot follow (a deflection along a paddle's face, a return the rules did not
 # foresee), and the belief starts over from the whole table (BallEmbedding._anywhere). In
 # play a ball is seen about 20 times a second: a gap of 0.4 s is a loss, not bad luck.
 LOST_RESET_S = 0.4
@@ -381,6 +381,7 @@ class BallEmbedding:
         self.lost_looks = 0  # of them, ones the belief could not explain (it was widened)
         self.searches = 0  # of those, ones long unseen: the belief started over (whole table)
         self.seen_t = -math.inf  # when a sighting was last fused (or the ball put by the rules)
+        self.searched_t = -math.inf  # when the belief last started over from the whole table
         # The other outcome at the last paddle line: (m, P, its rules, its age in s, its
         # log odds against the belief).
         self.alt: tuple[Array, Array, Rules, float, float] | None = None  # + log odds
@@ -611,15 +612,16 @@ class BallEmbedding:
         (by their ln Z)."""
         if self.resting:
             return 0.0
-        m, P, ln_z = moment_match_miss(self.m, self.P, lo, hi, ratio)
+        if self.t - max(self.seen_t, self.searched_t) > LOST_RESET_S:
+            # Looks have missed the ball for that long: it is nowhere the belief reaches.
+            self.searches += 1
+            self.searched_t, self.alt = self.t, None
+            m, P, ln_z = moment_match_miss(*self._anywhere(), lo, hi, ratio)
+        else:
+            m, P, ln_z = moment_match_miss(self.m, self.P, lo, hi, ratio)
         if ln_z < LOST_LOOK_NATS:
             self.lost_looks += 1
-            if self.t - self.seen_t > LOST_RESET_S:
-                self.searches += 1
-                self.alt = None
-                m, P, _ = moment_match_miss(*self._anywhere(), lo, hi, ratio)
-            else:
-                m, P, _ = moment_match_miss(*self._lost(hi - lo), lo, hi, ratio)
+            m, P, _ = moment_match_miss(*self._lost(hi - lo), lo, hi, ratio)
         self.m, self.P = m, P
         if self.alt is not None:
             am, aP, rules, age, log_odds = self.alt

@@ -223,7 +223,7 @@ class ProprioCore:
         its sample, the finding's own evidence, free of the prior level 3 gave it) at the
         time of the frame it was seen in; when it looked and did not, the block it looked
         at and the finding's likelihood ratio (a ball confidently believed there must be
-        elsewhere), when ``negative_findings`` is on (it is off by default).
+        elsewhere), when ``negative_findings`` is on (the default).
         """
         if self.cfg.evidence == "oracle":
             z = self.oracle(state.t, state.ball[:2])
