@@ -255,14 +255,14 @@ def propagate(
             events.append((side, reflects))
         if not reflects:
             continue
+        added = 0.0  # velocity variance the reflection adds (none at a wall)
         if axis == 0:
-            extra = hit_var
+            added = hit_var
             if side == "player" and corner_var > 0.0:
-                extra += corner_probability(m, P, rules, paddle_y) * corner_var
+                added += corner_probability(m, P, rules, paddle_y) * corner_var
         m, P = _mirror(m, P, axis, line, 1.0 if axis == 1 else RESTITUTION)
-        if axis == 0:
-            P[2, 2] += extra
-            P[3, 3] += extra
+        P[2, 2] += added
+        P[3, 3] += added
         turns += 1
     m, P = flight(m, P, max(tau, 0.0), q)
     return m, P, turns, events
@@ -379,7 +379,7 @@ class BallEmbedding:
         self.touches = 0  # hits the player's paddle felt
         self.touch_placements = 0  # of them, ones that placed a belief that was elsewhere
         self.lost_looks = 0  # of them, ones the belief could not explain (it was widened)
-        self.searches = 0  # of those, ones long unseen: the belief started over (whole table)
+        self.searches = 0  # looks that missed after LOST_RESET_S unseen: started over (table)
         self.seen_t = -math.inf  # when a sighting was last fused (or the ball put by the rules)
         self.searched_t = -math.inf  # when the belief last started over from the whole table
         # The other outcome at the last paddle line: (m, P, its rules, its age in s, its
