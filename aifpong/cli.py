@@ -31,6 +31,7 @@ LAZY_COMMANDS = {
     "sim": ("aifpong.sim", "run the services' cores in one process under a lockstep scheduler"),
     "bench": ("aifpong.bench", "benchmark the hot paths (MuJoCo, camera, bus) and the agents"),
     "vision": ("aifpong.vision", "train and test the weak generative models; draw their figures"),
+    "alive": ("aifpong.alive", "exit 0 when the named services' liveliness tokens are on the bus"),
 }
 # Set by `up` in its children: the supervisor's pid, so a child dies with its supervisor.
 SUPERVISOR_ENV = "AIFPONG_SUPERVISOR_PID"

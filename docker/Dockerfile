@@ -25,6 +25,9 @@ COPY configs ./configs
 # Editable, so the package keeps finding configs/default.toml beside shared/ (the config
 # loader looks for it there, and a plain wheel does not carry configs/).
 RUN pip install -e .
+# Byte-code made now: /app is read-only to the services, so no run would cache it, and
+# every start (each health check's `aifpong alive` too) would compile the sources again.
+RUN python -m compileall -q aifpong shared services
 
 # Services run as an unprivileged user; nothing in /app needs to be written at run time.
 RUN useradd --create-home --uid 1000 pong

@@ -22,9 +22,21 @@ x-service: &service
   restart: unless-stopped
   init: true
 
+# Healthy while the service's liveliness token is on the router: `aifpong alive` asks the
+# router, so a service that hangs up, crashes or cannot reach it turns unhealthy. Every
+# check is a Python start (about 0.2 s of CPU), hence the long interval once started.
+x-health: &health
+  interval: 30s
+  timeout: 10s
+  retries: 3
+  start_period: 60s
+  start_interval: 2s
+
 services:
   router:
     # Keep the tag in step with eclipse-zenoh in pyproject.toml (same protocol version).
+    # No health check: the image (zenohd on Alpine) has no zenoh client to ask with. A
+    # service that starts before it listens exits and is restarted.
     image: eclipse/zenoh:1.10.2
     command: ["--config", "/etc/zenoh/router.json5"]
     volumes:
@@ -37,19 +49,31 @@ services:
   physics:
     <<: *service
     command: ["run", "physics", "--connect", "tcp/router:7447"]
+    healthcheck:
+      <<: *health
+      test: ["CMD", "aifpong", "alive", "physics", "--connect", "tcp/router:7447"]
 
   camera:
     <<: *service
     command: ["run", "camera", "--connect", "tcp/router:7447"]
+    healthcheck:
+      <<: *health
+      test: ["CMD", "aifpong", "alive", "camera", "--connect", "tcp/router:7447"]
 
   proprio:
     <<: *service
     # fovea (level 2's sightings) or oracle (the true ball from physics/state).
     command: ["--set", "proprio.evidence='${AIFPONG_EVIDENCE:-fovea}'", "run", "proprio", "--connect", "tcp/router:7447"]
+    healthcheck:
+      <<: *health
+      test: ["CMD", "aifpong", "alive", "proprio", "--connect", "tcp/router:7447"]
 
   sensory:
     <<: *service
     command: ["run", "sensory", "--connect", "tcp/router:7447"]
+    healthcheck:
+      <<: *health
+      test: ["CMD", "aifpong", "alive", "sensory", "--connect", "tcp/router:7447"]
     volumes:
       - ../.cache:/app/.cache:ro
 
@@ -57,8 +81,14 @@ services:
     <<: *service
     # Level 4: the paddle's target by expected free energy, sent down to level 3.
     command: ["run", "intero", "--connect", "tcp/router:7447"]
+    healthcheck:
+      <<: *health
+      test: ["CMD", "aifpong", "alive", "intero", "--connect", "tcp/router:7447"]
 
   baseline:
     <<: *service
     command: ["run", "baseline", "--connect", "tcp/router:7447"]
+    healthcheck:
+      <<: *health
+      test: ["CMD", "aifpong", "alive", "baseline", "--connect", "tcp/router:7447"]
     profiles: ["baseline"]
