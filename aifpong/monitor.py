@@ -81,6 +81,24 @@ def game_from_stats(extra: dict[str, Any]) -> dict[str, Any] | None:
     }
 
 
+def sum_games(games: list[dict[str, Any]]) -> dict[str, Any]:
+    """The figures of one match played by several world processes in turn: scores, hits
+    and misses added, the hit rate hits / (hits + misses) over them all."""
+    if len(games) == 1:
+        return games[0]
+    score = {side: sum(g["score"][side] for g in games) for side in ("player", "opponent")}
+    hits = sum(g["hits"] or 0 for g in games)
+    misses = sum(g["misses"] or 0 for g in games)
+    tries = hits + misses
+    return {
+        "score": score,
+        "hit_rate": hits / tries if tries else None,
+        "hits": hits,
+        "misses": misses,
+        "incarnations": len(games),
+    }
+
+
 # --- the state -------------------------------------------------------------------------
 
 
@@ -100,6 +118,9 @@ class MonitorState:
     services: dict[str, ServiceView] = field(default_factory=dict)
     tally: GameTally = field(default_factory=GameTally)
     bad_stats: int = 0
+    # The game figures of earlier physics processes: a restarted world's scoreboard starts
+    # over, and the match's figures are the sum over its incarnations.
+    past_games: list[dict[str, Any]] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         for name in self.expected:
@@ -107,6 +128,15 @@ class MonitorState:
 
     def add_stats(self, msg: Stats, now: float | None = None) -> None:
         view = self.services.setdefault(msg.service, ServiceView())
+        old = view.stats
+        if (
+            msg.service == "physics"
+            and old is not None
+            and old.extra.get("pid") != msg.extra.get("pid")
+        ):
+            figures = game_from_stats(old.extra)
+            if figures is not None:
+                self.past_games.append(figures)
         view.stats, view.received = msg, time.monotonic() if now is None else now
 
     def set_alive(self, names: list[str]) -> None:
@@ -120,7 +150,7 @@ class MonitorState:
         if physics is not None and physics.stats is not None:
             figures = game_from_stats(physics.stats.extra)
             if figures is not None:
-                return figures
+                return sum_games([*self.past_games, figures])
         return self.tally.figures()
 
     def snapshot(self, now: float | None = None) -> dict[str, Any]:

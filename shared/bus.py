@@ -11,6 +11,7 @@ import collections
 import contextlib
 import json
 import logging
+import math
 import os
 import threading
 import time
@@ -37,6 +38,16 @@ LATENCY_WINDOW = 2000
 # 2 cores, a 250 Hz loop is often pre-empted for a few ms, and skipping every tick more
 # than one period late cost the camera 9 % of its rate. Beyond it, the loop has stalled.
 CATCH_UP_S = 0.02
+# Samples a latest-value inbox holds between reads: the reader decodes from the newest back
+# and keeps the first valid one, so a flood of garbage costs at most this many decodes.
+LATEST_KEEP = 4
+# A node drops a valid message stamped more than STALE_S (s) before its own sim time, or more
+# than FUTURE_S after it: a replay of old traffic or a forged stamp would otherwise move the
+# clock every level schedules by (a stamp far ahead would stop a core's ticks for good). In
+# play inputs lag the clock by the bus latency, tens of ms; a restarted world resumes at its
+# peers' time (services/physics/node.py), so real inputs stay within the window.
+STALE_S = 2.0
+FUTURE_S = 1.0
 
 
 def zenoh_config(
@@ -101,6 +112,7 @@ class TopicStats:
     count: int = 0
     bad: int = 0
     drops: int = 0
+    untimely: int = 0  # valid messages whose sim time t is far from the receiver's (dropped)
     window_count: int = 0
     window_start: float = field(default_factory=time.monotonic)
     rate_hz: float = 0.0
@@ -123,6 +135,7 @@ class TopicStats:
             "rate_hz": round(self.rate_hz, 3),
             "drops": self.drops,
             "bad": self.bad,
+            "untimely": self.untimely,
             "latency_ms_p50": None if lat is None else round(float(np.percentile(lat, 50)), 4),
             "latency_ms_p99": None if lat is None else round(float(np.percentile(lat, 99)), 4),
         }
@@ -142,9 +155,11 @@ def percentiles_ms(values: collections.deque) -> dict[str, float | None]:
 class Inbox:
     """Raw samples of one subscription, filled by the Zenoh callback thread.
 
-    latest=True keeps one sample (a ring of one: only the newest matters); overwritten
-    samples count as drops. latest=False keeps up to queue_size in order. ``arrivals``
-    counts every sample Zenoh delivered here, read or not.
+    latest=True keeps the newest LATEST_KEEP samples, of which the reader takes the newest
+    valid one (only the newest matters, but a garbage sample must not displace a good one
+    that came just before it); overwritten and superseded samples count as drops.
+    latest=False keeps up to queue_size in order. ``arrivals`` counts every sample Zenoh
+    delivered here, read or not.
     """
 
     def __init__(
@@ -157,7 +172,7 @@ class Inbox:
         self.topic, self.sub, self.stats = topic, sub, stats
         self._wake = wake if sub.wake else None
         self._items: collections.deque = collections.deque(
-            maxlen=1 if sub.latest else sub.queue_size
+            maxlen=LATEST_KEEP if sub.latest else sub.queue_size
         )
         self.arrivals = 0
 
@@ -256,25 +271,43 @@ class Bus:
         return tap
 
     def receive(self, inbox: Inbox) -> list[tuple[Message, float]]:
-        """Decode what arrived on an inbox: (message, receive wall time), bad ones counted."""
+        """Decode what arrived on an inbox: (message, receive wall time), bad ones counted.
+
+        A latest-value inbox yields at most one message, its newest valid sample: samples
+        are decoded from the newest back, and those older than the one taken are dropped
+        (superseded) without being decoded.
+        """
+        items = inbox.drain()
         stats = inbox.stats
-        good = []
-        for payload, recv_wall, stamp in inbox.drain():
-            stats.count += 1
-            stats.window_count += 1
-            try:
-                msg = decode(payload, inbox.sub.schema)
-            except MessageError as exc:
-                stats.bad += 1
-                now = time.monotonic()
-                if now - stats.last_bad_log > BAD_LOG_PERIOD_S:
-                    stats.last_bad_log = now
-                    log.warning("%s: dropped bad message on %s: %s", self.service, inbox.topic, exc)
-                continue
-            if stamp is not None:
-                stats.latencies_ms.append((recv_wall - stamp.get_time().timestamp()) * 1e3)
-            good.append((msg, recv_wall))
-        return good
+        stats.count += len(items)
+        stats.window_count += len(items)
+        if inbox.sub.latest:
+            for i in range(len(items) - 1, -1, -1):
+                got = self._decode(inbox, *items[i])
+                if got is not None:
+                    stats.drops += i
+                    return [got]
+            return []
+        return [got for item in items if (got := self._decode(inbox, *item)) is not None]
+
+    def _decode(
+        self, inbox: Inbox, payload: bytes, recv_wall: float, stamp: Any
+    ) -> tuple[Message, float] | None:
+        """One sample as (message, receive wall time), or None (counted and logged) when
+        it is not a valid message of the inbox's schema."""
+        stats = inbox.stats
+        try:
+            msg = decode(payload, inbox.sub.schema)
+        except MessageError as exc:
+            stats.bad += 1
+            now = time.monotonic()
+            if now - stats.last_bad_log > BAD_LOG_PERIOD_S:
+                stats.last_bad_log = now
+                log.warning("%s: dropped bad message on %s: %s", self.service, inbox.topic, exc)
+            return None
+        if stamp is not None:
+            stats.latencies_ms.append((recv_wall - stamp.get_time().timestamp()) * 1e3)
+        return msg, recv_wall
 
     def declare_token(self, name: str | None = None) -> zenoh.LivelinessToken:
         token = self.session.liveliness().declare_token(self.key(f"alive/{name or self.service}"))
@@ -303,6 +336,16 @@ class Bus:
             except MessageError as exc:
                 log.warning("bad reply on %s: %s", topic, exc)
         return replies
+
+    def peers_sim_time(self, timeout_s: float = 0.5) -> float | None:
+        """The newest sim time the other services' stats report now (their clocks follow
+        their newest stamped input), or None when none answers."""
+        times = [
+            s.t
+            for s in self.query("*/stats/now", Stats, timeout_s=timeout_s)
+            if s.service != self.service and math.isfinite(s.t)
+        ]
+        return max(times) if times else None
 
     def alive(self) -> list[str]:
         """Names of services whose liveliness tokens are present under this prefix."""
@@ -371,6 +414,11 @@ class SimClock:
         self._t: float | None = None
         self._wall = 0.0
 
+    @property
+    def started(self) -> bool:
+        """Whether an input has set the clock yet."""
+        return self._t is not None
+
     def observe(self, t: float, wall: float) -> None:
         if self._t is None or t >= self._t:
             self._t, self._wall = t, wall
@@ -393,7 +441,12 @@ class Node:
     """
 
     def __init__(
-        self, core: Core, bus: Bus, stats_period_s: float = 1.0, own_clock: bool = False
+        self,
+        core: Core,
+        bus: Bus,
+        stats_period_s: float = 1.0,
+        own_clock: bool = False,
+        start_t: float = 0.0,
     ) -> None:
         self.core, self.bus = core, bus
         self.stats_period_s = stats_period_s
@@ -401,7 +454,8 @@ class Node:
         self.clock = SimClock()
         self.loop = RateLoop(core.rate_hz)
         self.stop_event = threading.Event()
-        self.started = time.time()
+        # An own clock reads start_t now (a restarted world resumes its peers' sim time).
+        self.started = time.time() - start_t
         self.wake = threading.Event()
         self._inboxes = [
             bus.subscribe(topic, sub, self.wake) for topic, sub in core.subscriptions.items()
@@ -416,6 +470,9 @@ class Node:
         """One loop iteration: deliver inputs, tick, publish outputs, maybe stats."""
         for inbox in self._inboxes:
             for msg, recv_wall in self.bus.receive(inbox):
+                if not self._timely(msg.t, recv_wall):
+                    inbox.stats.untimely += 1
+                    continue
                 self._note_loop_latency(msg.t, recv_wall)
                 self.clock.observe(msg.t, recv_wall)
                 self.core.handle(inbox.topic, msg)
@@ -427,6 +484,17 @@ class Node:
         if now - self._last_stats >= self.stats_period_s:
             self._last_stats = now
             self.bus.publish(f"{self.core.name}/stats", self.stats_message())
+
+    def _timely(self, t: float, recv_wall: float) -> bool:
+        """Whether a message's sim time lies within [now - STALE_S, now + FUTURE_S] of this
+        node's clock at its receipt (any t before the clock has heard anything)."""
+        if self.own_clock:
+            now = recv_wall - self.started
+        elif self.clock.started:
+            now = self.clock.now(recv_wall)
+        else:
+            return True
+        return now - STALE_S <= t <= now + FUTURE_S
 
     def _remember_sent(self, t: float) -> None:
         if t not in self._sent_at:
@@ -491,11 +559,15 @@ def run_service(
     *,
     connect: list[str] | None = None,
     own_clock: bool = False,
+    resume: Callable[[Bus], float] | None = None,
     queryables: dict[str, Callable[[], Message]] | None = None,
     duration_s: float | None = None,
     stop_event: threading.Event | None = None,
 ) -> None:
     """The imperative shell of every service: session, node, queryables, run, close.
+
+    ``resume`` (own-clock cores) asks the bus, before the node starts, for the sim time to
+    start from, and the node's clock starts there.
 
     SIGINT/SIGTERM stop the loop cleanly (tokens undeclared, session closed). ``cfg`` is the
     whole validated Config: its bus section sets the session, and the full config answers
@@ -504,7 +576,10 @@ def run_service(
     import signal
 
     with connected_bus(cfg.bus, core.name, connect=connect) as bus:
-        node = Node(core, bus, stats_period_s=cfg.bus.stats_period_s, own_clock=own_clock)
+        start_t = resume(bus) if resume is not None else 0.0
+        node = Node(
+            core, bus, stats_period_s=cfg.bus.stats_period_s, own_clock=own_clock, start_t=start_t
+        )
         if stop_event is not None:
             node.stop_event = stop_event
         bus.declare_queryable(f"{core.name}/config", config_answer(cfg.to_dict()))

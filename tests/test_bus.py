@@ -198,3 +198,61 @@ def test_sim_clock_follows_the_newest_input() -> None:
     clock.observe(5.0, wall=100.0)
     clock.observe(4.0, wall=101.0)  # an older stamp arriving late does not move time back
     assert clock.now(100.5) == pytest.approx(5.5)
+
+
+def test_latest_delivery_keeps_the_newest_valid_sample_under_garbage(
+    buses: tuple[Bus, Bus],
+) -> None:
+    """A valid sample followed by garbage: the reader still gets the valid one, and counts
+    the garbage as bad and the older valid sample as superseded."""
+    alpha, beta = buses
+    topic = "physics/cmd/paddle"
+    inbox = beta.subscribe(topic, Subscription(PaddleCmd, latest=True))
+    time.sleep(0.2)
+    publish_until_arrived(inbox, lambda: alpha.publish(topic, PaddleCmd(t=1.0, vy=0.1)))
+    publish_until_arrived(inbox, lambda: alpha.publish(topic, PaddleCmd(t=2.0, vy=0.2)))
+    publish_until_arrived(inbox, lambda: alpha.put_raw(topic, b"\xc1garbage"))
+    got = beta.receive(inbox)
+    assert [msg.t for msg, _ in got] == [2.0]
+    stats = beta.stats[topic]
+    assert stats.bad == 1 and stats.drops == 1 and stats.count == 3
+
+
+class _Clocked:
+    """A core that records the sim times of what it was handed."""
+
+    name, rate_hz = "clocked", 100.0
+
+    def __init__(self) -> None:
+        self.subscriptions = {"physics/cmd/paddle": Subscription(PaddleCmd, latest=False)}
+        self.seen: list[float] = []
+
+    def handle(self, topic: str, msg) -> None:
+        self.seen.append(msg.t)
+
+    def tick(self, t: float) -> list:
+        return []
+
+    def extra_stats(self) -> dict:
+        return {}
+
+
+def test_a_node_drops_stale_and_future_stamps_and_counts_them(buses: tuple[Bus, Bus]) -> None:
+    """Once its clock reads about 100 s, a node takes t within [now - STALE_S, now +
+    FUTURE_S] and drops a stamp far behind or ahead (counted untimely), so a forged or
+    replayed stamp cannot move its clock."""
+    from shared.bus import FUTURE_S, STALE_S
+
+    alpha, beta = buses
+    core = _Clocked()
+    node = Node(core, beta)
+    topic = "physics/cmd/paddle"
+    time.sleep(0.2)
+    stamps = [100.0, 100.0 - STALE_S - 5.0, 100.0 + FUTURE_S + 5.0, 100.5, 1e6]
+    for i, t in enumerate(stamps):
+        alpha.publish(topic, PaddleCmd(t=t, vy=0.0))
+        assert wait_for(lambda i=i: node._inboxes[0].arrivals > i)
+        node.step()
+    assert core.seen == [100.0, 100.5]
+    assert beta.stats[topic].untimely == 3
+    assert node.clock.now() < 110.0

@@ -341,6 +341,20 @@ def test_game_figures_prefer_the_physics_stats_over_events() -> None:
     assert game_from_stats({"hits": 3}) is None
 
 
+def test_a_restarted_world_adds_its_figures_to_the_earlier_ones() -> None:
+    """A new physics pid starts its scoreboard at zero: the match is the sum."""
+    state = MonitorState(expected=("physics",))
+    first = {"score": [2, 1], "hits": 4, "misses": 1, "hit_rate": 0.8, "pid": 10}
+    state.add_stats(_stats("physics", 100.0, first))
+    state.add_stats(_stats("physics", 100.0, {**first, "score": [3, 1], "hits": 6}))
+    restarted = {"score": [0, 1], "hits": 1, "misses": 1, "hit_rate": 0.5, "pid": 11}
+    state.add_stats(_stats("physics", 100.0, restarted))
+    game = state.game()
+    assert game["score"] == {"player": 3, "opponent": 2}
+    assert (game["hits"], game["misses"], game["incarnations"]) == (7, 2, 2)
+    assert game["hit_rate"] == pytest.approx(7 / 9)
+
+
 def test_a_service_whose_stats_stop_is_marked_silent() -> None:
     state = MonitorState(stats_period_s=1.0)
     state.add_stats(_stats("camera", 250.0), now=100.0)

@@ -134,6 +134,24 @@ def test_serve_draws_stay_within_config(cfg):
     assert directions == [True, False, True, False]
 
 
+def test_a_resumed_world_starts_at_its_peers_time_and_serves_after_the_delay(cfg):
+    """resume(t0): sim time goes on from t0 (whole steps), the ball at rest, a serve
+    serve_delay_s later; a resume to a time that is no time is refused."""
+    core = PhysicsCore(cfg)
+    core.resume(123.456)
+    assert core.time == pytest.approx(123.456, abs=core.dt)
+    out = run(core, core.time + cfg.physics.serve_delay_s + 0.05)
+    first = states(out)[0]
+    assert 123.456 < first.t <= 123.456 + 2.0 / core.rate_hz and not first.in_play
+    serve = events(out, "serve")
+    assert len(serve) == 1
+    assert serve[0].t == pytest.approx(core.resumed_at + cfg.physics.serve_delay_s, abs=0.011)
+    assert core.extra_stats()["resumed_at"] == core.resumed_at
+    for bad in (math.nan, -1.0, math.inf):
+        with pytest.raises(ValueError, match="resume"):
+            PhysicsCore(cfg).resume(bad)
+
+
 def test_serve_from_the_centre_after_the_delay(cfg):
     core = PhysicsCore(cfg)
     out = run(core, cfg.physics.serve_delay_s + 0.05)

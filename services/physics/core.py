@@ -161,6 +161,7 @@ class PhysicsCore:
         self.opponent_hits = 0
         self.opponent_misses = 0
         self.timeouts = 0
+        self.resumed_at: float | None = None  # the sim time a restarted world resumed from
         self.serve = 1  # number of the current rally, from 1
         self.rallies_done = 0  # rallies ended by a point or a timeout
         self.rally_hits = 0
@@ -183,6 +184,18 @@ class PhysicsCore:
         self._seen: collections.deque = collections.deque(maxlen=delay + 1)
         self._aim = 0.0
         self._approaching = False
+
+    def resume(self, t0: float) -> None:
+        """Start the world at sim time t0 instead of 0 (a restarted world joining peers
+        whose clocks read t0): the ball at rest, the next serve serve_delay_s later. The
+        step counter starts at round(t0 / dt), so sim time stays step_count * dt."""
+        if not (math.isfinite(t0) and t0 >= 0.0):
+            raise ValueError(f"cannot resume the world at sim time {t0}")
+        self.step_count = round(t0 / self.dt)
+        self.time = self.step_count * self.dt
+        self.resumed_at = self.time
+        self._cmd_arrival = -math.inf
+        self._schedule_serve()
 
     # --- Core protocol ----------------------------------------------------------------
 
@@ -227,6 +240,7 @@ class PhysicsCore:
             "catchups_capped": self.catchups_capped,
             "dropped_s": self.dropped_s,
             "bad_commands": self.bad_commands,
+            "resumed_at": self.resumed_at,
         }
 
     # --- stepping ---------------------------------------------------------------------
