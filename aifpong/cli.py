@@ -31,6 +31,7 @@ LAZY_COMMANDS = {
     "sim": ("aifpong.sim", "run the services' cores in one process under a lockstep scheduler"),
     "bench": ("aifpong.bench", "benchmark the hot paths (MuJoCo, camera, bus) and the agents"),
     "vision": ("aifpong.vision", "train and test the weak generative models; draw their figures"),
+    "fuzz": ("aifpong.fuzz", "publish corrupted copies of every topic (bad input is dropped)"),
     "alive": ("aifpong.alive", "exit 0 when the named services' liveliness tokens are on the bus"),
 }
 # Set by `up` in its children: the supervisor's pid, so a child dies with its supervisor.

@@ -24,6 +24,13 @@ MAX_ARRAY_ELEMENTS = 1 << 20
 MAX_STRING = 256
 MAX_JSON_ITEMS = 4096
 ARRAY_EXT = 1
+# Physical bounds: a finite value far outside them is as wrong as a NaN (a forged or corrupt
+# message) and would wreck a filter as surely. World positions (m) and velocities (m/s);
+# variances (m^2, (m/s)^2); sim times (s, about 30 years); normalised image coordinates.
+WORLD_BOUND = 100.0
+VARIANCE_BOUND = 1e6
+MAX_SIM_T = 1e9
+NORM_BOUND = 10.0
 _ALLOWED_DTYPES = {"<f4", "<f8", "|u1", "<i2", "<i4", "<i8", "|i1", "|b1"}
 
 
@@ -71,6 +78,7 @@ class Array:
     shape: tuple[int | None, ...]
     finite: bool = True
     max_elements: int = MAX_ARRAY_ELEMENTS
+    bound: float = math.inf  # every element within [-bound, bound]
 
 
 @dataclass(frozen=True)
@@ -97,7 +105,7 @@ class Message:
 
     sender: str = spec(Str(), default="")
     seq: int = spec(Int(0), default=0)
-    t: float = spec(Num(), default=0.0)
+    t: float = spec(Num(0.0, MAX_SIM_T), default=0.0)
 
     def fields(self) -> dict[str, Any]:
         return {name: getattr(self, name) for name, _ in layout(type(self)).specs}
@@ -157,15 +165,15 @@ class PhysicsState(Message):
     """Level 0 world state at sim time t (world metres, m/s)."""
 
     SCHEMA: ClassVar[str] = "physics.state"
-    ball: np.ndarray = spec(Array("f8", (4,)))  # x, y, vx, vy
-    player: np.ndarray = spec(Array("f8", (4,)))  # x, y, vx, vy
-    opponent: np.ndarray = spec(Array("f8", (4,)))  # x, y, vx, vy
+    ball: np.ndarray = spec(Array("f8", (4,), bound=WORLD_BOUND))  # x, y, vx, vy
+    player: np.ndarray = spec(Array("f8", (4,), bound=WORLD_BOUND))  # x, y, vx, vy
+    opponent: np.ndarray = spec(Array("f8", (4,), bound=WORLD_BOUND))  # x, y, vx, vy
     score_player: int = spec(Int(0))
     score_opponent: int = spec(Int(0))
     serve: int = spec(Int(0))  # serve (rally) number, from 1
     rally_hits: int = spec(Int(0))  # player hits in the current rally
     in_play: bool = spec(Bool())
-    cmd_t: float = spec(Num())  # t stamp of the paddle command in force (-1: none)
+    cmd_t: float = spec(Num(-1.0, MAX_SIM_T))  # t stamp of the paddle command in force (-1: none)
     cmd_fresh: bool = spec(Bool())  # False when the command timed out (treated as zero)
 
 
@@ -184,7 +192,7 @@ class PhysicsEvent(Message):
     serve: int = spec(Int(0))
     score_player: int = spec(Int(0))
     score_opponent: int = spec(Int(0))
-    ball: np.ndarray = spec(Array("f8", (4,)))
+    ball: np.ndarray = spec(Array("f8", (4,), bound=WORLD_BOUND))
 
 
 @schema
@@ -218,12 +226,12 @@ class Fovea(Message):
     """
 
     SCHEMA: ClassVar[str] = "camera.fovea"
-    eye: np.ndarray = spec(Array("f8", (2,)))
-    eye_velocity: np.ndarray = spec(Array("f8", (2,)))
+    eye: np.ndarray = spec(Array("f8", (2,), bound=NORM_BOUND))
+    eye_velocity: np.ndarray = spec(Array("f8", (2,), bound=1e4))
     acuity: int = spec(Int(1, 5))
     cells: np.ndarray = spec(Array("i2", (None, 3), max_elements=15))
     coeffs: np.ndarray = spec(Array("f4", (None, 3), max_elements=15))
-    frame_t: float = spec(Num())
+    frame_t: float = spec(Num(0.0, MAX_SIM_T))
 
     def check_together(self) -> None:
         if len(self.cells) != len(self.coeffs):
@@ -239,7 +247,7 @@ class Frame(Message):
 
     SCHEMA: ClassVar[str] = "camera.frame"
     image: np.ndarray = spec(Array("u1", (128, 256)))
-    eye: np.ndarray = spec(Array("f8", (2,)))
+    eye: np.ndarray = spec(Array("f8", (2,), bound=NORM_BOUND))
     acuity: int = spec(Int(1, 5))
 
 
@@ -281,21 +289,21 @@ class SensoryBelief(Message):
     """
 
     SCHEMA: ClassVar[str] = "sensory.belief"
-    q_ball: np.ndarray = spec(Array("f4", (16, 32)))
+    q_ball: np.ndarray = spec(Array("f4", (16, 32), bound=1.0))
     fixation: int = spec(Int(0, 511))
     acuity: int = spec(Int(1, 5))
-    target: np.ndarray = spec(Array("f8", (2,)))
-    eye: np.ndarray = spec(Array("f8", (2,)))
-    what: np.ndarray = spec(Array("f8", (4,)))
+    target: np.ndarray = spec(Array("f8", (2,), bound=NORM_BOUND))
+    eye: np.ndarray = spec(Array("f8", (2,), bound=NORM_BOUND))
+    what: np.ndarray = spec(Array("f8", (4,), bound=1.0))
     where_cell: int = spec(Int(0, 511))
     where_p: float = spec(Num(0.0, 1.0))
-    g_best: np.ndarray = spec(Array("f8", (None,), max_elements=16))
-    fixation_t: float = spec(Num())
-    ball_mean: np.ndarray = spec(Array("f8", (2,)))
-    ball_cov: np.ndarray = spec(Array("f8", (2, 2)))
-    sample_t: float = spec(Num())
-    block_lo: np.ndarray = spec(Array("f8", (2,)))
-    block_hi: np.ndarray = spec(Array("f8", (2,)))
+    g_best: np.ndarray = spec(Array("f8", (None,), max_elements=16, bound=1e6))
+    fixation_t: float = spec(Num(0.0, MAX_SIM_T))
+    ball_mean: np.ndarray = spec(Array("f8", (2,), bound=WORLD_BOUND))
+    ball_cov: np.ndarray = spec(Array("f8", (2, 2), bound=VARIANCE_BOUND))
+    sample_t: float = spec(Num(0.0, MAX_SIM_T))
+    block_lo: np.ndarray = spec(Array("f8", (2,), bound=WORLD_BOUND))
+    block_hi: np.ndarray = spec(Array("f8", (2,), bound=WORLD_BOUND))
     block_ratio: float = spec(Num(0.0, 1e12))
 
     def check_together(self) -> None:
@@ -326,17 +334,21 @@ class ProprioBelief(Message):
     """
 
     SCHEMA: ClassVar[str] = "proprio.belief"
-    mean: np.ndarray = spec(Array("f8", (8,)))
-    cov: np.ndarray = spec(Array("f8", (8, 8)))
-    y_star: float = spec(Num())
+    mean: np.ndarray = spec(Array("f8", (8,), bound=WORLD_BOUND))
+    cov: np.ndarray = spec(Array("f8", (8, 8), bound=VARIANCE_BOUND))
+    y_star: float = spec(Num(-WORLD_BOUND, WORLD_BOUND))
     target_source: str = spec(Str(TARGET_SOURCES))
     free_energy: float = spec(Num())
     action: float = spec(Num(-100.0, 100.0))
     ball_seen: bool = spec(Bool())
-    evidence_age_s: float = spec(Num(0.0))
-    pred_t: np.ndarray = spec(Array("f8", (None,), max_elements=MAX_PREDICTIONS))
-    pred_mean: np.ndarray = spec(Array("f8", (None, 2), max_elements=2 * MAX_PREDICTIONS))
-    pred_cov: np.ndarray = spec(Array("f8", (None, 2, 2), max_elements=4 * MAX_PREDICTIONS))
+    evidence_age_s: float = spec(Num(0.0, MAX_SIM_T))
+    pred_t: np.ndarray = spec(Array("f8", (None,), max_elements=MAX_PREDICTIONS, bound=MAX_SIM_T))
+    pred_mean: np.ndarray = spec(
+        Array("f8", (None, 2), max_elements=2 * MAX_PREDICTIONS, bound=WORLD_BOUND)
+    )
+    pred_cov: np.ndarray = spec(
+        Array("f8", (None, 2, 2), max_elements=4 * MAX_PREDICTIONS, bound=VARIANCE_BOUND)
+    )
 
     def check_together(self) -> None:
         k = len(self.pred_t)
@@ -368,13 +380,13 @@ class InteroBelief(Message):
 
     SCHEMA: ClassVar[str] = "intero.belief"
     grid: np.ndarray = spec(Array("<i4", (3,)))
-    q_ball: np.ndarray = spec(Array("f4", (None,), max_elements=MAX_INTERO_STATES))
-    q_paddle: np.ndarray = spec(Array("f8", (None,), max_elements=MAX_TARGET_BINS))
-    q_target: np.ndarray = spec(Array("f8", (None,), max_elements=MAX_TARGET_BINS))
+    q_ball: np.ndarray = spec(Array("f4", (None,), max_elements=MAX_INTERO_STATES, bound=1.0))
+    q_paddle: np.ndarray = spec(Array("f8", (None,), max_elements=MAX_TARGET_BINS, bound=1.0))
+    q_target: np.ndarray = spec(Array("f8", (None,), max_elements=MAX_TARGET_BINS, bound=1.0))
     y_star: float = spec(Num(-10.0, 10.0))
     y_star_var: float = spec(Num(0.0, 100.0))
-    G: np.ndarray = spec(Array("f8", (None,), max_elements=MAX_TARGET_BINS))
-    q_pi: np.ndarray = spec(Array("f8", (None,), max_elements=MAX_TARGET_BINS))
+    G: np.ndarray = spec(Array("f8", (None,), max_elements=MAX_TARGET_BINS, bound=1e6))
+    q_pi: np.ndarray = spec(Array("f8", (None,), max_elements=MAX_TARGET_BINS, bound=1.0))
     outcome: str = spec(Str(INTERO_OUTCOMES))
     free_energy: float = spec(Num())
 
@@ -561,6 +573,9 @@ def _check_array(kind: Array, value: Any) -> str | None:
     finite_sum = not (kind.finite and got.kind == "f") or math.isfinite(value.sum())
     if not finite_sum and not np.isfinite(value).all():
         return "contains NaN or infinity"
+    bound = kind.bound
+    if bound < math.inf and value.size and (value.max() > bound or value.min() < -bound):
+        return f"an element outside [-{bound:g}, {bound:g}]"
     return None
 
 
