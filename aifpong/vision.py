@@ -25,7 +25,6 @@ import argparse
 import contextlib
 import dataclasses
 import fcntl
-import hashlib
 import json
 import sys
 import time
@@ -38,13 +37,12 @@ import numpy as np
 from shared.config import Config, repo_path
 from shared.vision import labels as lab
 from shared.vision import model as vm
+from shared.vision.model import config_hash
 
 AGENT_CYCLE = ("random", "tracker", "intercept")
 BATCH_FRAMES = 32  # frames per statistics update (bincount over a batch at once)
 CHI2_LEVELS = (0.5, 0.9, 0.99)
 SEED_MAX = 2**31 - 1
-# Config keys that do not change what a model learns (where it is kept, how it is tested).
-_HASH_EXCLUDE = {"model_path", "test_frames", "test_seed"}
 CONFUSION_DOC = (
     "counts on held-out frames, every cell and fovea position; confusion_level[k-1, t, p]: "
     "level-k weak model alone (one triplet, prior p(z|u_k)), true class t, argmax p; "
@@ -60,26 +58,6 @@ CONFUSION_DOC = (
 def model_path(cfg: Config) -> Path:
     """vision.model_path, relative paths taken from the repository root."""
     return repo_path(cfg.vision.model_path)
-
-
-def config_hash(cfg: Config, frames: int | None = None, seed: int | None = None) -> str:
-    """sha256 (16 hex) of everything that shapes a trained model: format version, vision
-    training keys (with frames/seed as used), physics and opponent sections but the
-    physics seed (training seeds its play itself, from vision.train_seed: a game played
-    under another seed must not retrain the model)."""
-    vision = {k: v for k, v in dataclasses.asdict(cfg.vision).items() if k not in _HASH_EXCLUDE}
-    physics = dataclasses.asdict(cfg.physics)
-    del physics["seed"]
-    vision["train_frames"] = cfg.vision.train_frames if frames is None else frames
-    vision["train_seed"] = cfg.vision.train_seed if seed is None else seed
-    blob = {
-        "format": vm.FORMAT_VERSION,
-        "vision": vision,
-        "physics": physics,
-        "opponent": dataclasses.asdict(cfg.opponent),
-    }
-    text = json.dumps(blob, sort_keys=True, default=str)
-    return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
 def shrinkage(cfg: Config) -> vm.Shrinkage:

@@ -127,11 +127,23 @@ def make_state(
     )
 
 
+# The small vision model's training keys: a process given the model must run under them too,
+# or it refuses the model as trained under another configuration. The slow opponent (it
+# misses now and then) lets the end-to-end tests see points scored within seconds.
+SMALL_VISION = ["vision.segment_frames=100", "vision.train_frames=300", "opponent.speed=0.35"]
+
+
 @pytest.fixture(scope="session")
 def small_vision_model():
     """(model, summary): weak models trained on 300 real-pipeline frames (segments of 100),
     their confusions measured on 40 held-out frames; shared by the tests that need one."""
     from aifpong import vision
 
-    small = load_config(overrides=["vision.segment_frames=100"])
-    return vision.train_and_measure(small, n_frames=300, seed=0, test_frames=40)
+    small = load_config(overrides=SMALL_VISION)
+    return vision.train_and_measure(small, test_frames=40)
+
+
+def small_vision_settings(model_file: Path) -> list[str]:
+    """`--set` options that make a service use the small model saved at model_file."""
+    sets = [f"vision.model_path='{model_file}'", *SMALL_VISION]
+    return [arg for s in sets for arg in ("--set", s)]

@@ -20,7 +20,12 @@ from typing import Any
 import numpy as np
 import psutil
 import pytest
-from conftest import Children, free_port, run_aifpong  # tests/ is on sys.path
+from conftest import (  # tests/ is on sys.path
+    Children,
+    free_port,
+    run_aifpong,
+    small_vision_settings,
+)
 
 from shared.bus import Bus, open_session
 from shared.config import Config
@@ -188,7 +193,7 @@ def test_up_runs_for_its_duration_and_prints_a_summary(
     sensory node reading a small model from a file)."""
     port = free_port()
     model_file = small_vision_model[0].save(tmp_path / "vision.npz")
-    settings = ["--set", f"vision.model_path='{model_file}'"]
+    settings = small_vision_settings(model_file)
     proc = children.start(*_up_args(port, 8, settings, []), stdout=subprocess.PIPE)
     summary, err = _summary(proc, timeout=START_TIMEOUT_S + 40)
 
@@ -279,7 +284,7 @@ def play_with_vision(
     ``model`` from a file; once all are alive, what ``topics`` carried over MEASURE_S,
     decoded (every payload must decode), and the seconds it took."""
     model_file = model.save(tmp_path / "vision.npz")
-    extra = ["--set", f"vision.model_path='{model_file}'", "--set", "proprio.evidence='fovea'"]
+    extra = [*small_vision_settings(model_file), "--set", "proprio.evidence='fovea'"]
     procs = [children.start(*GAME, *extra, "run", name, "--connect", router) for name in names]
     with own_bus(cfg, router) as bus:
         taps = {t: bus.tap(t) for t in topics}
@@ -356,3 +361,29 @@ def test_the_sensory_node_refuses_a_missing_model_saying_what_to_do(tmp_path: Pa
     )
     assert result.returncode != 0
     assert "no vision model" in result.stderr and "aifpong vision train" in result.stderr
+
+
+def test_the_sensory_node_refuses_a_model_of_another_configuration(
+    small_vision_model, tmp_path: Path
+) -> None:
+    """The small model, read under the default config (other training keys): refused,
+    naming both hashes and what to do, never used silently."""
+    model_file = small_vision_model[0].save(tmp_path / "vision.npz")
+    result = run_aifpong(
+        "--set", f"vision.model_path='{model_file}'", "run", "sensory", "--duration", "1"
+    )
+    assert result.returncode != 0
+    assert "trained under another configuration" in result.stderr, result.stderr[-2000:]
+    assert small_vision_model[0].meta["config_hash"] in result.stderr
+    assert "aifpong vision train" in result.stderr
+
+
+def test_the_sensory_node_refuses_a_truncated_model(small_vision_model, tmp_path: Path) -> None:
+    model_file = small_vision_model[0].save(tmp_path / "vision.npz")
+    data = model_file.read_bytes()
+    model_file.write_bytes(data[: len(data) // 2])
+    result = run_aifpong(
+        "--set", f"vision.model_path='{model_file}'", "run", "sensory", "--duration", "1"
+    )
+    assert result.returncode != 0
+    assert "cannot read the vision model" in result.stderr, result.stderr[-2000:]

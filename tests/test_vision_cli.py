@@ -18,7 +18,6 @@ from shared.vision import figures
 from shared.vision import model as vm
 
 ROOT = Path(__file__).resolve().parent.parent
-SMALL = ["vision.segment_frames=100"]  # the small model of conftest.small_vision_model
 # Ball vs not-ball balanced accuracy floors of a 300-frame model on 40 held-out frames, for
 # samples at acuity h against the label of their level-h cell. The default model (10000
 # frames) reaches 0.9985 / 0.998 / 0.993 / 0.986 / 0.986 on 1000 held-out frames; a

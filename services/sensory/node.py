@@ -9,23 +9,30 @@ from __future__ import annotations
 
 from shared.bus import run_service
 from shared.config import Config, repo_path
-from shared.vision.model import WeakModels
+from shared.vision.model import WeakModels, config_hash
 
 from .core import SensoryCore
 
 
 def load_model(cfg: Config) -> WeakModels:
-    """The weak models at vision.model_path; SystemExit with what to do when absent."""
+    """The weak models at vision.model_path; SystemExit saying what to do when the file is
+    absent, unreadable, or trained under another configuration (its confusions would
+    describe another world or another training: never used silently)."""
     path = repo_path(cfg.vision.model_path)
+    retrain = "train it with `aifpong vision train` (about a minute here)"
     if not path.exists():
-        raise SystemExit(
-            f"sensory: no vision model at {path}; train it first with `aifpong vision train` "
-            "(about a minute here)"
-        )
+        raise SystemExit(f"sensory: no vision model at {path}; {retrain}")
     try:
-        return WeakModels.load(path)
+        model = WeakModels.load(path)
     except Exception as exc:  # a truncated or foreign file: say which and why
         raise SystemExit(f"sensory: cannot read the vision model {path}: {exc}") from None
+    have, want = model.meta.get("config_hash"), config_hash(cfg)
+    if have != want:
+        raise SystemExit(
+            f"sensory: the vision model {path} was trained under another configuration "
+            f"(config hash {have}, this one's {want}); {retrain}"
+        )
+    return model
 
 
 def main(cfg: Config, connect: list[str] | None = None, duration_s: float | None = None) -> None:

@@ -36,6 +36,8 @@ with the format version, the config hash, the training seed and the frame count.
 
 from __future__ import annotations
 
+import dataclasses
+import hashlib
 import json
 import math
 from dataclasses import dataclass, field
@@ -48,6 +50,30 @@ from shared import geometry as geo
 from shared.world import CLASSES
 
 FORMAT_VERSION = 1
+# Config keys that do not change what a model learns (where it is kept, how it is tested).
+_HASH_EXCLUDE = {"model_path", "test_frames", "test_seed"}
+
+
+def config_hash(cfg: Any, frames: int | None = None, seed: int | None = None) -> str:
+    """sha256 (16 hex) of everything that shapes a trained model: format version, vision
+    training keys (with frames/seed as used), physics and opponent sections but the
+    physics seed (training seeds its play itself, from vision.train_seed: a game played
+    under another seed must not retrain the model). ``cfg`` is a shared.config.Config."""
+    vision = {k: v for k, v in dataclasses.asdict(cfg.vision).items() if k not in _HASH_EXCLUDE}
+    physics = dataclasses.asdict(cfg.physics)
+    del physics["seed"]
+    vision["train_frames"] = cfg.vision.train_frames if frames is None else frames
+    vision["train_seed"] = cfg.vision.train_seed if seed is None else seed
+    blob = {
+        "format": FORMAT_VERSION,
+        "vision": vision,
+        "physics": physics,
+        "opponent": dataclasses.asdict(cfg.opponent),
+    }
+    text = json.dumps(blob, sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
 N_CLASSES = len(CLASSES)
 DIM = 3  # (H, V, D)
 N_CELLS = geo.n_cells()
