@@ -238,7 +238,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--learn", type=float, default=LEARN_S, metavar="S", help="listening time (s)")
 
 
-def run(args: argparse.Namespace, cfg: Config) -> int:
+def run(args: argparse.Namespace) -> int:
+    cfg: Config = args.cfg
     if not (args.rate > 0 and args.duration > 0 and args.learn > 0):
         print("fuzz: --rate, --duration and --learn must be positive", file=sys.stderr)
         return 2

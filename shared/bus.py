@@ -178,9 +178,13 @@ class Inbox:
 
     def on_sample(self, sample: zenoh.Sample) -> None:
         """Zenoh callback: store (payload, receive wall time, publisher timestamp)."""
+        stats = self.stats
         if len(self._items) == self._items.maxlen:
-            self.stats.drops += 1
+            stats.drops += 1
         self.arrivals += 1
+        # Counted on arrival, so the rate shows what came in (a flood too), read or not.
+        stats.count += 1
+        stats.window_count += 1
         self._items.append((sample.payload.to_bytes(), time.time(), sample.timestamp))
         if self._wake is not None:
             self._wake.set()
@@ -279,8 +283,6 @@ class Bus:
         """
         items = inbox.drain()
         stats = inbox.stats
-        stats.count += len(items)
-        stats.window_count += len(items)
         if inbox.sub.latest:
             for i in range(len(items) - 1, -1, -1):
                 got = self._decode(inbox, *items[i])

@@ -11,6 +11,7 @@ import json
 import os
 import signal
 import subprocess
+import sys
 import threading
 import time
 from collections.abc import Iterator
@@ -25,7 +26,7 @@ from test_e2e import START_TIMEOUT_S, own_bus
 
 from shared.bus import Bus
 from shared.config import Config
-from shared.messages import MessageError, Stats, decode
+from shared.messages import EyeCmd, MessageError, PaddleCmd, Stats, decode
 
 pytestmark = pytest.mark.e2e
 
@@ -84,14 +85,18 @@ class Heard:
             times = [w for n, k, w in self.tokens if n == name and k == kind and w >= since]
         return times[0] if times else None
 
-    def stats(self, service: str, since: float = 0.0) -> list[Stats]:
+    def valid(self, key: str, since: float = 0.0) -> list[tuple[float, Any]]:
+        """(wall, message) of the samples on key that decode (a fuzzer may be on)."""
         out = []
-        for _, payload in self.on(f"{service}/stats", since):
+        for wall, payload in self.on(key, since):
             try:
-                out.append(decode(payload, Stats))
+                out.append((wall, decode(payload)))
             except MessageError:
                 continue
         return out
+
+    def stats(self, service: str, since: float = 0.0) -> list[Stats]:
+        return [msg for _, msg in self.valid(f"{service}/stats", since) if isinstance(msg, Stats)]
 
     def close(self) -> None:
         for sub in self._subs:
@@ -110,11 +115,7 @@ def wait_until(what, timeout_s: float, step_s: float = 0.05):
 
 
 def states(heard: Heard, since: float, until: float = float("inf")) -> list[tuple[float, Any]]:
-    out = []
-    for wall, payload in heard.on("physics/state", since):
-        if wall <= until:
-            out.append((wall, decode(payload)))
-    return out
+    return [(wall, msg) for wall, msg in heard.valid("physics/state", since) if wall <= until]
 
 
 def max_gap(walls: list[float]) -> float:
@@ -233,3 +234,238 @@ def kill_and_watch(h: Heard, name: str) -> dict[str, Any]:
         "last_t": last_t,
         "resumed_at": after[0][1].t if after else None,
     }
+
+
+# --- the router ------------------------------------------------------------------------
+
+
+def test_every_service_reconnects_after_the_router_restarts(
+    cfg: Config, children: Children, model_file: Path, heard
+) -> None:
+    """The router (its own process) is killed with SIGKILL and started again on the same
+    endpoint: every service speaks again within RECONNECT_S, none exits, and the world
+    goes on from where it was (its sim time did not start over)."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = children.start("router", "--listen", endpoint)
+    procs = {
+        name: children.start(*settings(endpoint, model_file), "run", name) for name in HIERARCHY
+    }
+    h = heard(endpoint)
+    assert wait_until(lambda: all(h.first(OUTPUT[n], 0.0) for n in HIERARCHY), START_TIMEOUT_S)
+    time.sleep(2.0)
+    last_t = states(h, time.time() - 0.5)[-1][1].t
+    os.killpg(router.pid, signal.SIGKILL)
+    router.wait(timeout=10)
+    time.sleep(1.0)
+    restarted = time.time()
+    children.start("router", "--listen", endpoint)
+    h2 = heard(endpoint)  # this test's own session is a client like the others
+    back = {
+        name: wait_until(lambda n=name: h2.first(OUTPUT[n], restarted), RECONNECT_S + 5.0)
+        for name in HIERARCHY
+    }
+    time.sleep(1.0)
+    after = states(h2, restarted)
+    reconnect_s = {n: None if w is None else round(w - restarted, 3) for n, w in back.items()}
+    print(json.dumps({"reconnect_s": reconnect_s, "last_t": last_t, "t_after": after[0][1].t}))
+
+    for name, seconds in reconnect_s.items():
+        assert seconds is not None and seconds < RECONNECT_S, (name, reconnect_s)
+        assert procs[name].poll() is None, (name, procs[name].stderr.read()[-2000:])
+    assert after[0][1].t > last_t  # the world kept its clock through the outage
+
+
+# --- a stalled subscriber and a command flood ------------------------------------------
+
+STALLED_SUBSCRIBER = """
+import sys, time, zenoh
+session = zenoh.open(zenoh.Config.from_json5(
+    '{mode: "client", connect: {endpoints: ["%s"]}, scouting: {multicast: {enabled: false}}}'))
+def stall(sample):  # a monitor whose loop sleeps: the callback never keeps up
+    time.sleep(0.5)
+sub = session.declare_subscriber("%s/**", stall)
+print("stalled", flush=True)
+time.sleep(3600)
+"""
+
+
+def rate_of(h: Heard, key: str, since: float, until: float) -> float:
+    walls = [w for w, _ in h.on(key, since) if w <= until]
+    return (len(walls) - 1) / (walls[-1] - walls[0]) if len(walls) > 1 else 0.0
+
+
+def test_a_stalled_subscriber_slows_nothing(
+    cfg: Config, router: str, children: Children, heard
+) -> None:
+    """A subscriber to every topic whose callback sleeps 0.5 s per sample: the world and
+    the agent keep their rates (the router drops what the stalled client cannot take)."""
+    procs = [children.start("run", name, "--connect", router) for name in ("physics", "baseline")]
+    h = heard(router)
+    assert wait_until(lambda: h.first("physics/cmd/paddle", 0.0), START_TIMEOUT_S)
+    time.sleep(1.0)
+    before = time.time()
+    time.sleep(4.0)
+    code = STALLED_SUBSCRIBER % (router, cfg.bus.prefix)
+    stalled = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    try:
+        assert stalled.stdout.readline().strip() == "stalled"
+        during = time.time()
+        time.sleep(8.0)
+        end = time.time()
+    finally:
+        stalled.kill()
+        stalled.wait()
+    rates = {
+        key: (round(rate_of(h, key, before, during), 2), round(rate_of(h, key, during + 1, end), 2))
+        for key in ("physics/state", "physics/cmd/paddle")
+    }
+    physics = h.stats("physics", during + 1)[-1]
+    print(json.dumps({"rates_before_during": rates, "physics_rate_hz": physics.rate_hz}))
+    for key, (_, stalled_rate) in rates.items():
+        assert stalled_rate > 0.95 * STATE_HZ, (key, rates)
+    assert physics.rate_hz > 0.95 * STATE_HZ
+    assert all(p.poll() is None for p in procs)
+
+
+def test_a_command_flood_is_coalesced_and_shows_in_the_stats(
+    cfg: Config, router: str, children: Children, heard
+) -> None:
+    """Ten times the normal rate on both command topics (paddle 1000 Hz, eye 2500 Hz) for
+    6 s: physics and camera hold their rates, take only the newest command per tick, and
+    their stats show the flood (input rate, superseded drops)."""
+    procs = [children.start("run", name, "--connect", router) for name in ("physics", "camera")]
+    h = heard(router)
+    assert wait_until(lambda: h.first("camera/fovea", 0.0), START_TIMEOUT_S)
+    with own_bus(cfg, router) as flooder:
+        start = time.time()
+        n, t = 0, 0.0
+        while time.time() - start < 6.0:
+            if n % 100 == 0:  # stamped like a real agent's: the world's newest time
+                t = states(h, time.time() - 0.2)[-1][1].t
+            flooder.publish("physics/cmd/paddle", PaddleCmd(t=t, vy=0.0))
+            for _ in range(2 + n % 2):  # 2.5 eye commands per paddle command
+                flooder.publish("camera/cmd/eye", EyeCmd(t=t, vx=0.0, vy=0.0, acuity=3))
+            n += 1
+            time.sleep(max(start + n / 1000.0 - time.time(), 0.0))
+        end = time.time()
+    physics = h.stats("physics", start + 2.0)[0]  # a stats window inside the flood
+    camera = h.stats("camera", start + 2.0)[0]
+    flood_hz = n / (end - start)
+    paddle_in = physics.topics["physics/cmd/paddle"]
+    eye_in = camera.topics["camera/cmd/eye"]
+    rates = {
+        "flood_paddle_hz": round(flood_hz, 1),
+        "physics_state_hz": round(rate_of(h, "physics/state", start + 1, end), 2),
+        "camera_fovea_hz": round(rate_of(h, "camera/fovea", start + 1, end), 2),
+        "physics_cmd_in_hz": paddle_in["rate_hz"],
+        "physics_cmd_drops": paddle_in["drops"],
+        "camera_cmd_in_hz": eye_in["rate_hz"],
+        "camera_cmd_drops": eye_in["drops"],
+    }
+    print(json.dumps(rates))
+    assert flood_hz > 800.0  # the flood did reach about 10x
+    assert rates["physics_state_hz"] > 0.95 * STATE_HZ
+    assert rates["camera_fovea_hz"] > 0.95 * cfg.camera.eye_rate_hz
+    assert paddle_in["rate_hz"] > 5 * STATE_HZ and paddle_in["drops"] > 1000
+    assert eye_in["rate_hz"] > 5 * cfg.camera.eye_rate_hz and eye_in["drops"] > 1000
+    assert all(p.poll() is None for p in procs)
+
+
+# --- a fuzzing publisher ---------------------------------------------------------------
+
+FUZZ_S = 30.0
+
+
+def rejected(h: Heard, service: str) -> dict[str, int]:
+    """Per input topic of a service, the most bad + untimely messages its stats reported
+    (the fuzzer replays old stats too, so the newest heard need not be the latest)."""
+    out: dict[str, int] = {}
+    for stats in h.stats(service):
+        for topic, figures in stats.topics.items():
+            if figures.get("dir") == "in":
+                count = figures["bad"] + figures["untimely"]
+                out[topic] = max(out.get(topic, 0), count)
+    return out
+
+
+def start_fuzzer(children: Children, endpoint: str, seconds: float) -> subprocess.Popen:
+    return children.start(
+        "fuzz", "--connect", endpoint, "--duration", str(seconds), "--rate", "200",
+        stdout=subprocess.PIPE,
+    )  # fmt: skip
+
+
+def test_fuzzing_every_topic_during_a_match_crashes_nothing_and_is_counted(
+    cfg: Config, children: Children, model_file: Path, heard, tmp_path: Path
+) -> None:
+    """`aifpong fuzz` on every topic for FUZZ_S during a match of the whole hierarchy: no
+    service restarts or logs a traceback, every input topic of every service counts its
+    rejections, and the match goes on."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    logs = tmp_path / "logs"
+    logs.mkdir()
+    up_args = ["up", "--duration", "600", "--no-monitor", "--listen", endpoint]
+    proc = children.start(
+        *settings(endpoint, model_file), *up_args, "--log-dir", str(logs), stdout=subprocess.PIPE
+    )
+    h = heard(endpoint, proc)
+    assert wait_until(lambda: all(h.stats(n) for n in HIERARCHY), START_TIMEOUT_S + 30, 0.2)
+    time.sleep(2.0)
+    fuzzer = start_fuzzer(children, endpoint, FUZZ_S)
+    started = time.time()
+    out, err = fuzzer.communicate(timeout=FUZZ_S + 30)
+    assert fuzzer.returncode == 0, err[-2000:]
+    sent = json.loads(out.decode().splitlines()[-1])
+    time.sleep(1.5)  # the services' next stats
+    hits = [e for _, e in h.valid("physics/event", started) if getattr(e, "kind", "") == "hit"]
+    summary, _ = up_summary(proc)
+    counts = {name: rejected(h, name) for name in HIERARCHY}
+    print(json.dumps({"sent": sent, "rejected": counts, "hits_during": len(hits)}))
+
+    assert sent["sent"] > 0.9 * 200 * FUZZ_S and min(sent["by_kind"].values()) > 0
+    for name in HIERARCHY:
+        service = summary["services"][name]
+        assert service["restarts"] == 0 and service["alive"], (name, service)
+        assert counts[name] and min(counts[name].values()) > 0, (name, counts[name])
+    assert set(counts["proprio"]) >= {"physics/state", "sensory/belief", "intero/belief"}
+    assert hits, "the player hit nothing while the bus was fuzzed"
+    assert sum(no_tracebacks(logs).values()) == 0, no_tracebacks(logs)
+
+
+def play(children: Children, heard, seconds: float, fuzz: bool) -> dict[str, Any]:
+    """The world and the intercept baseline over a fresh router for ``seconds`` of play
+    (the same serves each time: the physics seed is fixed), the fuzzer on every topic if
+    asked; the world's figures at the end."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = children.start("router", "--listen", endpoint)
+    agent = ["--set", "baseline.agent='intercept'"]
+    procs = [
+        children.start(*agent, "run", name, "--connect", endpoint)
+        for name in ("physics", "baseline")
+    ]
+    h = heard(endpoint, router)
+    assert wait_until(lambda: h.first("physics/cmd/paddle", 0.0), START_TIMEOUT_S)
+    begun = time.time()
+    fuzzer = start_fuzzer(children, endpoint, seconds) if fuzz else None
+    time.sleep(seconds)
+    stats = wait_until(lambda: h.stats("physics", begun + seconds), 5.0)
+    assert all(p.poll() is None for p in procs)
+    if fuzzer is not None:
+        fuzzer.wait(timeout=30)
+    for p in [*procs, router]:
+        os.killpg(p.pid, signal.SIGTERM)
+        p.wait(timeout=10)
+    extra = max(stats, key=lambda s: s.extra["sim_time"]).extra
+    return {k: extra[k] for k in ("hits", "misses", "hit_rate", "serve", "sim_time")}
+
+
+def test_the_hit_rate_under_fuzzing_stays_within_5_points_of_an_undisturbed_run(
+    children: Children, heard
+) -> None:
+    """The same serves twice, the second time with the fuzzer on every topic: the
+    intercept agent's hit rate moves by less than 5 points."""
+    calm = play(children, heard, 25.0, fuzz=False)
+    fuzzed = play(children, heard, 25.0, fuzz=True)
+    print(json.dumps({"undisturbed": calm, "fuzzed": fuzzed}))
+    assert calm["hits"] >= 5 and fuzzed["hits"] >= 5
+    assert abs(fuzzed["hit_rate"] - calm["hit_rate"]) < 0.05
