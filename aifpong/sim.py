@@ -143,7 +143,11 @@ class Lockstep:
     def publish(self, index: int, topic: str, msg: Message) -> None:
         """Stamp and encode an output; queue the payload for every subscriber of topic."""
         msg = self.stampers[index].stamp(topic, msg)
-        payload = encode(msg)
+        try:
+            payload = encode(msg)
+        except MessageError:  # as on the bus: an invalid output is dropped and counted
+            self.counts[topic].bad += 1
+            return
         self.counts[topic].published += 1
         for tap in self.taps:
             tap(topic, msg)

@@ -236,7 +236,8 @@ class Bus:
         return f"{self.prefix}/{topic}"
 
     def publish(self, topic: str, msg: Message) -> bytes:
-        """Stamp, encode and put a message on <prefix>/<topic>; returns the payload."""
+        """Stamp, encode and put a message on <prefix>/<topic>; returns the payload (empty
+        when the message fails its schema: then nothing is sent)."""
         pub = self._publishers.get(topic)
         if pub is None:
             express = topic in COMMAND_TOPICS
@@ -247,9 +248,19 @@ class Bus:
                 priority=zenoh.Priority.INTERACTIVE_HIGH if express else zenoh.Priority.DATA,
             )
             self._publishers[topic] = pub
-        payload = encode(self.stamper.stamp(topic, msg))
-        pub.put(payload)
         stats = self.out_stats[topic]
+        try:
+            payload = encode(self.stamper.stamp(topic, msg))
+        except MessageError as exc:
+            # A core's output outside its schema (a belief diverged): dropped and counted as
+            # the topic's bad outputs, so one bad value never takes the service down.
+            stats.bad += 1
+            now = time.monotonic()
+            if now - stats.last_bad_log > BAD_LOG_PERIOD_S:
+                stats.last_bad_log = now
+                log.error("%s: did not publish an invalid %s: %s", self.service, topic, exc)
+            return b""
+        pub.put(payload)
         stats.count += 1
         stats.window_count += 1
         return payload

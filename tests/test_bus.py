@@ -256,3 +256,15 @@ def test_a_node_drops_stale_and_future_stamps_and_counts_them(buses: tuple[Bus, 
     assert core.seen == [100.0, 100.5]
     assert beta.stats[topic].untimely == 3
     assert node.clock.now() < 110.0
+
+
+def test_an_invalid_output_is_dropped_and_counted_not_raised(buses: tuple[Bus, Bus]) -> None:
+    """A core whose belief diverged (a NaN in a command) must not take its service down."""
+    alpha, beta = buses
+    topic = "physics/cmd/paddle"
+    inbox = beta.subscribe(topic, Subscription(PaddleCmd, latest=False))
+    time.sleep(0.2)
+    assert alpha.publish(topic, PaddleCmd(t=1.0, vy=float("nan"))) == b""
+    publish_until_arrived(inbox, lambda: alpha.publish(topic, PaddleCmd(t=2.0, vy=0.5)))
+    assert [msg.t for msg, _ in beta.receive(inbox)] == [2.0]
+    assert alpha.out_stats[topic].bad == 1 and alpha.out_stats[topic].count == 1
