@@ -33,6 +33,7 @@ LAZY_COMMANDS = {
     "vision": ("aifpong.vision", "train and test the weak generative models; draw their figures"),
     "fuzz": ("aifpong.fuzz", "publish corrupted copies of every topic (bad input is dropped)"),
     "alive": ("aifpong.alive", "exit 0 when the named services' liveliness tokens are on the bus"),
+    "video": ("aifpong.video", "draw a recording (.mcap) as a film with the beliefs laid over it"),
 }
 # Set by `up` in its children: the supervisor's pid, so a child dies with its supervisor.
 SUPERVISOR_ENV = "AIFPONG_SUPERVISOR_PID"
@@ -262,6 +263,12 @@ def _add_up_arguments(p: argparse.ArgumentParser) -> None:
         help="where the router listens (default: bus.router_listen); repeatable",
     )
     p.add_argument("--log-dir", metavar="DIR", help="write each service's log to DIR/<name>.log")
+    p.add_argument(
+        "--secure",
+        action="store_true",
+        help="user/password auth + access control (configs/zenoh/router-secure.json5): each "
+        "service signs in as itself, with a password made for the run (or bus.credentials_file)",
+    )
 
 
 def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:

@@ -10,15 +10,24 @@ the maximum). Stopping sends SIGTERM to every group, then SIGKILL after a grace 
 The run ends on SIGINT/SIGTERM or after --duration seconds counted from the moment every
 service is alive; a JSON summary (score, hit rate, per-service rate/restarts/liveliness,
 CPU use in cores) then goes to stdout, which carries nothing else without the monitor.
+
+With --secure the router starts from configs/zenoh/router-secure.json5 (user/password
+authentication, access control) and each child signs in as its own service: its name goes
+on its command line (--set bus.user=NAME), its password in its environment
+(AIFPONG_BUS_PASSWORD), never in an argument that `ps` shows. TLS is a matter of the
+endpoints and files: --listen tls/HOST:PORT with bus.tls_certificate/tls_private_key (and
+bus.tls_root_ca, which the children inherit with the run's --set options).
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import json
 import logging
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -36,13 +45,21 @@ from rich.live import Live
 from aifpong.cli import SUPERVISOR_ENV, UsageError, known_services
 from aifpong.monitor import Watcher, console_width, render
 from shared.bus import Bus, open_router
-from shared.config import Config
+from shared.config import BusConfig, Config, ConfigError, repo_path
+from shared.credentials import (
+    MONITOR,
+    PASSWORD_ENV,
+    new_passwords,
+    read_credentials,
+    write_credentials,
+)
 
 log = logging.getLogger("aifpong.up")
 
 TICK_S = 0.1  # supervision period: how soon a dead child is noticed
 STOP_GRACE_S = 5.0  # SIGTERM to SIGKILL
 ALIVE_PERIOD_S = 0.5  # liveliness queries while waiting and without a monitor
+SECURE_ROUTER_CONFIG = "configs/zenoh/router-secure.json5"  # `up --secure`'s router
 
 
 @dataclass
@@ -58,6 +75,7 @@ class Child:
     restart_at: float | None = None
     exit_codes: list[int] = field(default_factory=list)
     log_file: IO[bytes] | None = None
+    env: dict[str, str] = field(default_factory=dict)  # its own variables (its password)
 
     @property
     def running(self) -> bool:
@@ -92,7 +110,12 @@ class Supervisor:
             if child.log_file is None:
                 child.log_file = open(self.log_dir / f"{child.name}.log", "ab")  # noqa: SIM115
             out = child.log_file
-        env = {**os.environ, SUPERVISOR_ENV: str(os.getpid()), "PYTHONUNBUFFERED": "1"}
+        env = {
+            **os.environ,
+            **child.env,
+            SUPERVISOR_ENV: str(os.getpid()),
+            "PYTHONUNBUFFERED": "1",
+        }
         child.proc = subprocess.Popen(
             child.argv, stdin=subprocess.DEVNULL, stdout=out, stderr=out, env=env,
             start_new_session=True,
@@ -204,12 +227,64 @@ def _child_argv(args: argparse.Namespace, name: str, connect: list[str]) -> list
         argv += ["--config", str(Path(args.config).resolve())]
     for text in args.overrides:
         argv += ["--set", text]
+    if args.secure:  # its identity only: the password travels in its environment
+        argv += ["--set", f"bus.user='{name}'"]
     if args.log_level:
         argv += ["--log-level", args.log_level]
     argv += ["run", name]
     for endpoint in connect:
         argv += ["--connect", endpoint]
     return argv
+
+
+@dataclass
+class Credentials:
+    """The passwords `up --secure` signs its services in with, and the file its router
+    checks them against: bus.credentials_file when set (it must hold every service), else
+    one made for this run with fresh random passwords in a private directory (0700, the
+    file 0600), removed when the run ends, where monitor.credentials holds the monitor's
+    line alone for `aifpong monitor --set bus.user=monitor`."""
+
+    path: Path
+    passwords: dict[str, str]
+    run_dir: Path | None = None
+
+    @classmethod
+    def for_run(cls, bus: BusConfig, names: list[str]) -> Credentials:
+        if bus.credentials_file:
+            path = repo_path(bus.credentials_file)
+            passwords = read_credentials(path)
+            missing = [name for name in names if name not in passwords]
+            if missing:
+                raise ConfigError(
+                    f"config key 'bus.credentials_file': {path} holds no password for "
+                    f"{', '.join(missing)} (one user:password line per service)"
+                )
+            return cls(path, passwords)
+        run_dir = Path(tempfile.mkdtemp(prefix="aifpong-secure-"))
+        passwords = new_passwords([*names, MONITOR])
+        write_credentials(run_dir / "monitor.credentials", {MONITOR: passwords[MONITOR]})
+        return cls(write_credentials(run_dir / "credentials", passwords), passwords, run_dir)
+
+    def router_bus(self, bus: BusConfig) -> BusConfig:
+        """The router's bus settings: the secured zenoh config (unless bus.router_config
+        names another) checking clients against this file."""
+        router_config = bus.router_config or SECURE_ROUTER_CONFIG
+        return dataclasses.replace(
+            bus, router_config=router_config, credentials_file=str(self.path)
+        )
+
+    def summary(self) -> dict[str, Any]:
+        return {
+            "identities": sorted(self.passwords),
+            "credentials_file": str(self.path),
+            "generated": self.run_dir is not None,
+        }
+
+    def close(self) -> None:
+        """Remove what this run made (the passwords are worthless once its router is gone)."""
+        if self.run_dir is not None:
+            shutil.rmtree(self.run_dir, ignore_errors=True)
 
 
 def _cpu_seconds() -> float:
@@ -227,10 +302,14 @@ class Run:
         self.listen = args.listen or list(cfg.bus.router_listen)
         connect = [_connectable(ep) for ep in self.listen]
         self.log_dir = self._log_dir()
+        self.credentials = self._credentials()
         children = [
             Child(name, _child_argv(args, name, connect), cfg.up.restart_backoff_s)
             for name in self.names
         ]
+        if self.credentials is not None:
+            for child in children:
+                child.env[PASSWORD_ENV] = self.credentials.passwords[child.name]
         self.supervisor = Supervisor(cfg, children, self.log_dir)
         self.stop = threading.Event()
         self.live: Live | None = None
@@ -244,6 +323,18 @@ class Run:
         if not self.args.no_monitor:  # logs would tear the live table apart
             return Path(tempfile.mkdtemp(prefix="aifpong-up-"))
         return None
+
+    def _credentials(self) -> Credentials | None:
+        if self.args.secure:
+            return Credentials.for_run(self.cfg.bus, self.names)
+        if self.cfg.bus.credentials_file:
+            # The router would check clients that `up` does not sign in: none could join.
+            raise UsageError("bus.credentials_file is set: add --secure to sign the services in")
+        return None
+
+    def close(self) -> None:
+        if self.credentials is not None:
+            self.credentials.close()
 
     def _on_signal(self, *_: object) -> None:
         if self.stop.is_set():
@@ -282,12 +373,16 @@ class Run:
         started, cpu0 = time.monotonic(), _cpu_seconds()
         for signum in (signal.SIGINT, signal.SIGTERM):
             signal.signal(signum, self._on_signal)
-        router = open_router(self.cfg.bus, listen=self.listen)
+        secure = self.credentials
+        router_bus = self.cfg.bus if secure is None else secure.router_bus(self.cfg.bus)
+        router = open_router(router_bus, listen=self.listen)
         bus = Bus(router, self.cfg.bus.prefix, "up")
         summary: dict[str, Any] = {}
         try:
             watcher = Watcher(bus, self.cfg.bus.stats_period_s, tuple(self.names))
             log.info("router on %s; starting %s", ", ".join(self.listen), ", ".join(self.names))
+            if secure is not None:
+                log.info("secured by %s; credentials in %s", router_bus.router_config, secure.path)
             if self.log_dir is not None:
                 log.info("service logs in %s", self.log_dir)
             for child in self.supervisor.children:
@@ -341,11 +436,8 @@ class Run:
             services[child.name] = {
                 "alive": bool(view.get("alive")) and child.running,
                 "rate_hz": view.get("rate_hz"),
-                "out_hz": {
-                    topic: info.get("rate_hz")
-                    for topic, info in (view.get("topics") or {}).items()
-                    if info.get("dir") == "out" and not topic.endswith("/stats")
-                },
+                "out_hz": _rates(view, "out"),
+                "in_hz": _rates(view, "in"),
                 "restarts": child.restarts,
                 "exit_codes": list(child.exit_codes),
                 "pid": child.proc.pid if child.proc is not None else None,
@@ -359,8 +451,18 @@ class Run:
             "services": services,
             "prefix": self.cfg.bus.prefix,
             "router": self.listen,
+            "secure": None if self.credentials is None else self.credentials.summary(),
             "log_dir": None if self.log_dir is None else str(self.log_dir),
         }
+
+
+def _rates(view: dict[str, Any], direction: str) -> dict[str, float | None]:
+    """topic -> rate (Hz) of a service's inputs ("in") or outputs ("out"), stats aside."""
+    return {
+        topic: info.get("rate_hz")
+        for topic, info in (view.get("topics") or {}).items()
+        if info.get("dir") == direction and not topic.endswith("/stats")
+    }
 
 
 def realtime_ratio(physics: dict[str, Any]) -> float | None:
@@ -375,10 +477,13 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
     """`aifpong up`: run, then print the JSON summary; exit 1 if the start failed. Levels
     1+2 need the vision model: it is trained first when missing (about a minute, once)."""
     run = Run(args, cfg)
-    if "sensory" in run.names:
-        from aifpong.vision import ensure_default_model
+    try:
+        if "sensory" in run.names:
+            from aifpong.vision import ensure_default_model
 
-        ensure_default_model(cfg)
-    summary = run.execute()
+            ensure_default_model(cfg)
+        summary = run.execute()
+    finally:
+        run.close()
     print(json.dumps(summary), flush=True)
     return 0 if summary.get("ok") else 1

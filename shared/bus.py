@@ -17,12 +17,14 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 import zenoh
 
-from shared.config import BusConfig
+from shared.config import BusConfig, ConfigError, repo_path
+from shared.credentials import password_for, read_credentials
 from shared.messages import Info, Message, MessageError, Stats, decode, encode
 from shared.service import Core, Stamper, Subscription
 
@@ -58,7 +60,8 @@ def zenoh_config(
     listen: list[str] | None = None,
     extra: dict[str, Any] | None = None,
 ) -> zenoh.Config:
-    """A zenoh.Config from our bus section: mode, endpoints, scouting, timestamps."""
+    """A zenoh.Config from our bus section: mode, endpoints, scouting, timestamps, and the
+    security keys (user/password, TLS files; a router's bus.router_config file underneath)."""
     conf: dict[str, Any] = {
         "mode": mode or cfg.mode,
         "scouting": {"multicast": {"enabled": cfg.multicast_scouting}},
@@ -71,9 +74,78 @@ def zenoh_config(
         conf["connect"] = {"endpoints": list(connect if connect is not None else cfg.connect)}
         if listen:
             conf["listen"] = {"endpoints": list(listen)}
+    router = (mode or cfg.mode) == "router"
+    transport = _transport(cfg, router, conf.get("listen", {}).get("endpoints", []))
+    if transport:
+        conf["transport"] = transport
     for key, value in (extra or {}).items():
         conf[key] = value
+    if router and cfg.router_config:
+        return _laid_over_file(repo_path(cfg.router_config), conf)
     return zenoh.Config.from_json5(json.dumps(conf))
+
+
+# Our TLS keys and zenoh's names for them (transport/link/tls), for routers and clients.
+_ROUTER_TLS = {"tls_certificate": "listen_certificate", "tls_private_key": "listen_private_key"}
+_CLIENT_TLS = {"tls_root_ca": "root_ca_certificate"}
+
+
+def _transport(cfg: BusConfig, router: bool, listen: list[str]) -> dict[str, Any]:
+    """zenoh's transport section for our security keys: a router checks clients against
+    the credentials file, a client signs in as bus.user; TLS files for tls/ links."""
+    transport: dict[str, Any] = {}
+    if router and cfg.credentials_file:
+        path = repo_path(cfg.credentials_file)
+        read_credentials(path)  # a missing or malformed file is refused here, naming the key
+        transport["auth"] = {"usrpwd": {"dictionary_file": str(path)}}
+    elif not router and cfg.user:
+        password = password_for(cfg.user, cfg.credentials_file)
+        transport["auth"] = {"usrpwd": {"user": cfg.user, "password": password}}
+    tls = _tls_files(cfg, _ROUTER_TLS if router else _CLIENT_TLS)
+    if router and any(ep.startswith("tls/") for ep in listen) and len(tls) < len(_ROUTER_TLS):
+        raise ConfigError(
+            "a tls/ listen endpoint needs config keys 'bus.tls_certificate' and "
+            "'bus.tls_private_key'"
+        )
+    if tls:
+        transport["link"] = {"tls": tls}
+    return transport
+
+
+def _tls_files(cfg: BusConfig, names: dict[str, str]) -> dict[str, str]:
+    """zenoh TLS key -> absolute path, for the given keys that are set (and exist)."""
+    files = {}
+    for ours, theirs in names.items():
+        if getattr(cfg, ours):
+            path = repo_path(getattr(cfg, ours))
+            if not path.is_file():
+                raise ConfigError(f"config key 'bus.{ours}': {path} not found")
+            files[theirs] = str(path)
+    return files
+
+
+def _laid_over_file(path: Path, conf: dict[str, Any]) -> zenoh.Config:
+    """The zenoh json5 file at ``path`` with our settings laid over it leaf by leaf: its
+    other sections (access control) stay, our endpoints, credentials and TLS files win."""
+    if not path.is_file():
+        raise ConfigError(f"config key 'bus.router_config': {path} not found")
+    try:
+        base = zenoh.Config.from_file(str(path))
+        for key, value in _leaves(conf):
+            base.insert_json5(key, json.dumps(value))
+    except zenoh.ZError as exc:
+        raise ConfigError(f"config key 'bus.router_config': {path}: {exc}") from None
+    return base
+
+
+def _leaves(tree: dict[str, Any], where: str = "") -> Iterator[tuple[str, Any]]:
+    """(slash-separated path, value) of every non-table value in a nested dict; a table
+    keyed by zenoh modes (router/peer/client) is one value, as zenoh only sets it whole."""
+    for key, value in tree.items():
+        if isinstance(value, dict) and value and not set(value) <= {"router", "peer", "client"}:
+            yield from _leaves(value, f"{where}{key}/")
+        else:
+            yield f"{where}{key}", value
 
 
 def open_router(cfg: BusConfig, listen: list[str] | None = None) -> zenoh.Session:

@@ -42,6 +42,12 @@ class BusConfig:
     mode: str = rng(choices=("client", "peer"))
     multicast_scouting: bool = rng()
     stats_period_s: float = rng(0.05, 60.0)
+    router_config: str = rng()
+    credentials_file: str = rng()
+    user: str = rng()
+    tls_root_ca: str = rng()
+    tls_certificate: str = rng()
+    tls_private_key: str = rng()
 
 
 @dataclass(frozen=True)
@@ -270,6 +276,8 @@ def _check_consistency(cfg: Config) -> None:
         raise ConfigError("config key 'physics.state_rate_hz' exceeds the physics step rate")
     if not cfg.bus.prefix or "*" in cfg.bus.prefix or cfg.bus.prefix.endswith("/"):
         raise ConfigError("config key 'bus.prefix' must be a non-empty key without '*' or '/'")
+    if ":" in cfg.bus.user:  # credentials files split each line at its first ':'
+        raise ConfigError("config key 'bus.user' must not contain ':'")
     _check_proprio(cfg.proprio)
     _check_intero(cfg.intero)
 
