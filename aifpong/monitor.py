@@ -220,11 +220,12 @@ def _topic_rows(topics: dict[str, Any]) -> list[list[str]]:
                 str(t.get("count", "")),
                 str(t.get("drops", "")),
                 str(t.get("bad", "")),
+                str(t.get("untimely", "")),
                 _num(t.get("latency_ms_p50"), ".2f"),
                 _num(t.get("latency_ms_p99"), ".2f"),
             ]
         )
-    return rows or [["", "", "", "", "", "", "", ""]]
+    return rows or [[""] * 9]
 
 
 def _alive_cell(view: dict[str, Any]) -> Text:
@@ -241,7 +242,7 @@ def render(
     """The table of a snapshot; ``notes`` adds a per-service process column (for `up`)."""
     table = Table(expand=False, header_style="bold")
     columns = ["service", "state", "loop Hz", "loop ms p50/p99"]
-    columns += ["topic", "dir", "Hz", "count", "drops", "bad", "p50 ms", "p99 ms"]
+    columns += ["topic", "dir", "Hz", "count", "drops", "bad", "late", "p50 ms", "p99 ms"]
     if notes is not None:
         columns.append("process")
     for name in columns:
