@@ -33,6 +33,9 @@ LAZY_COMMANDS = {
     "vision": ("aifpong.vision", "train and test the weak generative models; draw their figures"),
     "fuzz": ("aifpong.fuzz", "publish corrupted copies of every topic (bad input is dropped)"),
     "alive": ("aifpong.alive", "exit 0 when the named services' liveliness tokens are on the bus"),
+    "record": ("aifpong.recording", "record key expressions of the bus to an MCAP file"),
+    "replay": ("aifpong.recording", "replay an MCAP recording onto the bus at its timing"),
+    "info": ("aifpong.recording", "what an MCAP recording holds: topics, counts, rates"),
     "video": ("aifpong.video", "draw a recording (.mcap) as a film with the beliefs laid over it"),
 }
 # Set by `up` in its children: the supervisor's pid, so a child dies with its supervisor.

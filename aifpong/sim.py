@@ -58,6 +58,9 @@ DUE_TOLERANCE = 1e-9
 # Slack added to the longest possible rally when bounding a run's sim time.
 RALLY_SLACK_S = 5.0
 SEED_MAX = 2**31 - 1
+# camera/frame's rate in a run recorded with --record (unless the user set one): enough
+# frames for a video of the match.
+RECORD_FRAME_RATE_HZ = 25.0
 
 
 # --- the scheduler --------------------------------------------------------------------------
@@ -372,6 +375,7 @@ def simulate(
     progress: bool = False,
     levels: Sequence[str] | None = None,
     vision_model: Any = None,
+    record: str | os.PathLike | None = None,
 ) -> dict[str, Any]:
     """Play ``serves`` complete rallies of an agent against the world (``aif``: the
     ``levels`` given, checked against proprio.evidence by :func:`parse_levels`; None: the
@@ -381,7 +385,8 @@ def simulate(
     hits / (hits + misses) (None without either), the score, mean player hits per rally,
     timeouts, sim and wall seconds; for ``aif`` also the levels, the evidence,
     ball_rmse_m and, with the sensory level, gaze_on_ball_rate. Same seed, same result
-    (wall_seconds apart).
+    (wall_seconds apart). ``record``: write every published message to this MCAP file
+    (:class:`RecordTap`), summarised under ``record`` in the result.
     """
     from services.physics.core import PhysicsCore
 
@@ -392,15 +397,29 @@ def simulate(
     physics = PhysicsCore(cfg)
     players = agent_cores(cfg, agent, levels, vision_model)
     ball_error, gaze, rallies = BallError(), GazeTap(), RallyTap()
-    taps = [rallies, ball_error, gaze] if agent == AIF_AGENT else [rallies]
+    taps: list[Callable[[str, Message], None]] = [rallies]
+    taps += [ball_error, gaze] if agent == AIF_AGENT else []
+    recording = None
+    if record is not None:
+        run = {"agent": agent, "seed": str(seed), "serves": str(serves)}
+        if agent == AIF_AGENT:
+            run.update(levels=",".join(levels), evidence=cfg.proprio.evidence)
+        recording = RecordTap(record, cfg, run)
+        taps.append(recording)
     sched = Lockstep([physics, *players], taps=taps)
     p = cfg.physics
     t_max = serves * (p.rally_timeout_s + p.serve_delay_s + RALLY_SLACK_S)
     start = time.perf_counter()
-    with _Progress(progress, serves) as advance:
-        while physics.rallies_done < serves and sched.t < t_max:
-            sched.step()
-            advance(physics.rallies_done)
+    try:
+        with _Progress(progress, serves) as advance:
+            while physics.rallies_done < serves and sched.t < t_max:
+                if recording is not None:
+                    recording.now(sched.next_time())  # the instant the step runs at
+                sched.step()
+                advance(physics.rallies_done)
+    finally:
+        if recording is not None:
+            recording.close()
     wall = time.perf_counter() - start
     for core in players:
         close = getattr(core, "close", None)  # a level that keeps what it learned
@@ -424,7 +443,32 @@ def simulate(
             fixations=gaze.fixations,
             agent_stats={core.name: core.extra_stats() for core in players},
         )
+    if recording is not None:
+        result["record"] = recording.recorder.summary()
     return result
+
+
+class RecordTap:
+    """A tap that writes every published message to an MCAP recording (aifpong.recording),
+    encoded as the bus would carry it, with the scheduler's sim time (ns) as log time; the
+    recording's metadata holds the run and its whole configuration."""
+
+    def __init__(self, path: str | os.PathLike, cfg: Config, run: dict[str, str]) -> None:
+        from aifpong.recording import Recorder
+
+        meta = {"source": "sim", "clock": "sim", **run, "config": json.dumps(cfg.to_dict())}
+        self.recorder = Recorder(path, cfg.bus.prefix, meta)
+        self._now_ns = 0
+
+    def now(self, t: float) -> None:
+        """Set the sim time (s) the next messages are published at."""
+        self._now_ns = round(t * 1e9)
+
+    def __call__(self, topic: str, msg: Message) -> None:
+        self.recorder.write(topic, encode(msg), self._now_ns)
+
+    def close(self) -> None:
+        self.recorder.close()
 
 
 def _summary(
@@ -532,6 +576,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="FILE.png",
         default=None,
         help="write the learning curve (player hits per rally over the rallies) to FILE.png",
+    )
+    parser.add_argument(
+        "--record",
+        metavar="OUT.mcap",
+        default=None,
+        help="write every message every core publishes to OUT.mcap (log time = sim time; "
+        "read it with aifpong info / replay); camera/frame then runs at "
+        f"{RECORD_FRAME_RATE_HZ:g} Hz, for a video, unless camera.frame_rate_hz is set. Only "
+        "--vision fovea runs the camera: other runs record no frames",
     )
     parser.add_argument(
         "--compare",
@@ -677,12 +730,17 @@ def run(args: argparse.Namespace) -> int:
                 raise ConfigError("--naive starts from flat counts: drop --load-counts")
             cfg = naive_agent(cfg)
         plot = _plot_path(args.plot_learning)
+        record = _record_path(getattr(args, "record", None))
     except ConfigError as exc:
         print(f"aifpong sim: {exc}", file=sys.stderr)
         return 2
     agent = args.agent or cfg.baseline.agent
+    if record is not None:
+        cfg = _for_recording(cfg, args, agent, levels)
     progress = sys.stderr.isatty() if args.progress is None else args.progress
-    result = simulate(cfg, agent, args.serves, seed, progress=progress, levels=levels)
+    result = simulate(
+        cfg, agent, args.serves, seed, progress=progress, levels=levels, record=record
+    )
     if plot is not None:
         plot_learning(result, plot)
     if args.json:
@@ -729,6 +787,7 @@ def _run_compare(args: argparse.Namespace) -> int:
                 ("--plot-learning", args.plot_learning),
                 ("--load-counts", args.load_counts),
                 ("--save-counts", args.save_counts),
+                ("--record", getattr(args, "record", None)),
             )
             if value is not None
         ]
@@ -744,6 +803,53 @@ def _run_compare(args: argparse.Namespace) -> int:
     else:
         _print_comparison(results, args.serves, args.seed)
     return 0
+
+
+def _record_path(text: str | None) -> Any:
+    """The recording's path, refused before the run when it cannot be written."""
+    if text is None:
+        return None
+    from aifpong.recording import RecordingError, check_output
+
+    try:
+        return check_output(text)
+    except RecordingError as exc:
+        raise ConfigError(f"--record: {exc}") from None
+
+
+def _frame_rate_set(args: argparse.Namespace) -> bool:
+    """Whether the user chose camera.frame_rate_hz (in --set or the --config file)."""
+    import tomllib
+
+    from shared.config import parse_override
+
+    for text in getattr(args, "overrides", None) or []:
+        keys, _ = parse_override(text)
+        if [k.strip() for k in keys] == ["camera", "frame_rate_hz"]:
+            return True
+    path = getattr(args, "config", None)
+    if not path:
+        return False
+    with open(path, "rb") as fh:  # load_config has read and validated it already
+        return "frame_rate_hz" in tomllib.load(fh).get("camera", {})
+
+
+def _for_recording(
+    cfg: Config, args: argparse.Namespace, agent: str, levels: Sequence[str]
+) -> Config:
+    """cfg for a recorded run: camera/frame at RECORD_FRAME_RATE_HZ unless the user set
+    its rate (a video needs more than the monitor's few frames a second)."""
+    if agent != AIF_AGENT or "sensory" not in levels:
+        print(
+            "aifpong sim: no camera in this run (--vision fovea has one): the recording "
+            "holds no camera/frame",
+            file=sys.stderr,
+        )
+        return cfg
+    if _frame_rate_set(args):
+        return cfg
+    camera = dataclasses.replace(cfg.camera, frame_rate_hz=RECORD_FRAME_RATE_HZ)
+    return dataclasses.replace(cfg, camera=camera)
 
 
 def _plot_path(text: str | None):
