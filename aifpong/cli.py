@@ -37,6 +37,7 @@ LAZY_COMMANDS = {
     "replay": ("aifpong.recording", "replay an MCAP recording onto the bus at its timing"),
     "info": ("aifpong.recording", "what an MCAP recording holds: topics, counts, rates"),
     "video": ("aifpong.video", "draw a recording (.mcap) as a film with the beliefs laid over it"),
+    "report": ("aifpong.report", "figures of a recording (.mcap) and an index.html of them"),
 }
 # Set by `up` in its children: the supervisor's pid, so a child dies with its supervisor.
 SUPERVISOR_ENV = "AIFPONG_SUPERVISOR_PID"
