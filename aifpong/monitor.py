@@ -107,6 +107,7 @@ class ServiceView:
     stats: Stats | None = None
     received: float = 0.0  # monotonic time of the newest stats
     alive: bool = False
+    retired: set = field(default_factory=set)  # pids of the service's earlier processes
 
 
 @dataclass
@@ -121,20 +122,27 @@ class MonitorState:
     # The game figures of earlier physics processes: a restarted world's scoreboard starts
     # over, and the match's figures are the sum over its incarnations.
     past_games: list[dict[str, Any]] = field(default_factory=list)
+    replayed_stats: int = 0  # stats older than those held (a replay): not taken
 
     def __post_init__(self) -> None:
         for name in self.expected:
             self.services.setdefault(name, ServiceView())
 
     def add_stats(self, msg: Stats, now: float | None = None) -> None:
+        """Take a service's stats, unless they are older than those held: from a process
+        that has since been replaced, or from the same process with less uptime (a replay
+        of old traffic). Those are counted in ``replayed_stats``."""
         view = self.services.setdefault(msg.service, ServiceView())
-        old = view.stats
-        if (
-            msg.service == "physics"
-            and old is not None
-            and old.extra.get("pid") != msg.extra.get("pid")
-        ):
-            figures = game_from_stats(old.extra)
+        old, pid = view.stats, msg.extra.get("pid")
+        if pid is not None and pid in view.retired:
+            self.replayed_stats += 1
+            return
+        if old is not None and old.extra.get("pid") == pid and msg.uptime_s < old.uptime_s:
+            self.replayed_stats += 1
+            return
+        if old is not None and old.extra.get("pid") != pid:
+            view.retired.add(old.extra.get("pid"))
+            figures = game_from_stats(old.extra) if msg.service == "physics" else None
             if figures is not None:
                 self.past_games.append(figures)
         view.stats, view.received = msg, time.monotonic() if now is None else now

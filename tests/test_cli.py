@@ -355,6 +355,24 @@ def test_a_restarted_world_adds_its_figures_to_the_earlier_ones() -> None:
     assert game["hit_rate"] == pytest.approx(7 / 9)
 
 
+def test_replayed_old_stats_do_not_replace_newer_ones() -> None:
+    """A copy of older stats (less uptime, or from a process since replaced) is refused:
+    a fuzzer or a replay on the bus cannot roll the monitor's figures back."""
+    state = MonitorState(expected=("physics",))
+
+    def stats(pid: int, uptime: float, hits: int) -> Stats:
+        extra = {"score": [hits, 0], "hits": hits, "misses": 0, "pid": pid}
+        return Stats(service="physics", rate_hz=100.0, uptime_s=uptime, topics={}, extra=extra)
+
+    state.add_stats(stats(10, 5.0, 3))
+    state.add_stats(stats(10, 2.0, 1))  # a replay of this process's older stats
+    assert state.game()["hits"] == 3
+    state.add_stats(stats(11, 1.0, 2))  # a restart
+    state.add_stats(stats(10, 6.0, 4))  # a replay from the process that was replaced
+    assert state.game()["hits"] == 3 + 2
+    assert state.replayed_stats == 2
+
+
 def test_a_service_whose_stats_stop_is_marked_silent() -> None:
     state = MonitorState(stats_period_s=1.0)
     state.add_stats(_stats("camera", 250.0), now=100.0)

@@ -43,6 +43,10 @@ OUTPUT = {
 REJOIN_S = 2.0  # the issue's bound: a restarted level speaks again within this
 RECONNECT_S = 5.0  # and every service within this of a router's restart
 STATE_HZ = 100.0
+# The longest gap between two world states while another service is down and restarting
+# that still counts as the world running on: 13-51 ms measured on an idle machine, 103 ms
+# once with other tests loading both cores; a stalled world would miss far more.
+WORLD_GAP_S = 0.25
 
 
 class Heard:
@@ -206,7 +210,7 @@ def test_every_service_survives_kill_9_in_turn(
         assert service["restarts"] == 1 and service["alive"] is True, (name, service)
         assert -signal.SIGKILL in service["exit_codes"], (name, service)
     for name in HIERARCHY[1:]:  # the world ran on while the others were down
-        assert report[name]["state_gap_s"] < 0.1, (name, report[name])
+        assert report[name]["state_gap_s"] < WORLD_GAP_S, (name, report[name])
     assert report["proprio"]["stale_cmd_seen"], "no state showed the dead agent's command stale"
     assert report["physics"]["resumed_at"] >= report["physics"]["last_t"] - 0.05
     assert events, "no game event after the last restart: the match stopped"
@@ -247,10 +251,10 @@ def test_every_service_reconnects_after_the_router_restarts(
     goes on from where it was (its sim time did not start over)."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     router = children.start("router", "--listen", endpoint)
+    h = heard(endpoint, router)  # retries until the router listens: services need it up
     procs = {
         name: children.start(*settings(endpoint, model_file), "run", name) for name in HIERARCHY
     }
-    h = heard(endpoint)
     assert wait_until(lambda: all(h.first(OUTPUT[n], 0.0) for n in HIERARCHY), START_TIMEOUT_S)
     time.sleep(2.0)
     last_t = states(h, time.time() - 0.5)[-1][1].t
@@ -438,17 +442,17 @@ def play(children: Children, heard, seconds: float, fuzz: bool) -> dict[str, Any
     asked; the world's figures at the end."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     router = children.start("router", "--listen", endpoint)
+    h = heard(endpoint, router)  # retries until the router listens: services need it up
     agent = ["--set", "baseline.agent='intercept'"]
     procs = [
         children.start(*agent, "run", name, "--connect", endpoint)
         for name in ("physics", "baseline")
     ]
-    h = heard(endpoint, router)
     assert wait_until(lambda: h.first("physics/cmd/paddle", 0.0), START_TIMEOUT_S)
     begun = time.time()
     fuzzer = start_fuzzer(children, endpoint, seconds) if fuzz else None
-    time.sleep(seconds)
-    stats = wait_until(lambda: h.stats("physics", begun + seconds), 5.0)
+    time.sleep(seconds + 1.5)  # and the world's next stats
+    stats = h.stats("physics", begun)  # the fuzzer replays old stats too: the newest is kept
     assert all(p.poll() is None for p in procs)
     if fuzzer is not None:
         fuzzer.wait(timeout=30)
