@@ -13,7 +13,7 @@ import argparse
 import sys
 import time
 
-from aifpong.cli import check_service
+from aifpong.cli import check_service, connect_option
 from shared.bus import Bus, BusError, connected_bus
 from shared.config import Config
 
@@ -30,12 +30,7 @@ def _non_negative(text: str) -> float:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """`aifpong alive SERVICE... [--connect ENDPOINT] [--wait S]`."""
     parser.add_argument("services", nargs="+", metavar="SERVICE", help="services that must be up")
-    parser.add_argument(
-        "--connect",
-        action="append",
-        metavar="ENDPOINT",
-        help="router endpoint to ask (default: bus.connect); repeatable",
-    )
+    connect_option(parser)
     parser.add_argument(
         "--wait",
         type=_non_negative,

@@ -211,12 +211,24 @@ def _lazy_runner(module_name: str) -> Callable[[argparse.Namespace], int]:
 # --- the parser ------------------------------------------------------------------------
 
 
-def _connect_option(parser: argparse.ArgumentParser) -> None:
+def connect_option(parser: argparse.ArgumentParser) -> None:
+    """--connect ENDPOINT (repeatable): the one definition every command uses."""
     parser.add_argument(
         "--connect",
         action="append",
         metavar="ENDPOINT",
         help="router endpoint to connect to (default: bus.connect); repeatable",
+    )
+
+
+def progress_option(parser: argparse.ArgumentParser) -> None:
+    """--progress / --no-progress: progress on stderr, by default when it is a terminal
+    (args.progress None)."""
+    parser.add_argument(
+        "--progress",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="progress on stderr (default: when stderr is a terminal)",
     )
 
 
@@ -228,7 +240,7 @@ def _positive(text: str) -> float:
 
 
 def _add_monitor_arguments(p: argparse.ArgumentParser) -> None:
-    _connect_option(p)
+    connect_option(p)
     p.add_argument("--once", action="store_true", help="print one snapshot and exit")
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")
     p.add_argument("--duration", type=_positive, metavar="S", help="stop after S seconds")
@@ -236,7 +248,7 @@ def _add_monitor_arguments(p: argparse.ArgumentParser) -> None:
 
 def _add_echo_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("keyexpr", metavar="KEYEXPR", help="key relative to the prefix, e.g. physics/**")
-    _connect_option(p)
+    connect_option(p)
     p.add_argument("--count", type=int, metavar="N", help="exit after N valid messages")
     p.add_argument("--json", action="store_true", help="one JSON object per line")
     p.add_argument("--duration", type=_positive, metavar="S", help="stop after S seconds")
@@ -244,7 +256,7 @@ def _add_echo_arguments(p: argparse.ArgumentParser) -> None:
 
 def _add_hz_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("keyexpr", metavar="KEYEXPR", help="key relative to the prefix")
-    _connect_option(p)
+    connect_option(p)
     p.add_argument(
         "--window", type=_positive, default=10.0, metavar="S", help="statistics window (s)"
     )
@@ -301,7 +313,7 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     )
     p = add("run", "run one service as a node on the bus", cmd_run)
     p.add_argument("service", metavar="SERVICE", help="one of: " + ", ".join(known_services()))
-    _connect_option(p)
+    connect_option(p)
     p.add_argument("--duration", type=_positive, metavar="S", help="stop after S seconds")
     _add_up_arguments(add("up", "router + services + live monitor, supervised", cmd_up))
     _add_monitor_arguments(add("monitor", "live table of every service on the bus", cmd_monitor))

@@ -30,7 +30,7 @@ from typing import Any
 import msgpack
 import numpy as np
 
-from aifpong.cli import wait_for_signal
+from aifpong.cli import connect_option, wait_for_signal
 from shared.bus import Bus, open_session
 from shared.config import Config
 from shared.messages import ARRAY_EXT, MAX_ARRAY_ELEMENTS, MessageError, decode
@@ -228,7 +228,7 @@ def attack(
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--connect", action="append", metavar="ENDPOINT", help="router endpoint")
+    connect_option(p)
     p.add_argument("--duration", type=float, default=30.0, metavar="S", help="attack length (s)")
     p.add_argument("--rate", type=float, default=200.0, metavar="HZ", help="messages per second")
     p.add_argument(

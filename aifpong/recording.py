@@ -38,6 +38,7 @@ from mcap.records import Message as McapMessage
 from mcap.stream_reader import StreamReader
 from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, IndexType, Writer
 
+from aifpong.cli import connect_option, progress_option
 from shared.messages import REGISTRY, Message, MessageError, decode, layout
 
 log = logging.getLogger("aifpong.recording")
@@ -545,18 +546,8 @@ def _add_keys(parser: argparse.ArgumentParser, what: str) -> None:
 
 
 def _add_common(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument(
-        "--connect",
-        action="append",
-        metavar="ENDPOINT",
-        help="router endpoint to connect to (default: bus.connect); repeatable",
-    )
-    parser.add_argument(
-        "--progress",
-        action=argparse.BooleanOptionalAction,
-        default=None,
-        help="progress line on stderr (default: when stderr is a terminal)",
-    )
+    connect_option(parser)
+    progress_option(parser)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

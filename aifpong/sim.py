@@ -39,6 +39,7 @@ from typing import Any
 
 import numpy as np
 
+from aifpong.cli import progress_option
 from shared.config import Config, ConfigError, load_config
 from shared.messages import (
     Message,
@@ -613,12 +614,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
             metavar="KEY=VALUE",
             help="override one config key, e.g. physics.paddle_speed=1.2; repeatable",
         )
-    parser.add_argument(
-        "--progress",
-        action=argparse.BooleanOptionalAction,
-        default=None,
-        help="progress bar on stderr (default: when stderr is a terminal)",
-    )
+    progress_option(parser)
 
 
 # --compare: name -> (agent, level 3's evidence, levels, naive level 4), on the same serves.

@@ -31,6 +31,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from aifpong.cli import progress_option
 from shared import geometry as geo
 from shared.messages import Frame, Message, PhysicsState, ProprioBelief, SensoryBelief
 
@@ -611,12 +612,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--start", type=float, default=None, metavar="T", help="from sim time T s")
     parser.add_argument("--end", type=float, default=None, metavar="T", help="up to sim time T s")
-    parser.add_argument(
-        "--progress",
-        action=argparse.BooleanOptionalAction,
-        default=None,
-        help="progress bar on stderr (default: when stderr is a terminal)",
-    )
+    progress_option(parser)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -34,6 +34,7 @@ from typing import Any
 
 import numpy as np
 
+from aifpong.cli import progress_option
 from shared.config import Config, repo_path
 from shared.vision import labels as lab
 from shared.vision import model as vm
@@ -515,12 +516,7 @@ def _positive_int(text: str) -> int:
 
 def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
-    p.add_argument(
-        "--progress",
-        action=argparse.BooleanOptionalAction,
-        default=None,
-        help="progress bars on stderr (default: when stderr is a terminal)",
-    )
+    progress_option(p)
 
 
 def _tested(p: argparse.ArgumentParser) -> None:

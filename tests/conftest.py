@@ -35,8 +35,8 @@ def cfg() -> Config:
     return load_config()
 
 
-@pytest.fixture
-def router(cfg: Config) -> Iterator[str]:
+@contextlib.contextmanager
+def in_process_router(cfg: Config) -> Iterator[str]:
     """A Zenoh router in this process on a free loopback port; yields its endpoint."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     session = open_router(cfg.bus, listen=[endpoint])
@@ -44,6 +44,13 @@ def router(cfg: Config) -> Iterator[str]:
         yield endpoint
     finally:
         session.close()
+
+
+@pytest.fixture
+def router(cfg: Config) -> Iterator[str]:
+    """A Zenoh router in this process on a free loopback port; yields its endpoint."""
+    with in_process_router(cfg) as endpoint:
+        yield endpoint
 
 
 def run_aifpong(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:

@@ -172,6 +172,21 @@ def up_summary(proc: subprocess.Popen, timeout_s: float = 60.0) -> tuple[dict[st
     return json.loads(out.decode().splitlines()[-1]), err_text
 
 
+def start_match(
+    children: Children, model_file: Path, heard, tmp_path: Path
+) -> tuple[subprocess.Popen, Heard, Path, str]:
+    """`up` with the whole hierarchy on a free port, its logs in tmp_path/logs, heard;
+    (process, what is heard, log folder, endpoint)."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    logs = tmp_path / "logs"
+    logs.mkdir()
+    up_args = ["up", "--duration", "600", "--no-monitor", "--listen", endpoint]
+    proc = children.start(
+        *settings(endpoint, model_file), *up_args, "--log-dir", str(logs), stdout=subprocess.PIPE
+    )
+    return proc, heard(endpoint, proc), logs, endpoint
+
+
 # --- kill -9 ---------------------------------------------------------------------------
 
 
@@ -181,14 +196,7 @@ def test_every_service_survives_kill_9_in_turn(
     """Under `up` with the whole hierarchy, each service in turn is killed with SIGKILL:
     the world runs on, `up` restarts the service, it speaks again within REJOIN_S of its
     token's return, and the match goes on; no log holds a traceback."""
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    logs = tmp_path / "logs"
-    logs.mkdir()
-    up_args = ["up", "--duration", "600", "--no-monitor", "--listen", endpoint]
-    proc = children.start(
-        *settings(endpoint, model_file), *up_args, "--log-dir", str(logs), stdout=subprocess.PIPE
-    )
-    h = heard(endpoint, proc)
+    proc, h, logs, _ = start_match(children, model_file, heard, tmp_path)
     ready = wait_until(
         lambda: all(h.stats(name) for name in HIERARCHY), START_TIMEOUT_S + 30, step_s=0.2
     )
@@ -405,14 +413,7 @@ def test_fuzzing_every_topic_during_a_match_crashes_nothing_and_is_counted(
     """`aifpong fuzz` on every topic for FUZZ_S during a match of the whole hierarchy: no
     service restarts or logs a traceback, every input topic of every service counts its
     rejections, and the match goes on."""
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    logs = tmp_path / "logs"
-    logs.mkdir()
-    up_args = ["up", "--duration", "600", "--no-monitor", "--listen", endpoint]
-    proc = children.start(
-        *settings(endpoint, model_file), *up_args, "--log-dir", str(logs), stdout=subprocess.PIPE
-    )
-    h = heard(endpoint, proc)
+    proc, h, logs, endpoint = start_match(children, model_file, heard, tmp_path)
     assert wait_until(lambda: all(h.stats(n) for n in HIERARCHY), START_TIMEOUT_S + 30, 0.2)
     time.sleep(2.0)
     fuzzer = start_fuzzer(children, endpoint, FUZZ_S)

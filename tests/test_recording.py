@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import Children, free_port, make_state, run_aifpong
+from conftest import Children, in_process_router, make_state, run_aifpong
 from mcap.reader import make_reader
 
 from aifpong import cli, sim
@@ -31,7 +31,7 @@ from aifpong.recording import (
     read_metadata,
     read_records,
 )
-from shared.bus import Bus, connected_bus, open_router
+from shared.bus import Bus, connected_bus
 from shared.config import Config, load_config
 from shared.messages import EyeCmd, PaddleCmd, PhysicsState, encode
 
@@ -188,12 +188,8 @@ def _wait_line(stream, needle: str, timeout: float = 20.0) -> None:
 @pytest.fixture
 def second_router(cfg: Config) -> Iterator[str]:
     """Another router, for the replay: nothing of the recording session reaches it."""
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    session = open_router(cfg.bus, listen=[endpoint])
-    try:
+    with in_process_router(cfg) as endpoint:
         yield endpoint
-    finally:
-        session.close()
 
 
 def _publish(bus: Bus, sent: list[tuple[str, bytes]], gaps_s: list[float]) -> list[float]:
