@@ -138,6 +138,9 @@ class Gatherer:
         self.counts: dict[str, int] = dict.fromkeys(TOPICS, 0)
         self.ignored = 0
         self.t_range = [math.inf, -math.inf]
+        from aifpong.sim import BallError  # the sim's own measure, fed the same messages
+
+        self.ball_error = BallError()
 
     def add(self, key: str, msg: Message) -> None:
         """One message: kept when its key is a report topic carrying that topic's schema."""
@@ -147,6 +150,7 @@ class Gatherer:
             return
         self.counts[key] += 1
         self.t_range = [min(self.t_range[0], msg.t), max(self.t_range[1], msg.t)]
+        self.ball_error(key, msg)
         getattr(self, "_" + key.replace("/", "_"))(msg)
 
     def _physics_state(self, m: PhysicsState) -> None:
@@ -219,6 +223,10 @@ class Gatherer:
             t_range=tuple(self.t_range) if self.t_range[0] <= self.t_range[1] else (0.0, 0.0),
             cfg=cfg,
             run=run,
+            rmse={
+                "ball_rmse_m": self.ball_error.rmse(),
+                "ball_rmse_in_play_m": self.ball_error.rmse(in_play=True),
+            },
         )
 
 
@@ -237,6 +245,7 @@ class Data:
     t_range: tuple[float, float]
     cfg: Config
     run: dict[str, str]  # what the recording says of its run (agent, seed, levels, ...)
+    rmse: dict[str, float | None]  # level 3's ball RMSE, all and in play (sim.BallError)
 
     def get(self, key: str) -> dict[str, np.ndarray] | None:
         return self.series[key]
@@ -366,19 +375,9 @@ def game_counts(data: Data) -> dict[str, Any]:
 
 
 def ball_rmse(data: Data) -> dict[str, float | None]:
-    """RMSE = sqrt(mean |(bx, by)_believed - (bx, by)_true|^2) over level 3's beliefs that
-    have a physics/state at the same sim time (as the sim's BallError), all and in play."""
-    state, belief = data.get(STATE), data.get(PROPRIO)
-    if state is None or belief is None:
-        return {"ball_rmse_m": None, "ball_rmse_in_play_m": None}
-    match, rows = same_instant(state, belief["t"])
-    err = np.sum((belief["mean"][:, :2] - state["ball"][rows, :2]) ** 2, axis=1)
-    in_play = match & state["in_play"][rows]
-
-    def rms(mask: np.ndarray) -> float | None:
-        return float(np.sqrt(err[mask].mean())) if mask.any() else None
-
-    return {"ball_rmse_m": rms(match), "ball_rmse_in_play_m": rms(in_play)}
+    """Level 3's ball RMSE, all and in play, as the sim measures it (sim.BallError: each
+    belief against the physics/state of the same sim time)."""
+    return dict(data.rmse)
 
 
 def gaze_on_ball(data: Data) -> float | None:
