@@ -70,6 +70,16 @@ class Grey:
     opponent: float = 0.45
 
 
+def play_area(physics: PhysicsConfig) -> tuple[np.ndarray, np.ndarray]:
+    """(lo, hi): the corners (min x, min y), (max x, max y) of where the ball's centre can
+    be in play: x between the lines where it meets the paddles' faces (paddle x -+ (half
+    thickness + ball radius)), |y| <= BALL_HALF_Y (the side walls' contact line)."""
+    face = PADDLE_HALF_THICKNESS + BALL_RADIUS
+    lo = np.array([physics.player_x + face, -BALL_HALF_Y])
+    hi = np.array([physics.opponent_x - face, BALL_HALF_Y])
+    return lo, hi
+
+
 def mjcf(physics: PhysicsConfig, opponent: OpponentConfig, grey: Grey = Grey()) -> str:
     """The world's MJCF text for the given physics and opponent parameters."""
     y_limit = PADDLE_HALF_Y

@@ -113,3 +113,41 @@ def test_a_model_without_confusions_is_refused(cfg: Config, small_vision_model) 
             SensoryCore(cfg, model)
     finally:
         model.confusion = saved
+
+
+def test_a_ball_level_three_has_lost_is_searched_for_across_the_table(small_vision_model) -> None:
+    """The serve replaced by a ball at rest off the centre, where level 3 (which believes
+    the serve) does not look: level 3 loses it and predicts it anywhere on the table (a
+    Gaussian at the centre, sd about 0.75 m x 0.45 m). Level 2's looks then spread over the
+    table, each prior taking that prediction once, times the blocks found empty, and find
+    the ball within 2 s. (Raising the table-wide prediction to a power over the fixations
+    shrank the search to the table's centre, about 0.2 m across: the ball was not found.)"""
+    import mujoco
+
+    from shared.config import load_config
+
+    cfg = load_config(overrides=["proprio.evidence='fovea'"])
+    physics, proprio = PhysicsCore(cfg), ProprioCore(cfg)
+    sensory = SensoryCore(cfg, small_vision_model[0])
+    said: list[SensoryBelief] = []
+    tap = lambda topic, msg: said.append(msg) if isinstance(msg, SensoryBelief) else None  # noqa: E731
+    sched = Lockstep([physics, CameraCore(cfg), sensory, proprio], taps=[tap])
+    sched.run(lambda: physics.in_play, 1.0)
+    ball = np.array([1.05, -0.5])
+    d, lay = physics.data, physics.layout
+    d.qpos[lay.ball_x], d.qpos[lay.ball_y] = ball
+    d.qvel[:] = 0.0
+    mujoco.mj_forward(physics.model, d)
+    placed_t = sched.t
+    said.clear()
+    sched.run(lambda: False, placed_t + 2.5)
+
+    def holds_ball(b: SensoryBelief) -> bool:
+        inside = np.all(b.block_lo - 1e-9 <= ball) and np.all(ball <= b.block_hi + 1e-9)
+        return bool(inside and np.argmax(b.what) == BALL)
+
+    found = next((b for b in said if holds_ball(b)), None)
+    assert proprio.ball.searches >= 1  # level 3 did lose it and searched the table
+    assert found is not None and found.t - placed_t < 2.0
+    # Found, level 3 holds it again: its belief ends within 0.1 m of the ball.
+    assert np.hypot(*(proprio.ball.m[:2] - ball)) < 0.1

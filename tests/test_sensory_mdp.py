@@ -17,6 +17,7 @@ from services.sensory.mdp import (
     PLAYER,
     SaccadeModel,
     acuity_confusion,
+    box_cell_prior,
     choose,
     confusion_rows,
     diffuse,
@@ -26,6 +27,7 @@ from services.sensory.mdp import (
 )
 from shared import geometry as geo
 from shared import world
+from shared.config import load_config
 
 
 def synthetic_confusion() -> np.ndarray:
@@ -210,6 +212,25 @@ def test_a_prediction_off_the_table_leaves_the_floor() -> None:
     x_edges, y_edges = geo.grid_edges_world(3)
     p = gaussian_cell_prior(np.array([10.0, 0.0]), np.eye(2) * 1e-3, x_edges, y_edges, 1e-4)
     assert p == pytest.approx(np.full(512, 1 / 512))
+
+
+def test_box_cell_prior_is_the_uniform_over_the_play_area_integrated_over_the_cells() -> None:
+    """Each cell's mass is its area inside the box over the box's area (the brute force: a
+    fine grid of points), cells outside hold only the floor, and the grid's image-order
+    rows (y decreasing) are honoured."""
+    x_edges, y_edges = geo.grid_edges_world(3)
+    lo, hi = world.play_area(load_config().physics)
+    p = box_cell_prior(lo, hi, x_edges, y_edges, floor=0.0)
+    xs = np.linspace(-1.5, 1.5, 3201)[:-1] + 1.5 / 3200
+    ys = np.linspace(0.75, -0.75, 1601)[:-1] - 0.75 / 1600
+    points = np.stack(np.meshgrid(xs, ys), axis=-1)
+    inside = np.all((points >= lo) & (points <= hi), axis=-1)
+    want = inside.reshape(16, 100, 32, 100).sum(axis=(1, 3)).ravel()
+    assert p.sum() == pytest.approx(1.0)
+    assert np.abs(p - want / want.sum()).max() < 2e-5
+    assert p.reshape(16, 32)[:, 0].max() == 0.0  # behind the player's paddle face
+    floored = box_cell_prior(lo, hi, x_edges, y_edges, floor=1e-4)
+    assert floored.min() == pytest.approx(1e-4 / 512)
 
 
 def test_diffusion_keeps_the_mass_and_spreads_it() -> None:

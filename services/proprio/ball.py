@@ -122,11 +122,11 @@ class Rules:
 
     @classmethod
     def of(cls, physics: PhysicsConfig) -> Rules:
-        face = world.PADDLE_HALF_THICKNESS + world.BALL_RADIUS
+        lo, hi = world.play_area(physics)
         return cls(
-            wall_h=world.BALL_HALF_Y,
-            player_line=physics.player_x + face,
-            opponent_line=physics.opponent_x - face,
+            wall_h=float(hi[1]),
+            player_line=float(lo[0]),
+            opponent_line=float(hi[0]),
             reach=world.PADDLE_HALF_LENGTH + world.BALL_RADIUS,
             flat_reach=FLAT_FRACTION * world.PADDLE_HALF_LENGTH,
             goal_x=physics.goal_x,

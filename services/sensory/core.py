@@ -10,9 +10,10 @@ Every 1 / mdp_rate_hz of sim time (a fixation) the discrete level (:mod:`.mdp`):
    ball lies in the block, from the sample's Haar details: :class:`BallLocator`); the
    what and where posteriors (where: Bayesian model reduction of the oculomotor cause,
    the cell the eye most likely landed on);
-3. forms the prior for the next fixation: q(B) diffused over the fixation (the level's own
-   transition), times level 3's Gaussian prediction for the fixation's end integrated
-   over the cells when it is fresh;
+3. forms the prior for the next fixation: level 3's Gaussian prediction for the
+   fixation's end integrated over the cells, times what this level alone has found since
+   the ball was last seen (its negative findings, diffused over each fixation: the own
+   transition), when that prediction is fresh; else q(B) diffused;
 4. picks the next saccade (L, h) by expected free energy and hands its block centre to the
    oculomotor DEM as the attracting location.
 
@@ -101,12 +102,17 @@ class SensoryCore:
         self._player_x, self._opponent_x = cfg.physics.player_x, cfg.physics.opponent_x
         self.x_edges, self.y_edges = geo.grid_edges_world(GRID_LEVEL)
         self.centres = geo.grid_centres_norm(GRID_LEVEL)
+        self._play_area = world.play_area(cfg.physics)
+        self._play_area_entropy = float(np.log(np.prod(self._play_area[1] - self._play_area[0])))
         self.eye = EyeBelief(
             speed_limit=cfg.camera.eye_speed, dt=1.0 / s.rate_hz, kappa=s.eye_kappa
         )
         self.rng = np.random.default_rng(s.seed)
         n = self.model.n_cells
         self.q = np.full(n, 1.0 / n)
+        # What this level alone has found (its negative findings since the ball was last
+        # seen), kept apart from q(B) so that level 3's prediction enters each prior once.
+        self.own = np.full(n, 1.0 / n)
         self.fixation: tuple[int, int] | None = None  # (L, h) being carried out
         self.fixation_t = 0.0
         self.target = np.zeros(2)
@@ -182,6 +188,7 @@ class SensoryCore:
             if self.landed is not None:
                 ratio = self.model.likelihood_ratio(L, h, self.landed, background)
                 self.q = self.model.update(self.q, L, h, self.landed, background)
+                self.own = self._own_after(L, h, ratio, background)
                 self.landings += 1
                 self.ball_seen += int(np.argmax(self.landed) == mdp.BALL)
             out.append((BELIEF_TOPIC, self._belief(t, what, sighting, ratio)))
@@ -197,24 +204,56 @@ class SensoryCore:
         return out
 
     def _prior(self, when: float) -> Array:
-        """The prior over B for the next fixation: this level's own transition of q(B)
-        (diffusion), times level 3's predicted ball position at ``when`` integrated over
-        the cells when that prediction is fresh, normalised.
+        """The prior over B for the next fixation.
+
+        With level 3's prediction fresh: p(B) ∝ N_cells(B; mean, cov) o(B), the prediction
+        at ``when`` integrated over the cells times o(B), this level's own findings since
+        the ball was last seen diffused over the fixation (the own transition). Without
+        it: q(B) diffused.
 
         The product keeps what this level alone knows: a block just found empty stays
-        unlikely even while level 3, which hears only of sightings, still predicts the ball
-        there.
+        unlikely even where level 3's Gaussian, which cannot hold a hole, still predicts
+        the ball. o(B) holds none of level 3's predictions: multiplying a diffused q(B)
+        that already holds the last one by the next would raise the prediction to a power
+        over the fixations, and a lost ball's table-wide prediction (sd 0.75 m) would shrink
+        into a search of the table's centre (about 0.2 m across).
         """
         p, s = self.prediction, self.cfg
-        own = mdp.diffuse(self.q, self.model.rows, self.model.cols, s.diffusion_stay, s.prior_floor)
         if p is None or not len(p.pred_t) or when - p.t > s.prediction_timeout_s + self.period:
-            return own
-        mean, cov = predicted_at(p, when)
-        top_down = mdp.gaussian_cell_prior(
-            mean, cov, self.x_edges, self.y_edges, floor=s.prior_floor
-        )
-        prior = own * top_down
+            self.own = self._diffused(self.q)  # all this level knows is its own
+            return self.own
+        self.own = self._diffused(self.own)
+        prior = self.own * self._top_down(*predicted_at(p, when))
         return prior / prior.sum()
+
+    def _top_down(self, mean: Array, cov: Array) -> Array:
+        """Level 3's prediction N(mean, cov) integrated over the cells; a prediction no more
+        certain than "somewhere in play" (its differential entropy 1/2 ln((2 pi e)^2 |cov|)
+        at least that of a uniform over the play area, ln |area|) is taken as that uniform.
+
+        A lost ball's prediction is the moments of that uniform: as a Gaussian it still
+        peaks at the table's centre (there 20 times its density at a corner of the play
+        area), and the search it led never reached the ends, where a ball deflected along
+        a paddle's face goes.
+        """
+        floor = self.cfg.prior_floor
+        entropy = 0.5 * np.linalg.slogdet(2.0 * math.pi * math.e * np.asarray(cov))[1]
+        if entropy >= self._play_area_entropy:
+            return mdp.box_cell_prior(*self._play_area, self.x_edges, self.y_edges, floor)
+        return mdp.gaussian_cell_prior(mean, cov, self.x_edges, self.y_edges, floor=floor)
+
+    def _diffused(self, q: Array) -> Array:
+        s = self.cfg
+        return mdp.diffuse(q, self.model.rows, self.model.cols, s.diffusion_stay, s.prior_floor)
+
+    def _own_after(self, L: int, h: int, ratio: float, background: Array | None) -> Array:
+        """o(B) after the finding of (L, h) with likelihood ratio ``ratio``: a negative
+        finding (ratio < 1) multiplies it by the finding's likelihood (the exact update); a
+        sighting (ratio > 1) restarts it flat, for where a seen ball goes next level 3
+        predicts, and a ball seen here says nothing of the blocks found empty before."""
+        if ratio > 1.0:
+            return np.full(self.model.n_cells, 1.0 / self.model.n_cells)
+        return self.model.update(self.own, L, h, self.landed, background)
 
     def _paddle_classes(self) -> Array | None:
         """c(L, h) from level 3's believed paddles (None before level 3 speaks)."""

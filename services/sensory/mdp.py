@@ -242,6 +242,23 @@ def gaussian_cell_prior(
     return mixed / mixed.sum()
 
 
+def box_cell_prior(
+    lo: Array, hi: Array, x_edges: Array, y_edges: Array, floor: float = 1e-6
+) -> Array:
+    """p(B) ∝ (1 - floor) |cell B ∩ box| / |box| + floor / n_cells: a position uniform over
+    the box lo <= z <= hi, integrated over the cells (rows along y, row 0 at y_edges[0];
+    columns along x)."""
+    x_edges, y_edges = np.asarray(x_edges, float), np.asarray(y_edges, float)
+
+    def overlap(edges: Array, a: float, b: float) -> Array:
+        first, second = np.minimum(edges[:-1], edges[1:]), np.maximum(edges[:-1], edges[1:])
+        return np.clip(np.minimum(second, b) - np.maximum(first, a), 0.0, None)
+
+    cells = np.outer(overlap(y_edges, lo[1], hi[1]), overlap(x_edges, lo[0], hi[0])).ravel()
+    mixed = (1.0 - floor) * cells / cells.sum() + floor / cells.size
+    return mixed / mixed.sum()
+
+
 def paddle_classes(
     model: SaccadeModel,
     x_edges: Array,
