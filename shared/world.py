@@ -72,12 +72,11 @@ class Grey:
 
 def play_area(physics: PhysicsConfig) -> tuple[np.ndarray, np.ndarray]:
     """(lo, hi): the corners (min x, min y), (max x, max y) of where the ball's centre can
-    be in play: x between the lines where it meets the paddles' faces (paddle x -+ (half
-    thickness + ball radius)), |y| <= BALL_HALF_Y (the side walls' contact line)."""
-    face = PADDLE_HALF_THICKNESS + BALL_RADIUS
-    lo = np.array([physics.player_x + face, -BALL_HALF_Y])
-    hi = np.array([physics.opponent_x - face, BALL_HALF_Y])
-    return lo, hi
+    be while a rally goes on: |x| <= goal_x (beyond, a point ends it; between a paddle's
+    face and its goal line lies a ball that passed the paddle, or one crawling past its
+    end), |y| <= BALL_HALF_Y (the side walls' contact line)."""
+    half = np.array([physics.goal_x, BALL_HALF_Y])
+    return -half, half
 
 
 def mjcf(physics: PhysicsConfig, opponent: OpponentConfig, grey: Grey = Grey()) -> str:

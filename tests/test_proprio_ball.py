@@ -420,17 +420,17 @@ def test_a_miss_the_belief_cannot_explain_widens_it_before_the_cut(cfg: Config) 
 
 def test_a_lost_look_long_after_the_last_sighting_searches_the_whole_table(cfg) -> None:
     """Unseen for 0.5 s in play, a look where the belief is sure the ball is finds nothing:
-    the belief starts over from the table's moments (centre, uniform variances, any
+    the belief starts over from the play area's moments (centre, uniform variances, any
     velocity), cut where the look was (which hardly moves so wide a belief). A sighting in
     between keeps it to the widening of a lost look."""
-    rules = Rules.of(cfg.physics)
     e = flying(cfg, [0.2, 0.1, 1.0, 0.3], np.diag([4e-6, 4e-6, 1e-4, 1e-4]), q=0.0)
     for k in range(1, 51):
         e.predict(k * DT, 0.0)
     lo, hi = e.m[:2] - 0.047, e.m[:2] + 0.047
     e.miss(lo, hi, 0.02, 50 * DT)
     assert e.searches == 1 and e.alt is None
-    width = np.array([rules.opponent_line - rules.player_line, 2 * rules.wall_h])
+    # The play area: between the goal lines and the walls' contact lines.
+    width = np.array([2 * cfg.physics.goal_x, 2 * world.BALL_HALF_Y])
     assert np.sqrt(np.diag(e.P)[:2]) == pytest.approx(width / np.sqrt(12), rel=0.05)
     assert np.abs(e.m[:2]).max() < 0.05 and np.abs(e.m[2:]).max() < 0.05
     seen = flying(cfg, [0.2, 0.1, 1.0, 0.3], np.diag([4e-6, 4e-6, 1e-4, 1e-4]), q=0.0)

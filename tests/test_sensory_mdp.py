@@ -216,8 +216,8 @@ def test_a_prediction_off_the_table_leaves_the_floor() -> None:
 
 def test_box_cell_prior_is_the_uniform_over_the_play_area_integrated_over_the_cells() -> None:
     """Each cell's mass is its area inside the box over the box's area (the brute force: a
-    fine grid of points), cells outside hold only the floor, and the grid's image-order
-    rows (y decreasing) are honoured."""
+    fine grid of points), a cell partly outside holds its share, the floor mixes in, and
+    the grid's image-order rows (y decreasing) are honoured."""
     x_edges, y_edges = geo.grid_edges_world(3)
     lo, hi = world.play_area(load_config().physics)
     p = box_cell_prior(lo, hi, x_edges, y_edges, floor=0.0)
@@ -228,9 +228,12 @@ def test_box_cell_prior_is_the_uniform_over_the_play_area_integrated_over_the_ce
     want = inside.reshape(16, 100, 32, 100).sum(axis=(1, 3)).ravel()
     assert p.sum() == pytest.approx(1.0)
     assert np.abs(p - want / want.sum()).max() < 2e-5
-    assert p.reshape(16, 32)[:, 0].max() == 0.0  # behind the player's paddle face
+    # The first column (x from -1.5 to -1.406 m) lies partly behind the goal line.
+    grid = p.reshape(16, 32)
+    share = (x_edges[1] + load_config().physics.goal_x) / (x_edges[1] - x_edges[0])
+    assert grid[:, 0] / grid[:, 5] == pytest.approx(np.full(16, share))
     floored = box_cell_prior(lo, hi, x_edges, y_edges, floor=1e-4)
-    assert floored.min() == pytest.approx(1e-4 / 512)
+    assert floored == pytest.approx((1 - 1e-4) * p + 1e-4 / 512, rel=1e-12, abs=1e-15)
 
 
 def test_diffusion_keeps_the_mass_and_spreads_it() -> None:

@@ -122,11 +122,11 @@ class Rules:
 
     @classmethod
     def of(cls, physics: PhysicsConfig) -> Rules:
-        lo, hi = world.play_area(physics)
+        face = world.PADDLE_HALF_THICKNESS + world.BALL_RADIUS
         return cls(
-            wall_h=float(hi[1]),
-            player_line=float(lo[0]),
-            opponent_line=float(hi[0]),
+            wall_h=world.BALL_HALF_Y,
+            player_line=physics.player_x + face,
+            opponent_line=physics.opponent_x - face,
             reach=world.PADDLE_HALF_LENGTH + world.BALL_RADIUS,
             flat_reach=FLAT_FRACTION * world.PADDLE_HALF_LENGTH,
             goal_x=physics.goal_x,
@@ -655,13 +655,12 @@ class BallEmbedding:
 
     def _anywhere(self) -> tuple[Array, Array]:
         """The belief of a ball that could be anywhere in play: the moments of a uniform
-        position between the paddle lines and the walls (mean at the centre, variance
-        width^2 / 12 per axis) and a velocity N(0, change_var I)."""
-        r = self.rules
-        width = np.array([r.opponent_line - r.player_line, 2.0 * r.wall_h])
+        position over the play area (:func:`shared.world.play_area`: mean at its centre,
+        variance width^2 / 12 per axis) and a velocity N(0, change_var I)."""
+        lo, hi = world.play_area(self.physics)
         m = np.zeros(4)
-        m[0] = 0.5 * (r.opponent_line + r.player_line)
-        P = np.diag([*(width**2 / 12.0), self.change_var, self.change_var])
+        m[:2] = 0.5 * (lo + hi)
+        P = np.diag([*((hi - lo) ** 2 / 12.0), self.change_var, self.change_var])
         return m, P
 
     def _fuse(self, z: Array, R: Array) -> bool:
