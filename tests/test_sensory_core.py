@@ -117,11 +117,12 @@ def test_a_model_without_confusions_is_refused(cfg: Config, small_vision_model) 
 
 def test_a_ball_level_three_has_lost_is_searched_for_across_the_table(small_vision_model) -> None:
     """The serve replaced by a ball at rest off the centre, where level 3 (which believes
-    the serve) does not look: level 3 loses it and predicts it anywhere on the table (a
-    Gaussian at the centre, sd about 0.75 m x 0.45 m). Level 2's looks then spread over the
-    table, each prior taking that prediction once, times the blocks found empty, and find
-    the ball within 2 s. (Raising the table-wide prediction to a power over the fixations
-    shrank the search to the table's centre, about 0.2 m across: the ball was not found.)"""
+    the serve) does not look: level 3 loses it and predicts it anywhere in play (a
+    Gaussian at the centre, sd about 0.84 m x 0.42 m, which level 2 takes as the play
+    area's uniform). Level 2's looks then spread over the table, each prior taking that
+    prediction once, times the blocks found empty, and find the ball within 2 s. (Raising
+    the prediction to a power over the fixations kept the looks in the middle: on the code
+    before, the ball was not found.)"""
     import mujoco
 
     from shared.config import load_config

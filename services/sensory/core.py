@@ -204,19 +204,20 @@ class SensoryCore:
         return out
 
     def _prior(self, when: float) -> Array:
-        """The prior over B for the next fixation.
+        """The prior over B for the next fixation (and o(B) advanced by the fixation).
 
         With level 3's prediction fresh: p(B) ∝ N_cells(B; mean, cov) o(B), the prediction
         at ``when`` integrated over the cells times o(B), this level's own findings since
         the ball was last seen diffused over the fixation (the own transition). Without
-        it: q(B) diffused.
+        it: q(B) diffused, which o(B) becomes.
 
         The product keeps what this level alone knows: a block just found empty stays
         unlikely even where level 3's Gaussian, which cannot hold a hole, still predicts
         the ball. o(B) holds none of level 3's predictions: multiplying a diffused q(B)
         that already holds the last one by the next would raise the prediction to a power
-        over the fixations, and a lost ball's table-wide prediction (sd 0.75 m) would shrink
-        into a search of the table's centre (about 0.2 m across).
+        over the fixations, and a lost ball's table-wide prediction (sd 0.84 x 0.42 m) would
+        shrink into a search of the middle (traced: 8.5 s of looks within x -0.4 to 0.75 m,
+        the ball at x 0.8-1.26 m).
         """
         p, s = self.prediction, self.cfg
         if p is None or not len(p.pred_t) or when - p.t > s.prediction_timeout_s + self.period:
