@@ -40,8 +40,8 @@ LATENCY_WINDOW = 2000
 # 2 cores, a 250 Hz loop is often pre-empted for a few ms, and skipping every tick more
 # than one period late cost the camera 9 % of its rate. Beyond it, the loop has stalled.
 CATCH_UP_S = 0.02
-# Samples a latest-value inbox holds between reads: the reader decodes from the newest back
-# and keeps the first valid one, so a flood of garbage costs at most this many decodes.
+# Samples a latest-value inbox holds between reads: the reader keeps the newest valid one
+# and decodes the rest only to count them, so a flood costs at most this many decodes a read.
 LATEST_KEEP = 4
 # A node drops a valid message stamped more than STALE_S (s) before its own sim time, or more
 # than FUTURE_S after it: a replay of old traffic or a forged stamp would otherwise move the
@@ -361,8 +361,10 @@ class Bus:
         """Decode what arrived on an inbox: (message, receive wall time), bad ones counted.
 
         A latest-value inbox yields at most one message, its newest valid sample: samples
-        are decoded from the newest back, and those older than the one taken are dropped
-        (superseded) without being decoded.
+        are decoded from the newest back; the held samples older than the one taken are
+        decoded too, so that garbage among them counts as bad and only valid ones as
+        superseded drops (a slow reader of a busy topic would otherwise hardly ever see,
+        and so never count, the garbage on it).
         """
         items = inbox.drain()
         stats = inbox.stats
@@ -370,7 +372,8 @@ class Bus:
             for i in range(len(items) - 1, -1, -1):
                 got = self._decode(inbox, *items[i])
                 if got is not None:
-                    stats.drops += i
+                    older = items[:i]
+                    stats.drops += sum(self._decode(inbox, *item) is not None for item in older)
                     return [got]
             return []
         return [got for item in items if (got := self._decode(inbox, *item)) is not None]

@@ -218,6 +218,25 @@ def test_latest_delivery_keeps_the_newest_valid_sample_under_garbage(
     assert stats.bad == 1 and stats.drops == 1 and stats.count == 3
 
 
+def test_latest_delivery_counts_garbage_older_than_the_newest_as_bad(
+    buses: tuple[Bus, Bus],
+) -> None:
+    """Garbage, then a valid sample, read at once: the reader gets the valid one and counts
+    the garbage it held as bad, not as superseded, though it came before the sample taken
+    (a slow reader of a busy topic rarely finds garbage newest)."""
+    alpha, beta = buses
+    topic = "physics/cmd/paddle"
+    inbox = beta.subscribe(topic, Subscription(PaddleCmd, latest=True))
+    time.sleep(0.2)
+    publish_until_arrived(inbox, lambda: alpha.publish(topic, PaddleCmd(t=1.0, vy=0.1)))
+    publish_until_arrived(inbox, lambda: alpha.put_raw(topic, b"\xc1garbage"))
+    publish_until_arrived(inbox, lambda: alpha.publish(topic, PaddleCmd(t=2.0, vy=0.2)))
+    got = beta.receive(inbox)
+    assert [msg.t for msg, _ in got] == [2.0]
+    stats = beta.stats[topic]
+    assert stats.bad == 1 and stats.drops == 1 and stats.count == 3
+
+
 class _Clocked:
     """A core that records the sim times of what it was handed."""
 
