@@ -184,3 +184,31 @@ def test_flat_index_follows_level_order() -> None:
     assert vm.flat_index(np.array([2, 0, 0])) == geo.n_cells(1)
     assert vm.flat_index(np.array([5, 3, 7])) == vm.N_CELLS - 1
     assert vm.N_CELLS == 10912
+
+
+def test_a_fine_cell_no_class_explains_with_its_coarser_cells_is_read_on_its_own() -> None:
+    """An empty level-3 cell whose level-4 and 5 cells hold a paddle's edges (the ball's
+    block beside a paddle): background never saw those edges and the paddle never an
+    empty cell, so no class explains the whole sample. Its finest cell still says
+    "background"; summed whole, every class was -inf and q came out uniform."""
+    rng = np.random.default_rng(3)
+    stats = vm.Stats(eps=EPS)
+    _background_everywhere(stats, 3)
+    cells = geo.foveal_cell_array(0.78, -0.06, 3)  # levels 3, 4, 5
+    for u in vm.flat_index(cells):  # every object leaves edges in every cell, never null
+        for z in (BALL, PLAYER, 3):
+            stats.add(np.full(200, u), np.full(200, z), _draw(rng, 200, 0.0, TRUE_MU, TRUE_COV))
+    model = vm.fit(stats, vm.Shrinkage())
+    coeffs = np.zeros((len(cells), 3))
+    coeffs[1:] = TRUE_MU  # the fine cell empty, the coarse ones the paddle's
+    whole = model.loglik_cells(vm.flat_index(cells), coeffs).sum(axis=0)
+    assert np.all(whole == -math.inf)  # no class explains the whole sample
+    q, loglik = model.recognise(cells, coeffs)
+    assert q[0] > 0.999  # background, from the fine cell
+    assert np.isfinite(loglik[0])
+    # A sample some class explains whole is summed whole, as before.
+    coeffs[0] = TRUE_MU * 0.5
+    _, loglik_live = model.recognise(cells, coeffs)
+    np.testing.assert_allclose(
+        loglik_live, model.loglik_cells(vm.flat_index(cells), coeffs).sum(axis=0)
+    )

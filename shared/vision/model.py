@@ -28,7 +28,9 @@ Estimation (``fit``) shrinks every cell toward its level's pooled statistics:
 
 Recognition (``WeakModels.recognise``) of a foveal sample {(u_k, v_k)}, k = h..5:
 
-    ln L(z) = sum_k ln p(v_k | z, u_k),   q(z | v, u) = softmax_z(ln p(z | u_h) + ln L(z)).
+    ln L(z) = sum_k ln p(v_k | z, u_k),   q(z | v, u) = softmax_z(ln p(z | u_h) + ln L(z)),
+
+the sum over the finest cells that some class explains together (``recognise``).
 
 The file format is one ``.npz`` (no pickles): the arrays below plus ``meta``, a JSON string
 with the format version, the config hash, the training seed and the frame count.
@@ -361,9 +363,19 @@ class WeakModels:
 
         cells: rows (k, row, col), finest first (wavelets.foveal_sample); coeffs: the
         triplets. The prior is the finest cell's p(z | u_h).
+
+        The sum runs over the finest cells that some class can explain together: from the
+        first coarser cell on which every class's running sum is -inf, the rest are left
+        out. Each cell's model is of its own label, and one z stands for all the sample's
+        cells, so an empty fine cell beside a paddle whose coarser cells hold that paddle
+        has no class at all (background never saw the paddle's edges, the paddle never an
+        empty cell). Summed whole, such a sample said nothing (q uniform) just where the
+        ball meets a paddle; its own block still says what is in it.
         """
         index = [int(_OFFSET[k] + row * _COLS[k] + col) for k, row, col in cells.tolist()]
-        loglik = self.loglik_cells(index, coeffs).sum(axis=0)
+        running = np.cumsum(self.loglik_cells(index, coeffs), axis=0)
+        explained = np.flatnonzero(np.isfinite(running).any(axis=1))
+        loglik = running[explained[-1] if len(explained) else -1]
         return softmax(self.log_prior[index[0]] + loglik), loglik
 
     # --- file format --------------------------------------------------------------------
