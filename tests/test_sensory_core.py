@@ -3,6 +3,8 @@ small model trained on the real pipeline), under the lockstep scheduler."""
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
@@ -10,8 +12,8 @@ from aifpong.sim import Lockstep
 from services.camera.core import CameraCore
 from services.physics.core import PhysicsCore
 from services.proprio.core import ProprioCore
-from services.sensory.core import SensoryCore, block_centre, predicted_at
-from services.sensory.mdp import BALL
+from services.sensory.core import PADDLE_FINDING_NATS, SensoryCore, block_centre, predicted_at
+from services.sensory.mdp import BALL, OPPONENT
 from shared import geometry as geo
 from shared.config import Config
 from shared.messages import EyeCmd, Message, PhysicsState, ProprioBelief, SensoryBelief
@@ -92,6 +94,67 @@ def test_level_three_prediction_is_read_between_its_horizons() -> None:
     assert mean == pytest.approx([0.15, -0.075]) and cov == pytest.approx(2.5 * np.eye(2))
     assert predicted_at(p, 0.9)[0] == pytest.approx([0.0, 0.0])
     assert predicted_at(p, 2.0)[1] == pytest.approx(3 * np.eye(2))
+
+
+def test_a_look_that_reads_background_where_level_three_guesses_the_opponent_counts(
+    cfg: Config, small_vision_model
+) -> None:
+    """Level 3's oy is only its prior (no level senses the opponent): at 0, with the
+    player's paddle felt at y 0.3. A look at the block round the opponent's line at y 0
+    that reads background is a negative finding (the opponent is not assumed there), and
+    one at the player's paddle's block a paddle reading foresees: background there is
+    all but impossible either way. (Level 2 once took the guess for the opponent's place:
+    background read there had ratio 1, and a search looked at that block for seconds.)"""
+    sensory = SensoryCore(cfg, small_vision_model[0])
+    mean = np.zeros(8)
+    mean[4] = 0.3  # the player's paddle, felt
+    sensory.prediction = ProprioBelief(
+        t=1.0, mean=mean, cov=np.eye(8) * 1e-4, y_star=0.3, target_source="tracking",
+        free_energy=0.0, action=0.0, ball_seen=True, evidence_age_s=0.0,
+        pred_t=np.array([1.02]), pred_mean=np.zeros((1, 2)), pred_cov=np.eye(2)[None],
+    )  # fmt: skip
+    background = sensory._paddle_classes()
+    empty = np.array([1.0, 0.0, 0.0, 0.0])
+    m = sensory.model
+    for h in (3, 4, 5):
+        opponent_block = next(
+            L for L in range(m.n_cells) if m.in_block(geo_cell(cfg.physics.opponent_x, 0.0), L, h)
+        )
+        player_block = next(
+            L for L in range(m.n_cells) if m.in_block(geo_cell(cfg.physics.player_x, 0.3), L, h)
+        )
+        assert m.likelihood_ratio(opponent_block, h, empty, background) < 0.05
+        assert m.likelihood_ratio(player_block, h, empty, background) > 0.5
+
+
+def test_a_sample_called_a_paddle_weighs_the_ball_by_the_locators_bayes_factor(
+    cfg: Config, small_vision_model
+) -> None:
+    """The weak models give a block to its largest object, so "paddle" says nothing of the
+    ball; the locator's ln B does: the finding's ratio is exp(ln B), floored at
+    exp(-PADDLE_FINDING_NATS) and capped where the ball counts as seen beside the paddle.
+    Without a usable ln B (no sample could be located) the weak models' ratio stands."""
+    sensory = SensoryCore(cfg, small_vision_model[0])
+    sensory.landed = np.eye(4)[OPPONENT]
+    L, h = 100, 5
+    assert sensory._finding_ratio(L, h, -1.6, None) == pytest.approx(math.exp(-1.6))
+    assert sensory._finding_ratio(L, h, -40.0, None) == pytest.approx(
+        math.exp(-PADDLE_FINDING_NATS)
+    )
+    assert sensory._finding_ratio(L, h, 2.0, None) == pytest.approx(math.exp(2.0))
+    weak = sensory.model.likelihood_ratio(L, h, sensory.landed, None)
+    assert sensory._finding_ratio(L, h, -math.inf, None) == pytest.approx(weak)
+    # A background reading keeps the weak models' ratio whatever ln B says.
+    sensory.landed = np.eye(4)[0]
+    assert sensory._finding_ratio(L, h, -1.6, None) == pytest.approx(
+        sensory.model.likelihood_ratio(L, h, sensory.landed, None)
+    )
+
+
+def geo_cell(x: float, y: float) -> int:
+    """The flat level-3 cell holding world point (x, y)."""
+    row, col = geo.norm_to_cell(*geo.world_to_norm(x, y), 3)
+    return int(row) * geo.level_shape(3)[1] + int(col)
 
 
 def test_block_centres_are_the_level_h_cells_under_the_eye(cfg: Config, small_vision_model) -> None:

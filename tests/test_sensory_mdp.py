@@ -103,6 +103,26 @@ def test_update_is_exact_bayes_on_the_dense_likelihood(seed: int) -> None:
         assert np.abs(m.update(q, L, h, r, background) - want).max() < 1e-14
 
 
+@pytest.mark.parametrize("seed", [0, 1])
+def test_reweighing_by_the_outcome_ratio_is_the_update(seed: int) -> None:
+    """q(B) (ratio in the block, 1 outside), normalised, is the exact update for the ratio
+    of the soft outcome's likelihoods; a finding with no usable ratio keeps the prior."""
+    m, q, background, _ = random_problem(seed)
+    rng = np.random.default_rng(seed + 20)
+    for L, h in [(5, 1), (12, 3), (9, 4), (30, 5)]:
+        r = rng.dirichlet(np.ones(N_CLASSES))
+        ratio = m.likelihood_ratio(L, h, r, background)
+        want = m.update(q, L, h, r, background)
+        assert np.abs(m.reweigh(q, L, h, ratio) - want).max() < 1e-14
+        block = m.block_mask(L, h)
+        cut = m.reweigh(q, L, h, 0.2)
+        # The block's odds against the rest scaled by exactly the ratio.
+        before = q[block].sum() / q[~block].sum()
+        assert cut[block].sum() / cut[~block].sum() == pytest.approx(0.2 * before, rel=1e-12)
+    for bad in (0.0, -1.0, float("nan"), float("inf")):
+        assert np.array_equal(m.reweigh(q, 5, 1, bad), q)
+
+
 def test_a_paddle_seen_says_nothing_of_the_ball_and_an_empty_look_that_it_is_not_there() -> None:
     m = model(rows=4, cols=8)
     for h in range(1, N_ACUITY + 1):

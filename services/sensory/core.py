@@ -5,7 +5,8 @@ Every 1 / mdp_rate_hz of sim time (a fixation) the discrete level (:mod:`.mdp`):
 1. scores the fixation that just ended: the newest foveal sample taken at the chosen
    acuity with the eye inside the chosen block is recognised by the weak models
    (``WeakModels.recognise``: q(what | sample)), and that soft outcome updates q(B)
-   exactly; a fixation whose eye never landed teaches nothing;
+   exactly (a sample they call a paddle, by the ball locator's Bayes factor instead);
+   a fixation whose eye never landed teaches nothing;
 2. publishes ``sensory/belief``: q(B); the sighting, level 3's ball evidence (where the
    ball lies in the block, from the sample's Haar details: :class:`BallLocator`); the
    what and where posteriors (where: Bayesian model reduction of the oculomotor cause,
@@ -49,6 +50,10 @@ N_BEST = 5  # G values reported
 BALL_REACH_PX = math.ceil(BALL_RADIUS_PX)
 # ln B (nats) beyond which a sample called a paddle holds the ball beside it.
 BALL_BESIDE_PADDLE_NATS = 3.0
+# The most a sample called a paddle may count against the ball in its block (nats): the
+# locator's ln B without the ball is about -1.6; the floor guards against an overconfident
+# noise model where the disk model fits badly (a ball half under the paddle).
+PADDLE_FINDING_NATS = 3.0
 # Due times are k / rate; a tick a hair early still counts.
 TIME_EPS = 1e-9
 
@@ -184,14 +189,16 @@ class SensoryCore:
                 self.beside_paddle += 1
             what = self.landed if self.landed is not None else np.full(mdp.N_CLASSES, np.nan)
             sighting = (mean, cov)
-            ratio = 1.0
+            ratio = shared_ratio = 1.0
             if self.landed is not None:
-                ratio = self.model.likelihood_ratio(L, h, self.landed, background)
-                self.q = self.model.update(self.q, L, h, self.landed, background)
-                self.own = self._own_after(L, h, ratio, background)
+                ratio = self._finding_ratio(L, h, log_bf, background)
+                self.q = self.model.reweigh(self.q, L, h, ratio)
+                self.own = self._own_after(L, h, ratio)
                 self.landings += 1
                 self.ball_seen += int(np.argmax(self.landed) == mdp.BALL)
-            out.append((BELIEF_TOPIC, self._belief(t, what, sighting, ratio)))
+                # A paddle reading's ratio stays here: see _finding_ratio.
+                shared_ratio = 1.0 if self._paddle_reading() else ratio
+            out.append((BELIEF_TOPIC, self._belief(t, what, sighting, shared_ratio)))
         prior = self._prior(t + self.period)
         G = self.model.expected_free_energy(prior, background)
         alpha = self.cfg.alpha if self.cfg.selection == "sample" else None
@@ -247,25 +254,55 @@ class SensoryCore:
         s = self.cfg
         return mdp.diffuse(q, self.model.rows, self.model.cols, s.diffusion_stay, s.prior_floor)
 
-    def _own_after(self, L: int, h: int, ratio: float, background: Array | None) -> Array:
-        """o(B) after the finding of (L, h) with likelihood ratio ``ratio``: a negative
-        finding (ratio < 1) multiplies it by the finding's likelihood (the exact update); a
-        sighting (ratio > 1) restarts it flat, for where a seen ball goes next level 3
-        predicts, and a ball seen here says nothing of the blocks found empty before."""
-        if ratio > 1.0:
+    def _finding_ratio(self, L: int, h: int, log_bf: float, background: Array | None) -> float:
+        """The fixation's likelihood ratio p(finding | ball in block_h(L)) / p(finding |
+        elsewhere): the weak models' soft outcome's (SaccadeModel.likelihood_ratio), but
+        for a sample they call a paddle, the locator's Bayes factor B = exp(ln B) (ball
+        and paddle against the paddle alone), within exp(-PADDLE_FINDING_NATS) and
+        exp(BALL_BESIDE_PADDLE_NATS) (beyond which the ball counts as seen).
+
+        The weak models give a block to its largest object, so "paddle" says nothing of
+        the ball; the locator's disk model does (measured, 40 serves: a paddle block
+        without the ball gives ln B about -1.6, one with it beside the paddle a median
+        of 18). Taken as saying nothing, the opponent's block was looked at again and
+        again in a search (traced: every 0.3 s for 3.5 s, ratio 1 each time). Only this
+        level's search takes it: sent up, such weak misses at the player's paddle (5 % of
+        balls beside it give ln B < -0.9) cut level 3's belief as the ball meets it.
+        """
+        if self._paddle_reading() and math.isfinite(log_bf):
+            return math.exp(max(min(log_bf, BALL_BESIDE_PADDLE_NATS), -PADDLE_FINDING_NATS))
+        return self.model.likelihood_ratio(L, h, self.landed, background)
+
+    def _paddle_reading(self) -> bool:
+        """Whether the weak models call the newest landed sample a paddle."""
+        landed = self.landed
+        return landed is not None and int(np.argmax(landed)) in (mdp.PLAYER, mdp.OPPONENT)
+
+    def _own_after(self, L: int, h: int, ratio: float) -> Array:
+        """o(B) after the finding of (L, h) with likelihood ratio ``ratio``: a sighting (the
+        ball recognised) restarts it flat, for where a seen ball goes next level 3
+        predicts, and a ball seen here says nothing of the blocks found empty before; any
+        other finding multiplies it by the finding's likelihood (the exact update)."""
+        if int(np.argmax(self.landed)) == mdp.BALL and ratio > 1.0:
             return np.full(self.model.n_cells, 1.0 / self.model.n_cells)
-        return self.model.update(self.own, L, h, self.landed, background)
+        return self.model.reweigh(self.own, L, h, ratio)
 
     def _paddle_classes(self) -> Array | None:
-        """c(L, h) from level 3's believed paddles (None before level 3 speaks)."""
+        """c(L, h) from the paddle level 3 feels, the player's (None before level 3 speaks).
+
+        Not the opponent's: no level senses it, and level 3's oy is only its prior (at rest
+        at the centre). Marked there, its blocks were foreseen to read "paddle" whatever
+        the ball did, so a look that read background while the opponent was elsewhere had
+        likelihood ratio 1 (both outcomes at the confusion floor): nothing learnt, the same
+        look stayed best, and a search looked at one block for 3 s (traced). A block that
+        does hold it reads "paddle", which the locator's Bayes factor weighs
+        (:meth:`_finding_ratio`).
+        """
         p = self.prediction
         if p is None:
             return None
         half = (world.PADDLE_HALF_THICKNESS, world.PADDLE_HALF_LENGTH)
-        paddles = [
-            (mdp.PLAYER, self._player_x, float(p.mean[4]), *half),
-            (mdp.OPPONENT, self._opponent_x, float(p.mean[6]), *half),
-        ]
+        paddles = [(mdp.PLAYER, self._player_x, float(p.mean[4]), *half)]
         return mdp.paddle_classes(self.model, self.x_edges, self.y_edges, paddles)
 
     def _block_pixels(self, L: int, h: int) -> tuple[slice, slice]:
@@ -312,10 +349,7 @@ class SensoryCore:
         "paddle" to them; the locator's Bayes factor (ball and paddle against the paddle
         alone) tells them apart (measured on renders: above 4 nats with the ball there at
         h <= 4, under -0.8 without)."""
-        landed = self.landed
-        if landed is None or np.argmax(landed) not in (mdp.PLAYER, mdp.OPPONENT):
-            return False
-        return log_bf > BALL_BESIDE_PADDLE_NATS
+        return self._paddle_reading() and log_bf > BALL_BESIDE_PADDLE_NATS
 
     def _player_paddle(self, cells: Array) -> Array | None:
         """The triplets the player's paddle leaves in these cells, where level 3 has it

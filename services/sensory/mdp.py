@@ -14,7 +14,7 @@ On the level-3 grid (16 x 32 cells of 8 x 8 px; DESIGN.md "Level 1+2 — sensory
   block_h(L) the cells the acuity-h sample covers around L: L itself for h <= 3, the
   aligned 2 x 2 (h = 4) or 4 x 4 (h = 5) block of level-3 cells that holds L (the level-h
   cell under the eye); c(L, h) the class the block shows without the ball (a paddle's
-  where level 3 predicts one, else background); R_h[c] the measured recognition confusion
+  where one is known to be, else background); R_h[c] the measured recognition confusion
   p(recognised | true c) of an acuity-h sample against its level-max(h, 3) cell;
 - policies: one saccade (L, h), 2560 of them, scored by the expected free energy
 
@@ -26,8 +26,9 @@ On the level-3 grid (16 x 32 cells of 8 x 8 px; DESIGN.md "Level 1+2 — sensory
 - after the fixation the soft outcome r (the recognised class distribution) updates q(B)
   exactly: q(B) ∝ q(B) p(r | B, L, h), p(r | B) = r . p(what | B, L, h) (SPM's ln(O A)):
   seeing the ball concentrates q(B) in the block, not seeing it empties the block
-  (inhibition of return); a paddle seen counts alike for every B (it hides the ball, and
-  the opponent's is only guessed: see SaccadeModel.outcome_likelihoods).
+  (inhibition of return); a paddle seen counts alike for every B (it hides the ball: see
+  SaccadeModel.outcome_likelihoods; the sensory core weighs such a sample by the ball
+  locator's Bayes factor instead, through SaccadeModel.reweigh).
 
 Everything here is pure numpy on (rows, cols) grids; the node and the oculomotor DEM live
 elsewhere.
@@ -35,6 +36,7 @@ elsewhere.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -175,16 +177,27 @@ class SaccadeModel:
         """l(B) = r . p(what | B, L, h) for B in block_h(L) and for B outside, the soft
         outcome r's likelihood (SPM's ln(O A)), with one exception: a paddle class
         recognised counts the same wherever the ball is (p = 1 in both). A paddle in the
-        block hides the ball (the labels give a block to its largest object), and this
-        level knows the opponent's paddle only as level 3 guesses it, so a paddle seen
-        says nothing of the ball; taking it as "no ball here" would push the belief off a
-        ball at the paddle's face, just when it is about to be returned."""
+        block hides the ball (the labels give a block to its largest object), and the
+        opponent's paddle is not known at all, so the class alone says nothing of the
+        ball; taking it as "no ball here" would push the belief off a ball at the
+        paddle's face, just when it is about to be returned."""
         r = np.asarray(recognised, dtype=float)
         out_row = self.outside_rows(background)[h - 1, L]
         paddle = r[PLAYER] + r[OPPONENT]
         seen = (BACKGROUND, BALL)
         lik_in = float(r[[*seen]] @ self.R[h - 1, BALL][[*seen]]) + paddle
         return lik_in, float(r[[*seen]] @ out_row[[*seen]]) + paddle
+
+    def reweigh(self, q: Array, L: int, h: int, ratio: float) -> Array:
+        """q(B | finding) ∝ q(B) (ratio if B lies in block_h(L), else 1): the exact posterior
+        after a finding whose likelihood ratio for the ball being in the block is ``ratio``
+        (:meth:`update` is this with its outcome's ratio; a sample the weak models call a
+        paddle gets its ratio from the ball locator instead)."""
+        q = np.asarray(q, dtype=float).ravel()
+        if not (math.isfinite(ratio) and ratio > 0.0):
+            return q  # a finding that says nothing usable: keep the prior
+        post = q * np.where(self.block_mask(L, h), ratio, 1.0)
+        return post / post.sum()
 
     def likelihood_ratio(
         self, L: int, h: int, recognised: Array, background: Array | None = None
