@@ -111,7 +111,7 @@ def sensory_step_ms(repeats: int, at_opponent: bool = False) -> float:
     model = mdp.SaccadeModel.preferring_ball(mdp.confusion_rows(counts), 3.0)
     x_edges, y_edges = geo.grid_edges_world(GRID_LEVEL)
     half = (world.PADDLE_HALF_THICKNESS, world.PADDLE_HALF_LENGTH)
-    paddles = [(mdp.PLAYER, -1.3, 0.1, *half), (mdp.OPPONENT, 1.3, -0.2, *half)]
+    paddles = [(mdp.PLAYER, -1.3, 0.1, *half)]  # the felt paddle: the core's c(L, h)
     # At the opponent's face the locator also fits its paddle (place unknown to level 2).
     mean = np.array([1.2, 0.1]) if at_opponent else np.array([0.2, 0.1])
     cov = np.array([[0.01, 0.002], [0.002, 0.005]])
@@ -132,8 +132,7 @@ def sensory_step_ms(repeats: int, at_opponent: bool = False) -> float:
         prior = mdp.gaussian_cell_prior(mean, cov, x_edges, y_edges)
         background = mdp.paddle_classes(model, x_edges, y_edges, paddles)
         L, h = mdp.choose(model.expected_free_energy(prior, background))
-        model.likelihood_ratio(L, h, seen, background)
-        model.update(prior, L, h, seen, background)
+        model.reweigh(prior, L, h, model.likelihood_ratio(L, h, seen, background))
         others = locator.rectangle(cells, *paddle)
         locator.locate_with_evidence(cells, coeffs, *box, others, opponent)
 
