@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 
+import mujoco
 import numpy as np
 import pytest
 
@@ -15,8 +16,10 @@ from services.proprio.core import ProprioCore
 from services.sensory.core import PADDLE_FINDING_NATS, SensoryCore, block_centre, predicted_at
 from services.sensory.mdp import BALL, OPPONENT
 from shared import geometry as geo
+from shared import world
 from shared.config import Config
-from shared.messages import EyeCmd, Message, PhysicsState, ProprioBelief, SensoryBelief
+from shared.messages import EyeCmd, Fovea, Message, PhysicsState, ProprioBelief, SensoryBelief
+from shared.vision import wavelets
 
 
 @pytest.fixture(scope="module")
@@ -186,8 +189,6 @@ def test_a_ball_level_three_has_lost_is_searched_for_across_the_table(small_visi
     prediction once, times the blocks found empty, and find the ball within 2 s. (Raising
     the prediction to a power over the fixations kept the looks in the middle: on the code
     before, the ball was not found.)"""
-    import mujoco
-
     from shared.config import load_config
 
     cfg = load_config(overrides=["proprio.evidence='fovea'"])
@@ -215,3 +216,48 @@ def test_a_ball_level_three_has_lost_is_searched_for_across_the_table(small_visi
     assert found is not None and found.t - placed_t < 2.0
     # Found, level 3 holds it again: its belief ends within 0.1 m of the ball.
     assert np.hypot(*(proprio.ball.m[:2] - ball)) < 0.1
+
+
+def test_a_ball_in_the_samples_coarser_cells_is_seen_outside_the_empty_block(
+    cfg: Config, small_vision_model
+) -> None:
+    """A fine look at an empty cell whose level-4 and 5 cells hold the ball (traced: 10 of
+    102 background readings, the ball 2-7 cm outside the block): the block is still found
+    empty (ratio below 1), but the sample saw the ball, and level 3 gets it as a sighting
+    (what = ball) located over the sample's coarsest cell, within a few cm."""
+    from shared.vision.render import FrameRenderer
+
+    sensory = SensoryCore(cfg, small_vision_model[0])
+    ball = np.array([0.33, 0.23])
+    row, col = (int(v) for v in geo.world_to_cell(*ball, 3))
+    block_col = col + 1 if (col + 1) // 4 == col // 4 else col - 1  # same level-5 cell
+    L, h = row * sensory.model.cols + block_col, 3
+    model = world.build_model(cfg.physics, cfg.opponent)
+    data = mujoco.MjData(model)
+    renderer = FrameRenderer(model)
+    try:
+        p = cfg.physics
+        world.set_pose(
+            model, data, world.Layout.of(model), p.player_x, np.array([*ball, 0.0, 0.0]),
+            np.array([p.player_x, 0.0, 0.0, 0.0]), np.array([p.opponent_x, 0.0, 0.0, 0.0]),
+        )  # fmt: skip
+        pyr = wavelets.pyramid(renderer.grey(data))
+    finally:
+        renderer.close()
+    eye = block_centre(sensory.model, L, h)
+    cells, coeffs = wavelets.foveal_sample(pyr, float(eye[0]), float(eye[1]), h)
+    sensory.fixation, sensory.fixation_t, sensory.target = (L, h), 0.0, eye
+    sensory.handle(
+        "camera/fovea",
+        Fovea(
+            t=0.02, eye=eye, eye_velocity=np.zeros(2), acuity=h, cells=cells,
+            coeffs=coeffs.astype(np.float32), frame_t=0.02,
+        ),
+    )  # fmt: skip
+    assert np.argmax(sensory.landed) == 0  # the weak models read the block: background
+    out = [m for _, m in sensory._decide(0.04) if isinstance(m, SensoryBelief)]
+    assert sensory.peripheral == 1 and len(out) == 1
+    b = out[0]
+    assert np.argmax(b.what) == BALL and b.block_ratio < 1.0
+    assert not np.all((b.block_lo <= ball) & (ball <= b.block_hi))
+    assert np.hypot(*(b.ball_mean - ball)) < 0.04

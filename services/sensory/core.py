@@ -48,8 +48,9 @@ GRID_LEVEL = 3  # the MDP's grid: 16 x 32 cells of 8 x 8 px
 N_BEST = 5  # G values reported
 # Candidate ball centres reach this far (px) outside the block: a ball overlapping it is seen.
 BALL_REACH_PX = math.ceil(BALL_RADIUS_PX)
-# ln B (nats) beyond which a sample called a paddle holds the ball beside it.
-BALL_BESIDE_PADDLE_NATS = 3.0
+# ln B (nats) beyond which a sample the weak models did not call the ball holds it: beside
+# a paddle (called a paddle), or in the sample's coarser cells around an empty block.
+BALL_IN_SAMPLE_NATS = 3.0
 # The most a sample called a paddle may count against the ball in its block (nats): the
 # locator's ln B without the ball is about -1.6; the floor guards against an overconfident
 # noise model where the disk model fits badly (a ball half under the paddle).
@@ -140,6 +141,7 @@ class SensoryCore:
         self._g_best = np.zeros(0)  # the lowest G of the newest decision
         self.fixations = self.landings = self.ball_seen = 0
         self.beside_paddle = 0  # samples called a paddle that held the ball beside it
+        self.peripheral = 0  # samples called background that held the ball in coarser cells
 
     def handle(self, topic: str, msg: Message) -> None:
         if topic == FOVEA_TOPIC and isinstance(msg, Fovea):
@@ -184,18 +186,25 @@ class SensoryCore:
         if self.fixation is not None:
             L, h = self.fixation
             mean, cov, log_bf = self._sighting(L, h)
+            peripheral = False
             if self._ball_beside_paddle(log_bf):
                 self.landed = np.eye(mdp.N_CLASSES)[mdp.BALL]
                 self.beside_paddle += 1
+            elif self._ball_in_periphery(log_bf):
+                mean, cov = self._peripheral_sighting()
+                peripheral = True
+                self.peripheral += 1
             what = self.landed if self.landed is not None else np.full(mdp.N_CLASSES, np.nan)
+            if peripheral:  # the sample saw the ball, if not in the block looked at
+                what = np.eye(mdp.N_CLASSES)[mdp.BALL]
             sighting = (mean, cov)
             ratio = shared_ratio = 1.0
             if self.landed is not None:
                 ratio = self._finding_ratio(L, h, log_bf, background)
                 self.q = self.model.reweigh(self.q, L, h, ratio)
-                self.own = self._own_after(L, h, ratio)
+                self.own = self._own_after(L, h, ratio, seen=peripheral)
                 self.landings += 1
-                self.ball_seen += int(np.argmax(self.landed) == mdp.BALL)
+                self.ball_seen += int(np.argmax(what) == mdp.BALL)
                 # A paddle reading's ratio stays here: see _finding_ratio.
                 shared_ratio = 1.0 if self._paddle_reading() else ratio
             out.append((BELIEF_TOPIC, self._belief(t, what, sighting, shared_ratio)))
@@ -259,7 +268,7 @@ class SensoryCore:
         elsewhere): the weak models' soft outcome's (SaccadeModel.likelihood_ratio), but
         for a sample they call a paddle, the locator's Bayes factor B = exp(ln B) (ball
         and paddle against the paddle alone), within exp(-PADDLE_FINDING_NATS) and
-        exp(BALL_BESIDE_PADDLE_NATS) (beyond which the ball counts as seen).
+        exp(BALL_IN_SAMPLE_NATS) (beyond which the ball counts as seen).
 
         The weak models give a block to its largest object, so "paddle" says nothing of
         the ball; the locator's disk model does (measured, 40 serves: a paddle block
@@ -270,7 +279,7 @@ class SensoryCore:
         balls beside it give ln B < -0.9) cut level 3's belief as the ball meets it.
         """
         if self._paddle_reading() and math.isfinite(log_bf):
-            return math.exp(max(min(log_bf, BALL_BESIDE_PADDLE_NATS), -PADDLE_FINDING_NATS))
+            return math.exp(max(min(log_bf, BALL_IN_SAMPLE_NATS), -PADDLE_FINDING_NATS))
         return self.model.likelihood_ratio(L, h, self.landed, background)
 
     def _paddle_reading(self) -> bool:
@@ -278,12 +287,13 @@ class SensoryCore:
         landed = self.landed
         return landed is not None and int(np.argmax(landed)) in (mdp.PLAYER, mdp.OPPONENT)
 
-    def _own_after(self, L: int, h: int, ratio: float) -> Array:
+    def _own_after(self, L: int, h: int, ratio: float, seen: bool = False) -> Array:
         """o(B) after the finding of (L, h) with likelihood ratio ``ratio``: a sighting (the
-        ball recognised) restarts it flat, for where a seen ball goes next level 3
-        predicts, and a ball seen here says nothing of the blocks found empty before; any
-        other finding multiplies it by the finding's likelihood (the exact update)."""
-        if int(np.argmax(self.landed)) == mdp.BALL and ratio > 1.0:
+        ball recognised, or ``seen`` outside the block) restarts it flat, for where a seen
+        ball goes next level 3 predicts, and a ball seen here says nothing of the blocks
+        found empty before; any other finding multiplies it by the finding's likelihood
+        (the exact update)."""
+        if seen or (int(np.argmax(self.landed)) == mdp.BALL and ratio > 1.0):
             return np.full(self.model.n_cells, 1.0 / self.model.n_cells)
         return self.model.reweigh(self.own, L, h, ratio)
 
@@ -349,7 +359,34 @@ class SensoryCore:
         "paddle" to them; the locator's Bayes factor (ball and paddle against the paddle
         alone) tells them apart (measured on renders: above 4 nats with the ball there at
         h <= 4, under -0.8 without)."""
-        return self._paddle_reading() and log_bf > BALL_BESIDE_PADDLE_NATS
+        return self._paddle_reading() and log_bf > BALL_IN_SAMPLE_NATS
+
+    def _ball_in_periphery(self, log_bf: float) -> bool:
+        """Whether a sample the weak models call background holds the ball in its coarser
+        cells: they read the block's own finest cell, empty, while the level-4 and 5 cells
+        around it show the ball, and the locator's Bayes factor says so (traced, 15 serves:
+        10 of 102 background readings, ln B 40-160, the ball 2-7 cm outside the block; the
+        rest at -1.6). The block itself is still found empty."""
+        landed = self.landed
+        return (
+            landed is not None
+            and int(np.argmax(landed)) == mdp.BACKGROUND
+            and log_bf > BALL_IN_SAMPLE_NATS
+        )
+
+    def _peripheral_sighting(self) -> tuple[Array, Array]:
+        """Where the newest sample located a ball it holds outside the block: the locator
+        over the sample's coarsest cell (level 5, which holds all its others) widened by the
+        ball's reach, as :meth:`_sighting` but with that box."""
+        cells, coeffs = self.landed_sample
+        k, row, col = (int(v) for v in cells[-1])
+        r, c = geo.cell_pixel_block(geo.Cell(k, row, col))
+        reach = BALL_REACH_PX
+        rows, cols = (r.start - reach, r.stop + reach), (c.start - reach, c.stop + reach)
+        mean, cov, _ = self.locator.locate_with_evidence(
+            cells, coeffs, rows, cols, self._player_paddle(cells), self.opponent_line
+        )
+        return mean, cov
 
     def _player_paddle(self, cells: Array) -> Array | None:
         """The triplets the player's paddle leaves in these cells, where level 3 has it
@@ -396,4 +433,5 @@ class SensoryCore:
             "landings": self.landings,
             "ball_seen": self.ball_seen,
             "ball_beside_paddle": self.beside_paddle,
+            "ball_in_periphery": self.peripheral,
         }
