@@ -5,6 +5,7 @@ integration, late sightings, surprises, the paddles' two outcomes, bad input."""
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import numpy as np
 import pytest
@@ -19,6 +20,7 @@ from services.proprio.ball import (
     Rules,
     box_moments,
     corner_probability,
+    corner_share,
     moment_match_miss,
     propagate,
     serve_moments,
@@ -172,6 +174,32 @@ def test_a_hit_near_the_paddles_end_widens_the_velocity_a_central_one_does_not(c
     assert vy_var["end"] > vy_var["centre"] + 0.9 * 0.8**2
 
 
+@pytest.mark.parametrize("aim_sd", [0.0, 0.08, 0.15, 0.4])
+def test_a_return_off_the_opponent_widens_by_the_share_of_its_hits_near_its_end(
+    cfg: Config, aim_sd: float
+) -> None:
+    """The opponent is not sensed but steers at the ball, meeting it at d = by - oy ~
+    N(0, aim_sd^2): its return's vy variance grows by p_corner corner_sd^2, p_corner the
+    share of d beyond the flat reach among those within reach (against 400,000 draws), the
+    mean untouched; aim_sd 0 (always at its centre) adds only hit_sd^2."""
+    rules = Rules.of(cfg.physics)
+    d = np.random.default_rng(1).normal(0.0, max(aim_sd, 1e-9), 400_000)
+    covered = np.abs(d) <= rules.reach
+    share = np.mean(np.abs(d[covered]) > rules.flat_reach)
+    e = flying(
+        cfg,
+        [rules.opponent_line - 0.15, 0.2, 1.5, 0.0],
+        q=0.0,
+        hit_sd=0.1,
+        corner_sd=0.8,
+        opponent_aim_sd=aim_sd,
+    )
+    for k in range(1, 21):
+        e.predict(k * DT, 0.0)
+    assert e.m[2] < 0 and e.m[1] == pytest.approx(0.2) and e.m[3] == pytest.approx(0.0)
+    assert e.P[3, 3] == pytest.approx(1e-4 + 0.1**2 + share * 0.8**2, abs=3e-3)
+
+
 def test_a_sighting_picks_the_outcome_that_happened(cfg: Config) -> None:
     """The opponent is assumed to return; sightings of the ball flying on past its line
     settle the other outcome (the miss) within three sightings, and the belief follows."""
@@ -185,6 +213,39 @@ def test_a_sighting_picks_the_outcome_that_happened(cfg: Config) -> None:
             e.update(np.array([truth_x, 0.0]), np.eye(2) * 1e-5, k * DT)
     assert e.alternatives == 1 and e.alt is None
     assert e.m[2] > 0 and e.m[0] == pytest.approx(truth_x, abs=0.01)
+
+
+@pytest.mark.parametrize("deflected", [True, False])
+def test_at_the_opponent_a_deflection_off_its_end_is_followed_beside_the_return(
+    cfg: Config, deflected: bool
+) -> None:
+    """With the opponent's aim known (it steers at the ball, d ~ N(0, 0.15^2)), the other
+    outcome followed at its line is the ball deflected off its end along its face (vx ~ 0,
+    vy widened), at the prior odds of a hit there, p / (1 - p). Sightings of a ball
+    crawling along the face settle it within seven sightings and the belief follows;
+    sightings of a plain return drop it."""
+    rules = Rules.of(cfg.physics)
+    p = corner_share(0.0, 0.15, rules)
+    e = flying(cfg, [rules.opponent_line - 0.1, 0.0, 1.5, 0.0], opponent_aim_sd=0.15)
+    e.predict(0.1, 0.0)  # the contact at 1/15 s
+    assert e.alt is not None and e.alt[2].opponent_deflects
+    assert e.alt[4] == pytest.approx(math.log(p / (1 - p)))
+    assert e.alt[0][2] == 0.0 and e.alt[1][3, 3] > e.P[3, 3]
+    contact_t = 0.1 / 1.5
+    for k in range(11, 25):
+        t = k * DT
+        e.predict(t, 0.0)
+        if k % 2 == 0:
+            if deflected:  # along the face at 1.5 m/s
+                z = np.array([rules.opponent_line, 1.5 * (t - contact_t)])
+            else:  # returned at e 1.5 m/s
+                z = np.array([rules.opponent_line - RESTITUTION * 1.5 * (t - contact_t), 0.0])
+            e.update(z, np.eye(2) * 1e-4, t)
+    assert e.alt is None and e.alternatives == int(deflected)
+    if deflected:
+        assert abs(e.m[2]) < 0.3 and e.m[3] > 1.0
+    else:
+        assert e.m[2] == pytest.approx(-RESTITUTION * 1.5, abs=0.1)
 
 
 def test_a_belief_past_the_goal_line_while_the_rally_goes_on_is_turned_back(cfg: Config) -> None:

@@ -18,14 +18,18 @@ knowledge, from the physics config):
 - paddles: reflection at the paddle's face, bvx -> -e bvx, at the player's only when the
   sensed paddle covers the ball's y there, at the opponent's always (it is not sensed, and
   a miss ends the rally, which the scoreboard tells); each adds velocity variance, and a
-  hit near the player's paddle's end (beyond FLAT_FRACTION of its half length, where the
-  world deflects the ball) adds the corner variance by its probability;
+  hit near a paddle's end (beyond FLAT_FRACTION of its half length, where the world
+  deflects the ball) adds the corner variance by its probability: at the player's from
+  where the felt paddle meets the believed ball, at the opponent's from its aim (it steers
+  at the ball, meeting it at d ~ N(0, opponent_aim_sd^2): 45 % of its hits at 0.15 m);
 - the serve: a new rally puts the ball at rest at the centre; the launch gives it the serve
   distribution's velocity moments (speed and angle uniform, toward the player);
 - the goal: a ball believed past a goal line while the rally goes on was in
   fact returned (the scoreboard would have said otherwise): turned back, widened;
-- a paddle's outcome: at either paddle's line the other outcome (returned or missed) is
-  followed beside, the sightings weighing the two until one is DECIDE_NATS likelier;
+- a paddle's outcome: at either paddle's line the other outcome is followed beside (at the
+  player's, returned or missed; at the opponent's, returned or deflected off its end along
+  its face, at the prior odds of a hit there, when its aim is known), the sightings and
+  negative findings weighing the two until one is DECIDE_NATS likelier;
 - a touch: when the player's paddle feels the ball (the scoreboard counts the hit), the ball
   is at the paddle's face within its reach, leaving; a belief elsewhere, or still coming
   in, is placed there (its speed kept, its velocity widened by the surprise spread);
@@ -99,6 +103,8 @@ TOUCH_X_SD = 0.03
 # (200 serves, tracker), the ball's vy changes by 0.00 m/s RMS when it meets the face within
 # 0.55 of the half length from the centre and by 0.3-2 m/s beyond (the paddle's end).
 FLAT_FRACTION = 0.55
+# The velocity spread (m/s) of a ball deflected off the end of the opponent's paddle.
+DEFLECTED_SPEED_SD = 1.0
 # Gauss-Legendre nodes over a box's x span for its Gaussian moments, and how far (sd) from
 # the mean that span is cut (the mass beyond is below 1e-15).
 _GL_NODES, _GL_WEIGHTS = np.polynomial.legendre.leggauss(32)
@@ -119,6 +125,12 @@ class Rules:
     goal_x: float
     player_returns: bool | None = None  # None: when the paddle covers the ball
     opponent_returns: bool = True  # the opponent is not sensed: assumed to return
+    # Where the opponent's paddle meets the ball: d = by - oy ~ N(0, opponent_aim_sd^2)
+    # (it steers at the ball, with an aim error); 0: always at its centre.
+    opponent_aim_sd: float = 0.0
+    # The outcome followed beside at the opponent's line: the ball deflected off its end,
+    # along its face (see _deflected), rather than returned.
+    opponent_deflects: bool = False
 
     @classmethod
     def of(cls, physics: PhysicsConfig) -> Rules:
@@ -214,12 +226,18 @@ def _next_turn(m: Array, rules: Rules, paddle_y: float, horizon: float):
 
 
 def corner_probability(m: Array, P: Array, rules: Rules, paddle_y: float) -> float:
-    """p(corner | covered) for a ball at the player's line: with d = by - paddle_y ~
-    N(mu, s^2), mu = m_y - paddle_y, s^2 = P_yy, f the flat reach and r the reach,
+    """p(corner | covered) for a ball at the player's line: :func:`corner_share` of the
+    offset d = by - paddle_y ~ N(m_y - paddle_y, P_yy) (the paddle felt, so known)."""
+    return corner_share(m[1] - paddle_y, math.sqrt(max(P[1, 1], 1e-12)), rules)
+
+
+def corner_share(mu: float, s: float, rules: Rules) -> float:
+    """p(corner | covered) for a ball meeting a paddle at offset d = by - paddle_y ~
+    N(mu, s^2), f the flat reach and r the reach:
 
         p = 1 - [Phi((f - mu)/s) - Phi((-f - mu)/s)] / [Phi((r - mu)/s) - Phi((-r - mu)/s)].
     """
-    mu, s = m[1] - paddle_y, math.sqrt(max(P[1, 1], 1e-12))
+    s = max(s, 1e-6)
     f, r = rules.flat_reach, rules.reach
     covered = float(ndtr((r - mu) / s) - ndtr((-r - mu) / s))
     if covered < 1e-12:  # the mean alone said it covers; the edge is where it would meet
@@ -255,17 +273,40 @@ def propagate(
             events.append((side, reflects))
         if not reflects:
             continue
+        if side == "opponent" and rules.opponent_deflects:
+            m, P = _deflected(m, P)
+            turns += 1
+            continue
         added = 0.0  # velocity variance the reflection adds (none at a wall)
         if axis == 0:
             added = hit_var
             if side == "player" and corner_var > 0.0:
                 added += corner_probability(m, P, rules, paddle_y) * corner_var
+            elif side == "opponent" and corner_var > 0.0:
+                # Not sensed, but it steers at the ball: d ~ N(0, aim_sd^2).
+                added += corner_share(0.0, rules.opponent_aim_sd, rules) * corner_var
         m, P = _mirror(m, P, axis, line, 1.0 if axis == 1 else RESTITUTION)
         P[2, 2] += added
         P[3, 3] += added
         turns += 1
     m, P = flight(m, P, max(tau, 0.0), q)
     return m, P, turns, events
+
+
+def _deflected(m: Array, P: Array) -> tuple[Array, Array]:
+    """The ball deflected off the end of the opponent's paddle, along its face: vx' ~ N(0,
+    s^2), vy' ~ N(vy, P_vy + s^2), s = DEFLECTED_SPEED_SD, vx' independent of the rest.
+
+    Measured in the world (a held paddle, the ball meeting it within its radius of the
+    end, 1.4-2.7 m/s at +-50 degrees): vx' from -1.5 to +0.6 m/s about the line's normal,
+    vy' - vy from -3.5 to +3.5 m/s; a ball deflected at about 0 crawls along the face,
+    zigzagging between the walls, for seconds (traced: the longest losses of the game)."""
+    m, P = m.copy(), P.copy()
+    m[2] = 0.0
+    P[2, :] = P[:, 2] = 0.0
+    P[2, 2] = DEFLECTED_SPEED_SD**2
+    P[3, 3] += DEFLECTED_SPEED_SD**2
+    return m, P
 
 
 def _kalman(m: Array, P: Array, z: Array, R: Array, H: Array) -> tuple[Array, Array]:
@@ -358,13 +399,15 @@ class BallEmbedding:
         change_sd: float = 1.0,
         hit_sd: float = 0.2,
         corner_sd: float = 0.0,
+        opponent_aim_sd: float = 0.0,
     ) -> None:
         """q: random acceleration (m^2/s^3); gate: chi^2 (2 dof) beyond which a sighting is
         a surprise (13.8: p = 0.001); change_sd: the velocity's standard deviation after a
         surprise (m/s); hit_sd: velocity noise a paddle reflection adds (m/s); corner_sd:
-        what a hit near the end of the player's paddle adds (m/s)."""
+        what a hit near the end of either paddle adds (m/s), at the opponent's by the share
+        of its hits there, d ~ N(0, opponent_aim_sd^2) (m)."""
         self.physics = physics
-        self.rules = Rules.of(physics)
+        self.rules = replace(Rules.of(physics), opponent_aim_sd=opponent_aim_sd)
         self.q, self.gate = q, gate
         self.change_var, self.hit_var, self.corner_var = change_sd**2, hit_sd**2, corner_sd**2
         self.t: float | None = None
@@ -491,14 +534,21 @@ class BallEmbedding:
                 self._settle(log_odds > 0.0)
         elif events:
             side, reflected = events[0]
+            log_odds = 0.0
             if side == "player":
                 rules = replace(self.rules, player_returns=not reflected)
+            elif reflected and self.rules.opponent_aim_sd > 0.0:
+                # Returned, or deflected off its end, at the prior odds of a hit there (a
+                # miss the scoreboard tells within a tenth of a second).
+                rules = replace(self.rules, opponent_deflects=True)
+                p = corner_share(0.0, self.rules.opponent_aim_sd, self.rules)
+                log_odds = math.log(max(p, 1e-12) / max(1.0 - p, 1e-12))
             else:
                 rules = replace(self.rules, opponent_returns=not reflected)
             am, aP, _, _ = propagate(
                 m0, P0, tau, self.q, rules, paddle_y, self.hit_var, self.corner_var
             )
-            self.alt = (am, aP, rules, 0.0, 0.0)
+            self.alt = (am, aP, rules, 0.0, log_odds)
 
     def _weigh(self, z: Array, R: Array, H: Array) -> bool:
         """A sighting's evidence between the outcomes: log odds of the other one grow by

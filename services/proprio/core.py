@@ -149,6 +149,7 @@ def embedding_from_config(cfg: Config) -> BallEmbedding:
         change_sd=p.surprise_speed_sd,
         hit_sd=p.hit_speed_sd,
         corner_sd=p.corner_speed_sd,
+        opponent_aim_sd=p.opponent_aim_sd_m,
     )
 
 
