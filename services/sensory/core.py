@@ -8,7 +8,8 @@ Every 1 / mdp_rate_hz of sim time (a fixation) the discrete level (:mod:`.mdp`):
    exactly (a sample they call a paddle, by the ball locator's Bayes factor instead);
    a fixation whose eye never landed teaches nothing;
 2. publishes ``sensory/belief``: q(B); the sighting, level 3's ball evidence (where the
-   ball lies in the block, from the sample's Haar details: :class:`BallLocator`); the
+   ball lies in the block, from the sample's Haar details: :class:`BallLocator`; or
+   beside it, in the sample's coarser cells, when the block itself read empty); the
    what and where posteriors (where: Bayesian model reduction of the oculomotor cause,
    the cell the eye most likely landed on);
 3. forms the prior for the next fixation: level 3's Gaussian prediction for the
