@@ -72,6 +72,13 @@ def block_centre(model: mdp.SaccadeModel, L: int, h: int) -> Array:
     return cells[r0 : r0 + size, c0 : c0 + size].reshape(-1, 2).mean(axis=0)
 
 
+def widened(r: slice, c: slice) -> tuple[tuple[int, int], tuple[int, int]]:
+    """A pixel block's row and column spans widened by BALL_REACH_PX on every side: where
+    the centre of a ball that overlaps the block can lie."""
+    reach = BALL_REACH_PX
+    return (r.start - reach, r.stop + reach), (c.start - reach, c.stop + reach)
+
+
 def predicted_at(p: ProprioBelief, when: float) -> tuple[Array, Array]:
     """Level 3's predicted ball moments at sim time ``when``: linear interpolation between
     the two predictions that bracket it (the nearest one outside their span)."""
@@ -340,15 +347,10 @@ class SensoryCore:
         nothing of level 3's prediction in it, so level 3 may fuse it as such. Otherwise:
         the widened block's own moments (a position uniform over it).
         """
-        r, c = self._block_pixels(L, h)
-        reach = BALL_REACH_PX
-        rows, cols = (r.start - reach, r.stop + reach), (c.start - reach, c.stop + reach)
+        rows, cols = widened(*self._block_pixels(L, h))
         if self.landed is not None and self.landed_sample is not None:
-            cells, coeffs = self.landed_sample
             try:
-                return self.locator.locate_with_evidence(
-                    cells, coeffs, rows, cols, self._player_paddle(cells), self.opponent_line
-                )
+                return self._locate_landed(rows, cols)
             except ValueError:  # non-finite triplets (the bus refuses them): the block alone
                 pass
         lo, hi = geo.pixel_box_world(rows, cols)
@@ -379,15 +381,20 @@ class SensoryCore:
         """Where the newest sample located a ball it holds outside the block: the locator
         over the sample's coarsest cell (level 5, which holds all its others) widened by the
         ball's reach, as :meth:`_sighting` but with that box."""
+        k, row, col = (int(v) for v in self.landed_sample[0][-1])
+        mean, cov, _ = self._locate_landed(*widened(*geo.cell_pixel_block(geo.Cell(k, row, col))))
+        return mean, cov
+
+    def _locate_landed(
+        self, rows: tuple[float, float], cols: tuple[float, float]
+    ) -> tuple[Array, Array, float]:
+        """The locator on the newest landed sample over the pixel box rows x cols: the ball's
+        mean and covariance (metres) and ln B, the felt player's paddle taken off and the
+        opponent's fitted beside."""
         cells, coeffs = self.landed_sample
-        k, row, col = (int(v) for v in cells[-1])
-        r, c = geo.cell_pixel_block(geo.Cell(k, row, col))
-        reach = BALL_REACH_PX
-        rows, cols = (r.start - reach, r.stop + reach), (c.start - reach, c.stop + reach)
-        mean, cov, _ = self.locator.locate_with_evidence(
+        return self.locator.locate_with_evidence(
             cells, coeffs, rows, cols, self._player_paddle(cells), self.opponent_line
         )
-        return mean, cov
 
     def _player_paddle(self, cells: Array) -> Array | None:
         """The triplets the player's paddle leaves in these cells, where level 3 has it
