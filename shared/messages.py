@@ -286,6 +286,11 @@ class SensoryBelief(Message):
     likelihood ratio p(what | ball in block) / p(what | ball elsewhere) (below 1: a
     negative finding; 1: no sample landed); ``sample_t`` the sim time of the frame the
     finding came from.
+
+    The opponent's paddle, which no level feels: ``opponent_seen`` when the sample showed it
+    (the locator's posterior that it lies in the sample's cells at least 0.9), and then
+    ``opponent_y`` (m) and ``opponent_var`` (m^2), the moments of its y from the sample,
+    the finding's own evidence as the ball's is (0 and 0 when not seen).
     """
 
     SCHEMA: ClassVar[str] = "sensory.belief"
@@ -305,8 +310,13 @@ class SensoryBelief(Message):
     block_lo: np.ndarray = spec(Array("f8", (2,), bound=WORLD_BOUND))
     block_hi: np.ndarray = spec(Array("f8", (2,), bound=WORLD_BOUND))
     block_ratio: float = spec(Num(0.0, 1e12))
+    opponent_seen: bool = spec(Bool(), default=False)
+    opponent_y: float = spec(Num(-WORLD_BOUND, WORLD_BOUND), default=0.0)
+    opponent_var: float = spec(Num(0.0, VARIANCE_BOUND), default=0.0)
 
     def check_together(self) -> None:
+        if self.opponent_seen and not self.opponent_var > 0.0:
+            raise MessageError(f"{self.SCHEMA}: an opponent sighting needs a positive variance")
         if np.any(self.block_hi <= self.block_lo):
             raise MessageError(f"{self.SCHEMA}: block_hi must exceed block_lo")
         if self.ball_cov[0, 0] < 0 or self.ball_cov[1, 1] < 0:

@@ -81,6 +81,9 @@ def sample_messages() -> list[m.Message]:
             block_lo=np.array([0.2, 0.0]),
             block_hi=np.array([0.39, 0.19]),
             block_ratio=0.02,
+            opponent_seen=True,
+            opponent_y=-0.31,
+            opponent_var=4e-5,
         ),
         m.InteroBelief(
             t=4.0,
@@ -230,6 +233,10 @@ def test_fields_that_must_agree_are_checked_together() -> None:
     with pytest.raises(m.MessageError, match="exceed"):
         m.encode(too_many)
     assert m.decode(m.encode(proprio_belief(k=0)), m.ProprioBelief).pred_cov.shape == (0, 2, 2)
+    sensory = next(msg for msg in sample_messages() if isinstance(msg, m.SensoryBelief))
+    sensory.opponent_var = 0.0
+    with pytest.raises(m.MessageError, match="opponent sighting needs a positive variance"):
+        m.encode(sensory)
 
 
 def test_encode_refuses_invalid_messages() -> None:

@@ -196,8 +196,11 @@ def test_a_return_off_the_opponent_widens_by_the_share_of_its_hits_near_its_end(
     )
     for k in range(1, 21):
         e.predict(k * DT, 0.0)
-    assert e.m[2] < 0 and e.m[1] == pytest.approx(0.2) and e.m[3] == pytest.approx(0.0)
-    assert e.P[3, 3] == pytest.approx(1e-4 + 0.1**2 + share * 0.8**2, abs=3e-3)
+    # The return is the belief, or (aim_sd 0.4: a hit near the end the likelier) the outcome
+    # followed beside it.
+    m, P = (e.m, e.P) if e.m[2] < -0.5 else e.alt[:2]
+    assert m[2] < 0 and m[1] == pytest.approx(0.2) and m[3] == pytest.approx(0.0)
+    assert P[3, 3] == pytest.approx(1e-4 + 0.1**2 + share * 0.8**2, abs=3e-3)
 
 
 def test_a_sighting_picks_the_outcome_that_happened(cfg: Config) -> None:
@@ -246,6 +249,30 @@ def test_at_the_opponent_a_deflection_off_its_end_is_followed_beside_the_return(
         assert abs(e.m[2]) < 0.3 and e.m[3] > 1.0
     else:
         assert e.m[2] == pytest.approx(-RESTITUTION * 1.5, abs=0.1)
+
+
+@pytest.mark.parametrize("offset", [0.0, 0.13, -0.13])
+def test_where_the_opponent_is_known_sets_the_odds_of_a_deflection(
+    cfg: Config, offset: float
+) -> None:
+    """The opponent's place known (level 3's track: oy, sd 1 cm) with the ball meeting it
+    at d = by - oy: at its centre (d = 0) the deflection is all but ruled out and the
+    return stays the belief; at its end (|d| = 0.13 m, beyond the flat reach) the deflection
+    is the likelier, becomes the belief (which level 2's predictions follow), and the
+    return is followed beside it, at the odds p / (1 - p) of corner_share(d, s)."""
+    rules = Rules.of(cfg.physics)
+    e = flying(cfg, [rules.opponent_line - 0.1, 0.2, 1.5, 0.0], opponent_aim_sd=0.15)
+    e.opponent = (0.2 - offset, 0.01**2)
+    e.predict(0.1, 0.0)  # the contact at 1/15 s
+    assert e.alt is not None
+    returned = e.P if offset == 0.0 else e.alt[1]
+    p = corner_share(offset, math.sqrt(returned[1, 1] + 0.01**2), rules)
+    if offset == 0.0:
+        assert p < 0.01 and e.m[2] < -1.0 and e.alt[2].opponent_deflects
+        assert e.alt[4] == pytest.approx(math.log(p / (1 - p)), abs=1e-6)
+    else:
+        assert p > 0.95 and abs(e.m[2]) < 0.5 and not e.alt[2].opponent_deflects
+        assert e.alt[0][2] < -1.0 and e.alt[4] == pytest.approx(-math.log(p / (1 - p)), rel=1e-3)
 
 
 def test_a_belief_past_the_goal_line_while_the_rally_goes_on_is_turned_back(cfg: Config) -> None:

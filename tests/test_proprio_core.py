@@ -5,6 +5,7 @@ scheduler (the ball's embedding itself: tests/test_proprio_ball.py)."""
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import numpy as np
 import pytest
@@ -20,6 +21,7 @@ from services.proprio.core import (
     OracleEvidence,
     ProprioCore,
 )
+from services.proprio.model import OY
 from shared import world
 from shared.config import Config, load_config
 from shared.messages import (
@@ -192,6 +194,30 @@ def test_level_two_findings_reach_the_embedding_once_each(cfg: Config) -> None:
     core.handle("sensory/belief", level_two_finding(0.04, [0, 1, 0, 0], *box, 50.0, seen))
     outputs_of(core, make_state(0.05))
     assert core.ball.sightings == 1 and core.ball.misses == 1
+
+
+def test_level_two_sightings_of_the_opponent_set_its_published_place(cfg: Config) -> None:
+    """Before any sighting the opponent's y is published as loosely as its travel (sd over
+    0.1 m); a level-2 belief that saw its paddle at y -0.4 (sd 5 mm) is fused once, and the
+    published oy is there within 1 cm, its sd under 2 cm; a belief without a sighting
+    changes nothing."""
+    core, box = served_with_fovea(cfg, negative_findings=True)
+    belief = outputs_of(core, make_state(0.02))[BELIEF_TOPIC]
+    assert math.sqrt(belief.cov[OY, OY]) > 0.1
+    sighting = dataclasses.replace(
+        level_two_finding(0.02, [1, 0, 0, 0], *box, 1.0),
+        opponent_seen=True,
+        opponent_y=-0.4,
+        opponent_var=0.005**2,
+    )
+    core.handle("sensory/belief", sighting)
+    belief = outputs_of(core, make_state(0.03))[BELIEF_TOPIC]
+    assert core.opponent.sightings == 1
+    assert belief.mean[OY] == pytest.approx(-0.4, abs=0.01) and belief.cov[OY, OY] < 0.02**2
+    outputs_of(core, make_state(0.04))  # the same belief again: not fused twice
+    core.handle("sensory/belief", level_two_finding(0.04, [1, 0, 0, 0], *box, 1.0))
+    outputs_of(core, make_state(0.05))
+    assert core.opponent.sightings == 1
 
 
 def test_negative_findings_off_leaves_only_sightings(cfg: Config) -> None:

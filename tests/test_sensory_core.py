@@ -99,20 +99,24 @@ def test_level_three_prediction_is_read_between_its_horizons() -> None:
     assert predicted_at(p, 2.0)[1] == pytest.approx(3 * np.eye(2))
 
 
-def test_a_look_that_reads_background_where_level_three_guesses_the_opponent_counts(
-    cfg: Config, small_vision_model
+@pytest.mark.parametrize("opponent_sd", [0.35, 0.02])
+def test_a_look_that_reads_background_where_the_opponent_is_only_guessed_counts(
+    cfg: Config, small_vision_model, opponent_sd: float
 ) -> None:
-    """Level 3's oy is only its prior (no level senses the opponent): at 0, with the
-    player's paddle felt at y 0.3. A look at the block round the opponent's line at y 0
-    that reads background is a negative finding (the opponent is not assumed there), and
-    one at the player's paddle's block a paddle reading foresees: background there is
-    all but impossible either way. (Level 2 once took the guess for the opponent's place:
-    background read there had ratio 1, and a search looked at that block for seconds.)"""
+    """Level 3's oy at 0, with the player's paddle felt at y 0.3. Known only as loosely
+    as its prior (sd 0.35 m), the opponent is not assumed there: a look at the block round
+    the opponent's line at y 0 that reads background is a negative finding. Known (sd 2
+    cm, from sightings), its block is foreseen to read "opponent", as the player's paddle's
+    is: background there is all but impossible either way. (Level 2 once took the guess
+    for the opponent's place: background read there had ratio 1, and a search looked at
+    that block for seconds.)"""
     sensory = SensoryCore(cfg, small_vision_model[0])
     mean = np.zeros(8)
     mean[4] = 0.3  # the player's paddle, felt
+    cov = np.eye(8) * 1e-4
+    cov[6, 6] = opponent_sd**2
     sensory.prediction = ProprioBelief(
-        t=1.0, mean=mean, cov=np.eye(8) * 1e-4, y_star=0.3, target_source="tracking",
+        t=1.0, mean=mean, cov=cov, y_star=0.3, target_source="tracking",
         free_energy=0.0, action=0.0, ball_seen=True, evidence_age_s=0.0,
         pred_t=np.array([1.02]), pred_mean=np.zeros((1, 2)), pred_cov=np.eye(2)[None],
     )  # fmt: skip
@@ -126,7 +130,8 @@ def test_a_look_that_reads_background_where_level_three_guesses_the_opponent_cou
         player_block = next(
             L for L in range(m.n_cells) if m.in_block(geo_cell(cfg.physics.player_x, 0.3), L, h)
         )
-        assert m.likelihood_ratio(opponent_block, h, empty, background) < 0.05
+        ratio = m.likelihood_ratio(opponent_block, h, empty, background)
+        assert ratio < 0.05 if opponent_sd > 0.1 else ratio > 0.5
         assert m.likelihood_ratio(player_block, h, empty, background) > 0.5
 
 

@@ -10,6 +10,7 @@ from scipy.stats import norm
 from services.sensory.mdp import (
     BACKGROUND,
     BALL,
+    BESIDE_PADDLE_TOLD,
     BLOCK_CELLS,
     N_ACUITY,
     N_CLASSES,
@@ -57,8 +58,13 @@ def dense_what(m: SaccadeModel, background: np.ndarray) -> np.ndarray:
     for h in range(1, N_ACUITY + 1):
         for L in range(n):
             for B in range(n):
-                row = BALL if m.in_block(B, L, h) else background[h - 1, L]
-                A[:, B, L, h - 1] = m.R[h - 1, row]
+                c = background[h - 1, L]
+                if not m.in_block(B, L, h):
+                    A[:, B, L, h - 1] = m.R[h - 1, c]
+                    continue
+                # The ball beside a paddle is told apart in a share s of samples.
+                s = BESIDE_PADDLE_TOLD[c, h - 1]
+                A[:, B, L, h - 1] = s * m.R[h - 1, BALL] + (1 - s) * m.R[h - 1, c]
     return A
 
 
@@ -66,7 +72,8 @@ def random_problem(seed: int):
     rng = np.random.default_rng(seed)
     m = model(rows=4, cols=8)
     q = rng.dirichlet(np.full(m.n_cells, 0.3))
-    background = np.where(rng.random((N_ACUITY, m.n_cells)) < 0.2, PLAYER, 0)
+    draw = rng.random((N_ACUITY, m.n_cells))
+    background = np.where(draw < 0.2, PLAYER, np.where(draw < 0.35, OPPONENT, 0))
     return m, q, background, dense_what(m, background)
 
 

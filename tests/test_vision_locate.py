@@ -94,6 +94,12 @@ def sample_on_ball(
     return cells, coeffs, box_r, box_c
 
 
+def spans(block: tuple[slice, slice]) -> tuple[tuple[int, int], tuple[int, int]]:
+    """A pixel block's (start, stop) rows and columns."""
+    r, c = block
+    return (r.start, r.stop), (c.start, c.stop)
+
+
 # --- kernels and coverage, pure --------------------------------------------------------
 
 
@@ -241,24 +247,29 @@ def test_rectangles_at_many_places_are_rectangle_at_each(locator: BallLocator) -
 
 
 def test_paddle_hypotheses_touch_the_sample_and_share_a_flat_prior(locator: BallLocator) -> None:
-    """Every hypothesis but the last (elsewhere, R = 0) touches the sample; the
+    """Every hypothesis but the last (elsewhere, R = 0, y NaN) touches the sample; the
     hypotheses leaving given triplets carry the share of the flat lattice prior that leaves
-    them (counted here from rectangles at every lattice place); a sample far from the
-    line has none."""
+    them, and their prior-weighted mean y is those places' mean (counted here from
+    rectangles at every lattice place); a sample far from the line has none."""
     cells = geo.foveal_cell_array(*geo.world_to_norm(OPPONENT_X - 0.03, 0.1), 3)
-    R, ln_prior = locator.paddle_hypotheses(cells, OPPONENT_LINE)
+    places = locator.paddle_hypotheses(cells, OPPONENT_LINE)
+    R, ln_prior = places.R, places.ln_prior
+    assert np.isfinite(places.y[:-1]).all() and np.isnan(places.y[-1])
     assert np.abs(R[:-1]).sum(axis=(1, 2)).min() > 0 and not R[-1].any()
     assert np.exp(ln_prior).sum() == pytest.approx(1.0)
     step = PADDLE_STEP_PX * geo.METRES_PER_PIXEL
     line = OPPONENT_LINE
     ys = np.arange(-line.travel, line.travel + 1e-12, step)
     lattice = locator.rectangles(cells, line.x, ys, line.half, line.contrast)
-    for hypothesis in R:
+    for i, hypothesis in enumerate(R):
         alike = np.all(np.abs(R - hypothesis) < 1e-12, axis=(1, 2))
         same = np.all(np.abs(lattice - hypothesis) < 1e-12, axis=(1, 2))
         assert np.exp(ln_prior[alike]).sum() == pytest.approx(same.mean())
+        if i < len(R) - 1:
+            p = np.exp(ln_prior[alike])
+            assert p @ places.y[alike] / p.sum() == pytest.approx(ys[same].mean())
     far = geo.foveal_cell_array(*geo.world_to_norm(0.0, 0.1), 3)
-    assert len(locator.paddle_hypotheses(far, OPPONENT_LINE)[0]) == 0
+    assert len(locator.paddle_hypotheses(far, OPPONENT_LINE)) == 0
 
 
 def test_a_ball_at_the_opponent_face_is_located_against_its_unknown_paddle(
@@ -298,16 +309,55 @@ def test_the_bayes_factor_tells_a_ball_beside_the_paddle_from_the_paddle_alone(
         cells, coeffs, box_r, box_c = sample_on_ball(
             render(scene, (x, y), player_y, opponent_y), x, y, h
         )
-        _, _, with_ball = locator.locate_with_evidence(
+        with_ball = locator.locate_with_evidence(
             cells, coeffs, box_r, box_c, free_paddle=OPPONENT_LINE
-        )
+        ).log_bf
         empty = render(scene, (0.0, -np.sign(y) * 0.6), player_y, opponent_y)
         nx, ny = geo.cell_centre_norm(geo.Cell(*cells[0]))
         _, alone = wavelets.foveal_sample(empty, float(nx), float(ny), h)
-        _, _, without = locator.locate_with_evidence(
+        without = locator.locate_with_evidence(
             cells, alone, box_r, box_c, free_paddle=OPPONENT_LINE
-        )
+        ).log_bf
         assert with_ball > 3.0 and without < 0.0, (x, y, opponent_y, with_ball, without)
+
+
+@pytest.mark.parametrize("h", [3, 4, 5])
+def test_a_sample_that_shows_the_opponent_fixes_its_y(
+    scene: Scene, locator: BallLocator, h: int
+) -> None:
+    """Samples over the opponent's line, its paddle (place unknown to the locator) in the
+    sample's coarsest cell or 5 cm beyond it, the ball near it or not. Where it lies: p_in
+    above 0.95 (0.5 from an h = 5 sample's one triplet: measured 0.78 to 1) and y within
+    3 sd of the truth. Where it is away: p_in under 0.3 (measured up to 0.21: an end just
+    inside the cell's edge would leave little there)."""
+    rng = np.random.default_rng(10 + h)
+    for trial in range(12):
+        look_y = rng.uniform(-0.45, 0.45)
+        nx, ny = geo.world_to_norm(OPPONENT_X - 0.02, look_y)
+        coarsest = geo.Cell(*geo.foveal_cell_array(nx, ny, h)[-1])
+        lo, hi = geo.pixel_box_world(*spans(geo.cell_pixel_block(coarsest)))
+        y_lo, y_hi = float(lo[1]), float(hi[1])
+        here = trial % 2 == 0
+        if here:  # its centre inside the cell (and its travel): the sample surely shows it
+            travel = OPPONENT_LINE.travel - 0.01
+            opponent_y = rng.uniform(max(y_lo + 0.01, -travel), min(y_hi - 0.01, travel))
+        else:  # its near end 5 cm or more beyond the cell
+            far = world.PADDLE_HALF_LENGTH + 0.05
+            opponent_y = y_hi + far if look_y < 0 else y_lo - far
+        ball = (OPPONENT_X - 0.05, look_y) if trial % 4 < 2 else (0.0, 0.6)
+        pyr = render(scene, ball, -0.5, float(opponent_y))
+        cells, coeffs = wavelets.foveal_sample(pyr, float(nx), float(ny), h)
+        box_r, box_c = spans(geo.cell_pixel_block(geo.Cell(*cells[0])))
+        fix = locator.locate_with_evidence(
+            cells, coeffs, box_r, box_c, free_paddle=OPPONENT_LINE
+        ).paddle
+        assert fix is not None
+        print(f"h {h} here {here} p_in {fix.p_in:.3f} y {fix.y:+.3f} truth {opponent_y:+.3f}")
+        if here:
+            error = abs(fix.y - opponent_y)
+            assert fix.p_in > (0.5 if h == 5 else 0.95) and error < 3 * np.sqrt(fix.var) + 1e-3
+        else:
+            assert fix.p_in < 0.3
 
 
 # --- bad input -------------------------------------------------------------------------

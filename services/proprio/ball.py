@@ -429,6 +429,9 @@ class BallEmbedding:
         # log odds against the belief).
         self.alt: tuple[Array, Array, Rules, float, float] | None = None  # + log odds
         self.phase_t = -math.inf  # when the ball was last put at rest or launched
+        # Where the opponent's paddle is believed (y, variance: level 3's track of it), for
+        # where it meets the ball; None: only its aim's prior.
+        self.opponent: tuple[float, float] | None = None
         self.stale = 0  # sightings from before that, dropped
         # (t, paddle_y, state before) of the newest predict steps, for late sightings.
         self._history: list[tuple[float, float, tuple]] = []
@@ -538,17 +541,33 @@ class BallEmbedding:
             if side == "player":
                 rules = replace(self.rules, player_returns=not reflected)
             elif reflected and self.rules.opponent_aim_sd > 0.0:
-                # Returned, or deflected off its end, at the prior odds of a hit there (a
-                # miss the scoreboard tells within a tenth of a second).
+                # Returned, or deflected off its end, at the odds of a hit there (a miss the
+                # scoreboard tells within a tenth of a second).
                 rules = replace(self.rules, opponent_deflects=True)
-                p = corner_share(0.0, self.rules.opponent_aim_sd, self.rules)
+                p = self._opponent_corner_share()
                 log_odds = math.log(max(p, 1e-12) / max(1.0 - p, 1e-12))
             else:
                 rules = replace(self.rules, opponent_returns=not reflected)
             am, aP, _, _ = propagate(
                 m0, P0, tau, self.q, rules, paddle_y, self.hit_var, self.corner_var
             )
+            if log_odds > 0.0:
+                # The other outcome is the likelier: it becomes the belief (which level 2's
+                # predictions follow), the plain return the one followed beside.
+                self.m, self.P, am, aP = am, aP, self.m, self.P
+                rules, log_odds = self.rules, -log_odds
             self.alt = (am, aP, rules, 0.0, log_odds)
+
+    def _opponent_corner_share(self) -> float:
+        """p(corner) of the opponent's hit: :func:`corner_share` of d = by - oy at its line,
+        d ~ N(by - oy, P_yy + var(oy)) from the opponent's believed place when it is known
+        more closely than its aim, else N(0, opponent_aim_sd^2) (it steers at the ball)."""
+        aim_sd = self.rules.opponent_aim_sd
+        if self.opponent is not None and self.opponent[1] < aim_sd**2:
+            oy, var = self.opponent
+            s = math.sqrt(max(self.P[1, 1] + var, 1e-12))
+            return corner_share(float(self.m[1]) - oy, s, self.rules)
+        return corner_share(0.0, aim_sd, self.rules)
 
     def _weigh(self, z: Array, R: Array, H: Array) -> bool:
         """A sighting's evidence between the outcomes: log odds of the other one grow by

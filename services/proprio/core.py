@@ -18,6 +18,10 @@ Each tick that finds a new ``physics/state``:
 5. it publishes the action a = -dF/da as ``physics/cmd/paddle`` and the belief with ball
    predictions for level 2 (the embedding's, :meth:`BallEmbedding.ahead`) as
    ``proprio/belief``, both stamped with the t of the state used.
+
+The opponent's paddle, which no level feels, is believed from level 2's sightings of it
+(:class:`.opponent.OpponentTrack`); its published moments are the track's, as the ball's
+are the embedding's.
 """
 
 from __future__ import annotations
@@ -43,6 +47,7 @@ from shared.service import Output, Subscription
 from .ball import BallEmbedding
 from .filter import BeliefState, GameBelief
 from .model import BVX, BVY, BX, BY, OVY, OY, PVY, PY, GameModel
+from .opponent import OpponentTrack
 
 POSITIONS = (BX, BY, PY, OY)
 VELOCITIES = (BVX, BVY, PVY, OVY)
@@ -153,6 +158,15 @@ def embedding_from_config(cfg: Config) -> BallEmbedding:
     )
 
 
+def opponent_from_config(cfg: Config) -> OpponentTrack:
+    """The opponent's track: its travel (the world's), its policy (the rules': speed limit,
+    gain, reaction time), its aim's spread and the model's noise (``cfg.proprio``)."""
+    o, p = cfg.opponent, cfg.proprio
+    return OpponentTrack(
+        world.PADDLE_HALF_Y, o.speed, o.gain, o.reaction_s, p.opponent_aim_sd_m, p.opponent_q
+    )
+
+
 def belief_from_config(cfg: Config) -> GameBelief:
     """Level 3's filter with the precisions, orders and gains of ``cfg.proprio``."""
     p = cfg.proprio
@@ -196,6 +210,8 @@ class ProprioCore:
         self.sensory_used_t = -math.inf
         self.belief = belief_from_config(cfg)
         self.ball = embedding_from_config(cfg)
+        self.opponent = opponent_from_config(cfg)
+        self.opponent_used_t = -math.inf  # the newest level-2 belief whose sighting was used
         self.rally: tuple[int, bool, int] | None = None  # (serve, in play, rally_hits) last seen
         self.oracle = OracleEvidence(
             p.oracle_rate_hz, p.oracle_noise_m, p.oracle_dropout, p.ball_sd_m, p.oracle_seed
@@ -268,6 +284,7 @@ class ProprioCore:
         for _ in range(steps - 1):  # states lost on the way: steps without any evidence
             self._step(math.nan, paddle_y, None, self.belief_t + self.dt)
         self._follow_rally(state)
+        self._sense_opponent()
         try:
             result = self._step(paddle_y, paddle_y, self.evidence(state), state.t)
         except np.linalg.LinAlgError:  # a singular curvature: treated as a diverged belief
@@ -309,7 +326,9 @@ class ProprioCore:
         """One filter step at sim time t: the ball's embedding advanced to t (and updated
         by the finding, if any), then the filter given it and the paddle sense (NaN: not
         sensed; paddle_seen_y: the newest paddle y for the embedding's reflections)."""
+        self.ball.opponent = (self.opponent.y, self.opponent.var)  # where it meets the ball
         self.ball.predict(t, paddle_seen_y)
+        self.opponent.predict(t, float(self.ball.m[1]), float(self.ball.m[2]))
         seen = finding is not None and not isinstance(finding, Miss)
         if isinstance(finding, Miss):
             self.ball.miss(finding.lo, finding.hi, finding.ratio, finding.t)
@@ -330,6 +349,14 @@ class ProprioCore:
         self.belief_t = t
         self.steps += 1
         return result
+
+    def _sense_opponent(self) -> None:
+        """Fuse level 2's newest sighting of the opponent's paddle, once."""
+        s = self.sensory
+        if s is None or not s.opponent_seen or s.t <= self.opponent_used_t:
+            return
+        self.opponent_used_t = s.t
+        self.opponent.update(s.opponent_y, s.opponent_var, float(s.sample_t))
 
     def target(self, t: float) -> float:
         """y*, within the paddle's travel: tracking (:meth:`tracking_target`, the believed
@@ -363,10 +390,15 @@ class ProprioCore:
     def _belief_message(self, t: float, result: BeliefState) -> ProprioBelief:
         pred_mean, pred_cov = self.ball.ahead(self.horizons, float(self.state.player[1]))
         age = 0.0 if self.last_evidence_t is None else max(t - self.last_evidence_t, 0.0)
+        mean, cov = result.mean.copy(), result.cov.copy()
+        opponent = [OY, OVY]
+        mean[opponent] = self.opponent.y, self.opponent.velocity()
+        cov[opponent, :] = cov[:, opponent] = 0.0
+        cov[OY, OY], cov[OVY, OVY] = self.opponent.var, self.opponent.velocity_var()
         return ProprioBelief(
             t=t,
-            mean=result.mean,
-            cov=result.cov,
+            mean=mean,
+            cov=cov,
             y_star=result.y_star,
             target_source=self.target_source,
             free_energy=result.free_energy,
@@ -396,4 +428,5 @@ class ProprioCore:
             "reflections": self.ball.reflections,
             "touches": self.ball.touches,
             "touch_placements": self.ball.touch_placements,
+            "opponent_sightings": self.opponent.sightings,
         }

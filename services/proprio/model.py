@@ -12,7 +12,7 @@ Flow x' = f(x, v), linear::
     py'  = pvy
     pvy' = lam (kappa (y* - py) - pvy)     player paddle attracted to the cause y*
     oy'  = ovy
-    ovy' = -lam_o (kappa_o oy + ovy)      opponent paddle (never sensed): damped, at rest at 0
+    ovy' = -lam_o (kappa_o oy + ovy)      opponent paddle (not felt): damped, at rest at 0
 
 Walls: reflection at the bounce (:meth:`GameModel.reflect`), not a force in f. When the
 believed ball centre passes the wall line |by| = h = FIELD_HALF_Y - BALL_RADIUS moving
@@ -23,9 +23,11 @@ force gives eps_x of bvy' a Jacobian of thousands in by; without ball evidence t
 then found it cheaper to stop the ball short of the wall than to reverse its velocity
 (the believed ball stuck 3 cm from the wall for the rest of a 1 s gap). Mirroring keeps
 f linear (its Jacobians constant), is exact for a specular bounce, and agrees with the
-intercept baseline's wall folding. The opponent is not sensed (g below), so its belief is
-its prior; it is not coupled to the ball, so its flow error can never pull the ball's
-belief.
+intercept baseline's wall folding. The opponent is not in g (below), so the filter's
+belief about it is its prior; it is not coupled to the ball, so its flow error can never
+pull the ball's belief. What level 3 publishes about the opponent is its track
+(:mod:`.opponent`, from level 2's sightings and the opponent's policy), as the ball's is its
+evidence embedding.
 
 Observation y = g(x, v) = [py, bx, by]: own paddle y (proprioception) and ball position.
 """

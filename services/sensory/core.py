@@ -11,7 +11,8 @@ Every 1 / mdp_rate_hz of sim time (a fixation) the discrete level (:mod:`.mdp`):
    ball lies in the block, from the sample's Haar details: :class:`BallLocator`; or
    beside it, in the sample's coarser cells, when the block itself read empty); the
    what and where posteriors (where: Bayesian model reduction of the oculomotor cause,
-   the cell the eye most likely landed on);
+   the cell the eye most likely landed on); and the opponent's paddle's y when the
+   sample showed it (the locator fits it beside the ball), which level 3 tracks;
 3. forms the prior for the next fixation: level 3's Gaussian prediction for the
    fixation's end integrated over the cells, times what this level alone has found since
    the ball was last seen (its negative findings, diffused over each fixation: the own
@@ -35,7 +36,7 @@ from shared import world
 from shared.config import Config
 from shared.messages import EyeCmd, Fovea, Message, ProprioBelief, SensoryBelief
 from shared.service import Output, Subscription
-from shared.vision.locate import BALL_RADIUS_PX, BallLocator, PaddleLine
+from shared.vision.locate import BALL_RADIUS_PX, BallLocator, Located, PaddleFix, PaddleLine
 from shared.vision.model import WeakModels
 
 from . import mdp
@@ -56,6 +57,14 @@ BALL_IN_SAMPLE_NATS = 3.0
 # locator's ln B without the ball is about -1.6; the floor guards against an overconfident
 # noise model where the disk model fits badly (a ball half under the paddle).
 PADDLE_FINDING_NATS = 3.0
+# The locator's posterior that the opponent's paddle lies in a sample's cells beyond which
+# the sample counts as a sighting of it (an h <= 4 sample that shows it gives 0.999 or more,
+# an h = 5 sample's one triplet 0.78 to 1; one that does not, up to 0.21).
+OPPONENT_SEEN_P = 0.9
+# Level 3's opponent y (its state index in proprio/belief) counts as known, and its blocks
+# are foreseen to read "opponent", within this standard deviation (m).
+OPPONENT_Y = 6
+OPPONENT_KNOWN_SD = 0.05
 # Due times are k / rate; a tick a hair early still counts.
 TIME_EPS = 1e-9
 
@@ -150,6 +159,7 @@ class SensoryCore:
         self.fixations = self.landings = self.ball_seen = 0
         self.beside_paddle = 0  # samples called a paddle that held the ball beside it
         self.peripheral = 0  # samples called background that held the ball in coarser cells
+        self.opponent_seen = 0  # fixations whose sample fixed the opponent's y
 
     def handle(self, topic: str, msg: Message) -> None:
         if topic == FOVEA_TOPIC and isinstance(msg, Fovea):
@@ -193,7 +203,9 @@ class SensoryCore:
         background = self._paddle_classes()
         if self.fixation is not None:
             L, h = self.fixation
-            mean, cov, log_bf = self._sighting(L, h)
+            found = self._sighting(L, h)
+            mean, cov, log_bf = found.mean, found.cov, found.log_bf
+            opponent = self._opponent_sighting(found.paddle)
             peripheral = False
             if self._ball_beside_paddle(log_bf):
                 self.landed = np.eye(mdp.N_CLASSES)[mdp.BALL]
@@ -215,7 +227,7 @@ class SensoryCore:
                 self.ball_seen += int(np.argmax(what) == mdp.BALL)
                 # A paddle reading's ratio stays here: see _finding_ratio.
                 shared_ratio = 1.0 if self._paddle_reading() else ratio
-            out.append((BELIEF_TOPIC, self._belief(t, what, sighting, shared_ratio)))
+            out.append((BELIEF_TOPIC, self._belief(t, what, sighting, shared_ratio, opponent)))
         prior = self._prior(t + self.period)
         G = self.model.expected_free_energy(prior, background)
         alpha = self.cfg.alpha if self.cfg.selection == "sample" else None
@@ -306,21 +318,24 @@ class SensoryCore:
         return self.model.reweigh(self.own, L, h, ratio)
 
     def _paddle_classes(self) -> Array | None:
-        """c(L, h) from the paddle level 3 feels, the player's (None before level 3 speaks).
+        """c(L, h) from the paddles level 3 believes (None before level 3 speaks): the
+        player's, which it feels, and the opponent's while level 3 knows its y to within
+        OPPONENT_KNOWN_SD (from level 2's sightings of it and its policy).
 
-        Not the opponent's: no level senses it, and level 3's oy is only its prior (at rest
-        at the centre). Marked there, its blocks were foreseen to read "paddle" whatever
-        the ball did, so a look that read background while the opponent was elsewhere had
-        likelihood ratio 1 (both outcomes at the confusion floor): nothing learnt, the same
-        look stayed best, and a search looked at one block for 3 s (traced). A block that
-        does hold it reads "paddle", which the locator's Bayes factor weighs
-        (:meth:`_finding_ratio`).
+        Not an opponent known only by its prior: marked at the centre, its blocks were
+        foreseen to read "paddle" whatever the ball did, so a look that read background
+        while the opponent was elsewhere had likelihood ratio 1 (both outcomes at the
+        confusion floor): nothing learnt, the same look stayed best, and a search looked at
+        one block for 3 s (traced). A block that does hold it reads "paddle", which the
+        locator's Bayes factor weighs (:meth:`_finding_ratio`).
         """
         p = self.prediction
         if p is None:
             return None
         half = (world.PADDLE_HALF_THICKNESS, world.PADDLE_HALF_LENGTH)
         paddles = [(mdp.PLAYER, self._player_x, float(p.mean[4]), *half)]
+        if p.cov[OPPONENT_Y, OPPONENT_Y] <= OPPONENT_KNOWN_SD**2:
+            paddles.append((mdp.OPPONENT, self._opponent_x, float(p.mean[OPPONENT_Y]), *half))
         return mdp.paddle_classes(self.model, self.x_edges, self.y_edges, paddles)
 
     def _block_pixels(self, L: int, h: int) -> tuple[slice, slice]:
@@ -335,9 +350,10 @@ class SensoryCore:
         r, c = self._block_pixels(L, h)
         return geo.pixel_box_world((r.start, r.stop), (c.start, c.stop))
 
-    def _sighting(self, L: int, h: int) -> tuple[Array, Array, float]:
+    def _sighting(self, L: int, h: int) -> Located:
         """The fixation's finding as level 3's ball evidence (ball_mean, ball_cov, metres),
-        and ln B, the sample's log Bayes factor for a ball in the block (-inf: no sample).
+        ln B, the sample's log Bayes factor for a ball in the block (-inf: no sample), and
+        where the sample puts the opponent's paddle (None: it cannot tell).
 
         A sample that saw the ball: where in the block it lies, from the Haar details it
         left (:class:`BallLocator`: the likelihood of the sample's triplets under a disk at
@@ -354,7 +370,16 @@ class SensoryCore:
             except ValueError:  # non-finite triplets (the bus refuses them): the block alone
                 pass
         lo, hi = geo.pixel_box_world(rows, cols)
-        return (lo + hi) / 2, np.diag((hi - lo) ** 2 / 12), -math.inf
+        return Located((lo + hi) / 2, np.diag((hi - lo) ** 2 / 12), -math.inf, None)
+
+    def _opponent_sighting(self, fix: PaddleFix | None) -> PaddleFix | None:
+        """The sample's fix of the opponent's y when it showed the paddle (p_in at least
+        OPPONENT_SEEN_P), else None: a fix that may be of an end just inside the sample's
+        edge, or of nothing, is no sighting."""
+        if fix is None or fix.p_in < OPPONENT_SEEN_P or not fix.var > 0.0:
+            return None
+        self.opponent_seen += 1
+        return fix
 
     def _ball_beside_paddle(self, log_bf: float) -> bool:
         """Whether a sample the weak models call a paddle holds the ball beside it: their
@@ -382,15 +407,13 @@ class SensoryCore:
         over the sample's coarsest cell (level 5, which holds all its others) widened by the
         ball's reach, as :meth:`_sighting` but with that box."""
         k, row, col = (int(v) for v in self.landed_sample[0][-1])
-        mean, cov, _ = self._locate_landed(*widened(*geo.cell_pixel_block(geo.Cell(k, row, col))))
-        return mean, cov
+        found = self._locate_landed(*widened(*geo.cell_pixel_block(geo.Cell(k, row, col))))
+        return found.mean, found.cov
 
-    def _locate_landed(
-        self, rows: tuple[float, float], cols: tuple[float, float]
-    ) -> tuple[Array, Array, float]:
+    def _locate_landed(self, rows: tuple[float, float], cols: tuple[float, float]) -> Located:
         """The locator on the newest landed sample over the pixel box rows x cols: the ball's
-        mean and covariance (metres) and ln B, the felt player's paddle taken off and the
-        opponent's fitted beside."""
+        mean and covariance (metres), ln B and the opponent's fix, the felt player's paddle
+        taken off and the opponent's fitted beside."""
         cells, coeffs = self.landed_sample
         return self.locator.locate_with_evidence(
             cells, coeffs, rows, cols, self._player_paddle(cells), self.opponent_line
@@ -408,7 +431,12 @@ class SensoryCore:
         return self.locator.rectangle(cells, centre, half, contrast)
 
     def _belief(
-        self, t: float, what: Array, sighting: tuple[Array, Array], ratio: float
+        self,
+        t: float,
+        what: Array,
+        sighting: tuple[Array, Array],
+        ratio: float,
+        opponent: PaddleFix | None,
     ) -> SensoryBelief:
         L, h = self.fixation
         mean, cov = sighting
@@ -433,6 +461,9 @@ class SensoryCore:
             block_lo=lo,
             block_hi=hi,
             block_ratio=float(min(max(ratio, 0.0), 1e12)),
+            opponent_seen=opponent is not None,
+            opponent_y=opponent.y if opponent is not None else 0.0,
+            opponent_var=opponent.var if opponent is not None else 0.0,
         )
 
     def extra_stats(self) -> dict[str, Any]:
@@ -442,4 +473,5 @@ class SensoryCore:
             "ball_seen": self.ball_seen,
             "ball_beside_paddle": self.beside_paddle,
             "ball_in_periphery": self.peripheral,
+            "opponent_seen": self.opponent_seen,
         }

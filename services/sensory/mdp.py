@@ -8,21 +8,25 @@ On the level-3 grid (16 x 32 cells of 8 x 8 px; DESIGN.md "Level 1+2 — sensory
   *what*, the class the foveal sample is recognised as (background, ball, player,
   opponent), with
 
-      p(what | B, L, h) = R_h[ball]       if B lies in block_h(L)
-                        = R_h[c(L, h)]    otherwise,
+      p(what | B, L, h) = R_h[ball]                           if B lies in block_h(L)
+                          (s_h[c] R_h[ball] + (1 - s_h[c]) R_h[c] where c(L, h) is a paddle)
+                        = R_h[c(L, h)]                        otherwise,
 
   block_h(L) the cells the acuity-h sample covers around L: L itself for h <= 3, the
   aligned 2 x 2 (h = 4) or 4 x 4 (h = 5) block of level-3 cells that holds L (the level-h
   cell under the eye); c(L, h) the class the block shows without the ball (a paddle's
   where one is known to be, else background); R_h[c] the measured recognition confusion
-  p(recognised | true c) of an acuity-h sample against its level-max(h, 3) cell;
+  p(recognised | true c) of an acuity-h sample against its level-max(h, 3) cell; s_h[c]
+  the share of samples with the ball beside paddle c in which the ball is told apart
+  (BESIDE_PADDLE_TOLD: the labels give the block to the paddle, and the ball locator's
+  Bayes factor tells the ball, surely at h <= 4, from an h = 5 gist only sometimes);
 - policies: one saccade (L, h), 2560 of them, scored by the expected free energy
 
       G(L, h) = KL[q(what | L, h) || C] + E_q(B)[H[p(what | B, L, h)]]       (risk + ambiguity)
 
-  with q(what | L, h) = m R_h[ball] + (1 - m) R_h[c], m = q(B in block_h(L)), and the
-  ambiguity m H[R_h[ball]] + (1 - m) H[R_h[c]]: both need only the block masses m, box sums
-  of q(B) (never the dense 4 x 512 x 512 x 5 likelihood);
+  with q(what | L, h) = m I + (1 - m) R_h[c], m = q(B in block_h(L)), I the row for the
+  ball in the block, and the ambiguity m H[I] + (1 - m) H[R_h[c]]: both need only the
+  block masses m, box sums of q(B) (never the dense 4 x 512 x 512 x 5 likelihood);
 - after the fixation the soft outcome r (the recognised class distribution) updates q(B)
   exactly: q(B) ∝ q(B) p(r | B, L, h), p(r | B) = r . p(what | B, L, h) (SPM's ln(O A)):
   seeing the ball concentrates q(B) in the block, not seeing it empties the block
@@ -52,6 +56,14 @@ BLOCK_CELLS = (1, 1, 1, 2, 4)
 # Floor mixed into every confusion row: a recognition the held-out frames never showed is
 # unlikely, not impossible (a zero would let one sample veto the ball's cell for good).
 CONFUSION_FLOOR = 1e-3
+# s_h[c]: the share of samples holding the ball beside paddle c (rows: background, ball,
+# player, opponent; columns h = 1..5) in which the ball is told apart (the locator's ln B
+# above 3). Measured (60 serves on each of seeds 0 and 1, samples the weak models called a
+# paddle): 1.0 at h <= 4 for both; at h = 5, 0.90-0.92 beside the felt player's paddle
+# (taken off first) and 0.57-0.62 beside the opponent's (fitted).
+BESIDE_PADDLE_TOLD = np.array(
+    [[1.0] * 5, [1.0] * 5, [1.0, 1.0, 1.0, 1.0, 0.9], [1.0, 1.0, 1.0, 1.0, 0.6]]
+)
 
 
 def confusion_rows(counts: Array, floor: float = CONFUSION_FLOOR) -> Array:
@@ -148,10 +160,20 @@ class SaccadeModel:
             return np.broadcast_to(self.R[:, BACKGROUND][:, None, :], (N_ACUITY, self.n_cells, 4))
         return self.R[np.arange(N_ACUITY)[:, None], background]
 
+    def inside_rows(self, background: Array | None = None) -> Array:
+        """p(what | ball in block_h(L)) (5, rows * cols, 4) or, without paddles, (5, 1, 4):
+        R_h[ball], mixed in a paddle's block with R_h[c] by the share s_h[c] of samples in
+        which the ball is told apart from it (BESIDE_PADDLE_TOLD)."""
+        ball = self.R[:, BALL][:, None, :]
+        if background is None:
+            return ball
+        told = BESIDE_PADDLE_TOLD[background, np.arange(N_ACUITY)[:, None]][..., None]
+        return told * ball + (1.0 - told) * self.outside_rows(background)
+
     def expected_free_energy(self, q: Array, background: Array | None = None) -> Array:
         """G[h-1, L] = risk + ambiguity for every saccade (L, h), by block masses."""
         m = self.block_masses(q)[..., None]  # (5, n, 1)
-        inside = self.R[:, BALL][:, None, :]  # (5, 1, 4)
+        inside = self.inside_rows(background)  # (5, n or 1, 4)
         outside = self.outside_rows(background)  # (5, n, 4)
         q_what = m * inside + (1.0 - m) * outside
         risk = np.sum(q_what * (np.log(q_what) - self.ln_C), axis=-1)
@@ -183,9 +205,11 @@ class SaccadeModel:
         paddle's face, just when it is about to be returned."""
         r = np.asarray(recognised, dtype=float)
         out_row = self.outside_rows(background)[h - 1, L]
+        inside = self.inside_rows(background)
+        in_row = inside[h - 1, L if inside.shape[1] > 1 else 0]
         paddle = r[PLAYER] + r[OPPONENT]
         seen = (BACKGROUND, BALL)
-        lik_in = float(r[[*seen]] @ self.R[h - 1, BALL][[*seen]]) + paddle
+        lik_in = float(r[[*seen]] @ in_row[[*seen]]) + paddle
         return lik_in, float(r[[*seen]] @ out_row[[*seen]]) + paddle
 
     def reweigh(self, q: Array, L: int, h: int, ratio: float) -> Array:

@@ -68,6 +68,52 @@ class PaddleLine:
     travel: float
 
 
+@dataclass(frozen=True)
+class PaddleHypotheses:
+    """A free paddle's places that a sample tells apart (:meth:`BallLocator.paddle_hypotheses`).
+
+    R (n_h, n_cells, 3): the triplets each leaves; ln_prior (n_h,): its share of the flat
+    prior over the travel; y, y_var (n_h,): the mean and spread (a uniform's, (n step)^2 /
+    12) of the lattice places it stands for. The last may be "elsewhere" (R = 0, y NaN).
+    """
+
+    R: Array
+    ln_prior: Array
+    y: Array
+    y_var: Array
+
+    @staticmethod
+    def none(n_cells: int) -> PaddleHypotheses:
+        """No place of the paddle touches the sample."""
+        return PaddleHypotheses(np.zeros((0, n_cells, 3)), np.zeros(0), np.zeros(0), np.zeros(0))
+
+    def __len__(self) -> int:
+        return len(self.ln_prior)
+
+
+@dataclass(frozen=True)
+class PaddleFix:
+    """Where a sample puts the free paddle: p_in, the posterior probability that it touches
+    the sample (not elsewhere on its travel), and given that its y's mean and variance
+    (m, m^2)."""
+
+    p_in: float
+    y: float
+    var: float
+
+
+@dataclass(frozen=True)
+class Located:
+    """:meth:`BallLocator.locate_with_evidence`'s answer: the ball's mean (2,) and covariance
+    (2, 2) in world metres, ln B (ball in the box against none) and the free paddle's fix
+    (None: no free paddle given, or none of its places touches the sample)."""
+
+    mean: Array
+    cov: Array
+    log_bf: float
+    paddle: PaddleFix | None
+
+
 def detail_kernels(k: int) -> Array:
     """K_k (3, 2^k, 2^k): the level-k (H, V, D) of cell (0, 0) per unit pixel, from pywt."""
     size = 1 << k
@@ -170,29 +216,34 @@ class BallLocator:
             out[:, j] = inside_r.astype(float) @ per_row.T
         return contrast * out
 
-    def paddle_hypotheses(self, cells: Array, line: PaddleLine) -> tuple[Array, Array]:
-        """(R (n_h, n_cells, 3), ln prior (n_h,)): the triplets of line's paddle at each y on
-        a PADDLE_STEP_PX lattice over its travel that touches the sample, and one
-        hypothesis of none (the paddle elsewhere, R = 0) carrying the rest of the flat
-        prior; (empty, empty) when no place on the travel touches the sample."""
+    def paddle_hypotheses(self, cells: Array, line: PaddleLine) -> PaddleHypotheses:
+        """line's paddle at each y on a PADDLE_STEP_PX lattice over its travel that touches
+        the sample, and one hypothesis of none (the paddle elsewhere, R = 0) carrying the
+        rest of the flat prior; no hypotheses at all when no place on the travel touches
+        the sample."""
         step = PADDLE_STEP_PX * geo.METRES_PER_PIXEL
         ys = np.arange(-line.travel, line.travel + 1e-12, step)
         # The pixel rows a place fills (the renderer fills by pixel centres): places that
         # fill the same rows leave the same triplets, so one hypothesis each, their shares
-        # of the prior summed.
+        # of the prior summed. Such places run together along y.
         rows = np.stack(_filled_rows(ys, line.half[1]), axis=1)
-        _, first, counts = np.unique(rows, axis=0, return_index=True, return_counts=True)
+        _, first, inverse, counts = np.unique(
+            rows, axis=0, return_index=True, return_inverse=True, return_counts=True
+        )
+        y_mean = np.bincount(inverse.ravel(), weights=ys) / counts
+        y_var = (counts * step) ** 2 / 12.0
         R = self.rectangles(cells, line.x, ys[first], line.half, line.contrast)
         touches = np.abs(R).sum(axis=(1, 2)) > 0
         if not touches.any():
-            return np.zeros((0, len(cells), 3)), np.zeros(0)
-        R = R[touches]
+            return PaddleHypotheses.none(len(cells))
         ln_prior = np.log(counts[touches].astype(float))
+        R, y_mean, y_var = R[touches], y_mean[touches], y_var[touches]
         n_away = int(counts[~touches].sum())
         if n_away:
             R = np.concatenate([R, np.zeros((1, len(cells), 3))])
             ln_prior = np.append(ln_prior, np.log(n_away))
-        return R, ln_prior - np.logaddexp.reduce(ln_prior)
+            y_mean, y_var = np.append(y_mean, np.nan), np.append(y_var, np.nan)
+        return PaddleHypotheses(R, ln_prior - np.logaddexp.reduce(ln_prior), y_mean, y_var)
 
     def predicted(self, cells: Array, rows: Array, cols: Array) -> Array:
         """d_k(p) (n_candidates, n_cells, 3) for candidate centres (rows, cols), continuous
@@ -234,10 +285,8 @@ class BallLocator:
         it); the moments carry the lattice's own spread (STEP^2 / 12 per axis) and
         FLOOR_VAR_PX, in world metres.
         """
-        mean, cov, _ = self.locate_with_evidence(
-            cells, coeffs, box_rows, box_cols, others, free_paddle
-        )
-        return mean, cov
+        found = self.locate_with_evidence(cells, coeffs, box_rows, box_cols, others, free_paddle)
+        return found.mean, found.cov
 
     def locate_with_evidence(
         self,
@@ -247,15 +296,19 @@ class BallLocator:
         box_cols: tuple[float, float],
         others: Array | None = None,
         free_paddle: PaddleLine | None = None,
-    ) -> tuple[Array, Array, float]:
-        """:meth:`locate`, and ln B, the log Bayes factor of a ball somewhere in the box
-        (flat prior over the lattice) against none:
+    ) -> Located:
+        """:meth:`locate`, ln B, the log Bayes factor of a ball somewhere in the box (flat
+        prior over the lattice) against none,
 
             ln B = ln mean_p p(v | p) - ln p(v | no ball),  p(v | no ball) = sum_o p(o)
-            N(v; R_o, sigma^2 I).
+            N(v; R_o, sigma^2 I),
 
-        It tells a ball beside a paddle, which the weak models' labels give to the paddle
-        (the larger object), from the paddle alone."""
+        which tells a ball beside a paddle, which the weak models' labels give to the
+        paddle (the larger object), from the paddle alone; and the free paddle's posterior
+        over its places o, the ball present or not at even odds:
+
+            p(o | v) ∝ p(o) [mean_p N(v; R_o + d(p), sigma^2 I) + N(v; R_o, sigma^2 I)].
+        """
         r = np.arange(box_rows[0], box_rows[1] + 1e-9, STEP_PX)
         c = np.arange(box_cols[0], box_cols[1] + 1e-9, STEP_PX)
         R, C = np.meshgrid(r, c, indexing="ij")
@@ -266,10 +319,13 @@ class BallLocator:
         if others is not None:
             seen = seen - others
         D = self.predicted(cells, R, C).reshape(len(R), -1)  # d(p), flattened
-        paddles, ln_prior = (
-            self.paddle_hypotheses(cells, free_paddle) if free_paddle is not None else ((), ())
+        places = (
+            self.paddle_hypotheses(cells, free_paddle)
+            if free_paddle is not None
+            else PaddleHypotheses.none(len(cells))
         )
-        if not len(paddles):
+        paddles, ln_prior = places.R, places.ln_prior
+        if not len(places):
             paddles, ln_prior = np.zeros((1, *seen.shape)), np.zeros(1)
         V = seen.reshape(1, -1) - paddles.reshape(len(paddles), -1)  # (n_h, F)
         sq_v = (V**2).sum(axis=1)
@@ -284,4 +340,21 @@ class BallLocator:
         d = np.stack([R - mean_rc[0], C - mean_rc[1]])
         cov_rc = (d * w) @ d.T + np.eye(2) * (STEP_PX**2 / 12 + FLOOR_VAR_PX)
         x, y = geo.pixel_to_world(mean_rc[0], mean_rc[1])
-        return np.array([float(x), float(y)]), geo.pixel_cov_to_world(cov_rc), log_bf
+        fix = None
+        if len(places):
+            with_ball = _log_sum_exp(-scale * sq, axis=0) - np.log(len(R))
+            fix = _paddle_fix(places, ln_prior + np.logaddexp(with_ball, -scale * sq_v))
+        mean = np.array([float(x), float(y)])
+        return Located(mean, geo.pixel_cov_to_world(cov_rc), log_bf, fix)
+
+
+def _paddle_fix(places: PaddleHypotheses, log_post: Array) -> PaddleFix:
+    """The fix from unnormalised log posteriors over the places: p_in the mass off
+    "elsewhere", y's moments given in (each place's own spread included)."""
+    here = np.isfinite(places.y)
+    log_in = _log_sum_exp(log_post[here], axis=0)
+    p_in = float(np.exp(log_in - _log_sum_exp(log_post, axis=0)))
+    q = np.exp(log_post[here] - log_in)  # normalised over the places in the sample
+    y = float(q @ places.y[here])
+    var = float(q @ (places.y_var[here] + (places.y[here] - y) ** 2))
+    return PaddleFix(p_in, y, var)
