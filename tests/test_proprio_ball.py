@@ -555,6 +555,26 @@ def test_a_felt_touch_only_refines_a_belief_that_agrees(cfg) -> None:
     assert e.touches == 1 and e.touch_placements == 0
 
 
+def test_a_felt_touch_settles_the_miss_followed_beside_the_return(cfg) -> None:
+    """The ball crosses the player's line at the paddle: the return is the belief and the
+    miss is followed beside. The touch rules the miss out: it is dropped, and neither a
+    look that misses the returned ball by a hair nor a late sighting replayed from before
+    the touch brings it back."""
+    rules = Rules.of(cfg.physics)
+    e = flying(cfg, [rules.player_line + 0.03, 0.3, -1.5, 0.0])
+    for k in range(1, 4):
+        e.predict(k * DT, 0.3)
+    assert e.alt is not None and e.alt[2].player_returns is False
+    e.felt_hit(3 * DT, 0.3)
+    assert e.alt is None
+    late = rules.player_line + 0.015 - 0.03 * 1.5 + 0.015  # where it was 0.02 s ago
+    e.update(np.array([late, 0.3]), np.eye(2) * 1e-4, DT)
+    for k in range(4, 8):
+        e.predict(k * DT, 0.3)
+        e.miss(np.array([e.m[0] + 0.03, 0.2]), np.array([e.m[0] + 0.4, 0.4]), 1e-3, k * DT)
+    assert e.alt is None and e.m[2] > 1.0
+
+
 def test_a_ball_at_rest_feels_no_touch(cfg) -> None:
     e = embedding(cfg)
     e.rest_at_centre(0.0)

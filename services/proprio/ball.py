@@ -429,6 +429,7 @@ class BallEmbedding:
         # log odds against the belief).
         self.alt: tuple[Array, Array, Rules, float, float] | None = None  # + log odds
         self.phase_t = -math.inf  # when the ball was last put at rest or launched
+        self.touch_t = -math.inf  # when the player's paddle last felt the ball
         # Where the opponent's paddle is believed (y, variance: level 3's track of it), for
         # where it meets the ball; None: only its aim's prior.
         self.opponent: tuple[float, float] | None = None
@@ -461,15 +462,19 @@ class BallEmbedding:
     def felt_hit(self, t: float, paddle_y: float) -> bool:
         """The player's paddle felt the ball at t: it is at the face x = player_line, its y
         within reach r of the paddle's centre (uniform: N(paddle_y, r^2 / 3)), leaving (vx >
-        0). A belief leaving within TOUCH_NEAR_M of the face agrees: it is updated by that
-        position. Any other (the ball lost and believed elsewhere, or still coming in) is
-        placed there: vx = e |vx| and vy kept, each widened by the surprise variance, the
-        other outcome and the replay history dropped (nothing before the touch can undo
-        it). Returns whether the belief was placed anew."""
+        0). The touch settles what was followed beside the belief (the miss, at this
+        paddle: traced, a miss kept beside a felt return later took over on a look that
+        missed the ball by 3 cm, and the belief sat behind the paddle for 0.2 s). A belief
+        leaving within TOUCH_NEAR_M of the face agrees: it is updated by that position. Any
+        other (the ball lost and believed elsewhere, or still coming in) is placed there:
+        vx = e |vx| and vy kept, each widened by the surprise variance, the replay history
+        dropped (nothing before the touch can undo it). Returns whether the belief was
+        placed anew."""
         if self.resting or self.t is None or not math.isfinite(paddle_y):
             return False
         self.touches += 1
         self.predict(t, paddle_y)
+        self.alt, self.touch_t = None, t
         line = self.rules.player_line
         z = np.array([line, paddle_y])
         R = np.diag([TOUCH_X_SD**2, self.rules.reach**2 / 3.0])
@@ -482,7 +487,7 @@ class BallEmbedding:
         self.P[:2, :2] = R
         self.P[2, 2] = self.change_var
         self.P[3, 3] = vy_var + self.change_var
-        self.alt, self._history, self.strikes = None, [], 0
+        self._history, self.strikes = [], 0
         self.seen_t = t
         self.touch_placements += 1
         return True
@@ -670,6 +675,8 @@ class BallEmbedding:
                 result = fuse()
                 for t_step, paddle_y, _ in replay:
                     self.predict(t_step, paddle_y)
+                if self.touch_t >= replay[0][0] - TIME_EPS:
+                    self.alt = None  # a touch in the replayed span settled the outcome
                 return result
         return fuse()
 
