@@ -15,6 +15,7 @@ from services.proprio.ball import (
     CENTRE_VAR,
     LOST_KEEP,
     LOST_MARGIN_M,
+    MIN_OUTCOME_P,
     RESTITUTION,
     BallEmbedding,
     Rules,
@@ -573,6 +574,33 @@ def test_a_felt_touch_settles_the_miss_followed_beside_the_return(cfg) -> None:
         e.predict(k * DT, 0.3)
         e.miss(np.array([e.m[0] + 0.03, 0.2]), np.array([e.m[0] + 0.4, 0.4]), 1e-3, k * DT)
     assert e.alt is None and e.m[2] > 1.0
+
+
+@pytest.mark.parametrize("offset", [0.0, 0.15])
+def test_a_touch_near_the_paddle_s_end_follows_its_deflection_beside(cfg, offset) -> None:
+    """The paddle (at y 0.3) feels a ball it foresaw returning, at offset d = by - paddle_y
+    (its y known to 1 cm): at its centre (d = 0) the deflection along its face is ruled out
+    (p = corner_probability under 1e-6) and nothing is followed beside; at its end (d =
+    0.15 m) it is the likelier, so it is the belief (vx 0) and the return is followed
+    beside at odds (1 - p) / p (p at most 1 - MIN_OUTCOME_P). A late sighting from before
+    the touch, replayed across it, leaves the same two outcomes."""
+    rules = Rules.of(cfg.physics)
+    P = np.diag([1e-6, 1e-4, 1e-4, 1e-4])
+    m = [rules.player_line + 0.03, 0.3 + offset, -1.5, 0.0]
+    e = flying(cfg, m, P=P, opponent_aim_sd=0.15)
+    for k in range(1, 4):
+        e.predict(k * DT, 0.3)
+    e.felt_hit(3 * DT, 0.3)
+    if not offset:
+        assert e.alt is None and e.m[2] > 1.0
+        return
+    assert e.alt is not None and e.alt[2] == e.rules
+    (dm, _), (rm, rP) = (e.m, e.P), e.alt[:2]
+    assert dm[2] == 0.0 and rm[2] > 1.0
+    p = min(corner_probability(rm, rP, rules, 0.3), 1 - MIN_OUTCOME_P)
+    assert p > 0.5 and e.alt[4] == pytest.approx(math.log((1 - p) / p))
+    e.update(np.array([rules.player_line + 0.01, 0.3 + offset]), np.eye(2) * 1e-4, 2 * DT)
+    assert e.alt is not None and e.m[2] == pytest.approx(0.0, abs=0.5) and e.alt[0][2] > 1.0
 
 
 def test_a_ball_at_rest_feels_no_touch(cfg) -> None:

@@ -105,6 +105,8 @@ TOUCH_X_SD = 0.03
 FLAT_FRACTION = 0.55
 # The velocity spread (m/s) of a ball deflected off the end of the opponent's paddle.
 DEFLECTED_SPEED_SD = 1.0
+# An outcome less likely than this is not followed beside the belief.
+MIN_OUTCOME_P = 1e-6
 # Gauss-Legendre nodes over a box's x span for its Gaussian moments, and how far (sd) from
 # the mean that span is cut (the mass beyond is below 1e-15).
 _GL_NODES, _GL_WEIGHTS = np.polynomial.legendre.leggauss(32)
@@ -429,7 +431,7 @@ class BallEmbedding:
         # log odds against the belief).
         self.alt: tuple[Array, Array, Rules, float, float] | None = None  # + log odds
         self.phase_t = -math.inf  # when the ball was last put at rest or launched
-        self.touch_t = -math.inf  # when the player's paddle last felt the ball
+        self.touch: tuple[float, float] | None = None  # (t, paddle y) of the newest touch
         # Where the opponent's paddle is believed (y, variance: level 3's track of it), for
         # where it meets the ball; None: only its aim's prior.
         self.opponent: tuple[float, float] | None = None
@@ -474,12 +476,21 @@ class BallEmbedding:
             return False
         self.touches += 1
         self.predict(t, paddle_y)
-        self.alt, self.touch_t = None, t
+        self.touch = (t, paddle_y)
+        placed = self._touched(t, paddle_y)
+        self.touch_placements += int(placed)
+        return placed
+
+    def _touched(self, t: float, paddle_y: float) -> bool:
+        """The touch's effect on the belief at t (see felt_hit; replayed by _at when a late
+        finding goes back past it)."""
+        self.alt = None
         line = self.rules.player_line
         z = np.array([line, paddle_y])
         R = np.diag([TOUCH_X_SD**2, self.rules.reach**2 / 3.0])
         if self.m[2] > 0 and abs(self.m[0] - line) < TOUCH_NEAR_M:
             self.m, self.P = _kalman(self.m, self.P, z, R, np.eye(2, 4))
+            self._deflection_beside(corner_probability(self.m, self.P, self.rules, paddle_y))
             return False
         vx, vy, vy_var = RESTITUTION * abs(self.m[2]), self.m[3], self.P[3, 3]
         self.m = np.array([line, paddle_y, vx, vy])
@@ -489,8 +500,24 @@ class BallEmbedding:
         self.P[3, 3] = vy_var + self.change_var
         self._history, self.strikes = [], 0
         self.seen_t = t
-        self.touch_placements += 1
+        self._deflection_beside(corner_probability(self.m, self.P, self.rules, paddle_y))
         return True
+
+    def _deflection_beside(self, p: float) -> None:
+        """After a touch with probability p of a hit near the paddle's end: the ball
+        deflected along the face (:func:`_deflected`, as at the opponent's) followed beside
+        the return at odds p / (1 - p), the likelier of the two the belief. Traced (seed 2):
+        a ball off the paddle's very end crawled along its face for a second, level 2
+        looking along the return's path."""
+        if not p > MIN_OUTCOME_P or self.rules.opponent_aim_sd <= 0.0:
+            return  # ruled out, or not modelled (opponent_aim_sd 0: the plain rules)
+        p = min(p, 1.0 - MIN_OUTCOME_P)
+        dm, dP = _deflected(self.m, self.P)
+        log_odds = math.log(p / (1.0 - p))
+        if log_odds > 0.0:
+            self.m, self.P, dm, dP = dm, dP, self.m, self.P
+            log_odds = -log_odds
+        self.alt = (dm, dP, self.rules, 0.0, log_odds)
 
     # -- filtering --------------------------------------------------------------------------
     def predict(self, t: float, paddle_y: float) -> None:
@@ -671,12 +698,18 @@ class BallEmbedding:
                 replay = self._history[i:]
                 self._history = self._history[:i]
                 self._restore(replay[0][2])
+                # A touch felt in the replayed span is felt again, where it falls.
+                touch = self.touch if self.touch and self.touch[0] > self.t + TIME_EPS else None
                 self.predict(t_obs, replay[0][1])
+                if touch is not None and touch[0] <= t_obs + TIME_EPS:
+                    self._touched(*touch)
+                    touch = None
                 result = fuse()
                 for t_step, paddle_y, _ in replay:
                     self.predict(t_step, paddle_y)
-                if self.touch_t >= replay[0][0] - TIME_EPS:
-                    self.alt = None  # a touch in the replayed span settled the outcome
+                    if touch is not None and t_step >= touch[0] - TIME_EPS:
+                        self._touched(*touch)
+                        touch = None
                 return result
         return fuse()
 
