@@ -28,11 +28,14 @@ knowledge, from the physics config):
   fact returned (the scoreboard would have said otherwise): turned back, widened;
 - a paddle's outcome: at either paddle's line the other outcome is followed beside (at the
   player's, returned or missed; at the opponent's, returned or deflected off its end along
-  its face, at the prior odds of a hit there, when its aim is known), the sightings and
-  negative findings weighing the two until one is DECIDE_NATS likelier;
+  its face, at the odds of a hit there: from where the opponent is believed (level 3's
+  track of it) when known, else its aim's prior), the likelier the belief, the sightings
+  and negative findings weighing the two until one is DECIDE_NATS likelier;
 - a touch: when the player's paddle feels the ball (the scoreboard counts the hit), the ball
   is at the paddle's face within its reach, leaving; a belief elsewhere, or still coming
-  in, is placed there (its speed kept, its velocity widened by the surprise spread);
+  in, is placed there (its speed kept, its velocity widened by the surprise spread); the
+  miss followed beside is ruled out, and the ball deflected along the face is followed
+  beside instead, at the odds of a hit near the paddle's end;
 - surprise: a sighting beyond the chi-square gate of its prediction (an edge hit, a return
   faster than the rules foresee) is dropped once; a second in a row restarts the velocity
   from a wide prior (a change point);

@@ -331,7 +331,8 @@ class BallLocator:
         sq_v = (V**2).sum(axis=1)
         sq = sq_v[None, :] - 2.0 * D @ V.T + (D**2).sum(axis=1)[:, None]
         scale = 0.5 / self.noise_sd**2
-        log_lik = _log_sum_exp(-scale * sq + ln_prior[None, :], axis=1)
+        log_joint = -scale * sq  # ln p(v | p, o) up to a constant, (candidates, places)
+        log_lik = _log_sum_exp(log_joint + ln_prior[None, :], axis=1)
         log_absent = float(_log_sum_exp(-scale * sq_v + ln_prior, axis=0))
         log_bf = float(_log_sum_exp(log_lik, axis=0)) - np.log(len(log_lik)) - log_absent
         w = np.exp(log_lik - log_lik.max())
@@ -342,7 +343,7 @@ class BallLocator:
         x, y = geo.pixel_to_world(mean_rc[0], mean_rc[1])
         fix = None
         if len(places):
-            with_ball = _log_sum_exp(-scale * sq, axis=0) - np.log(len(R))
+            with_ball = _log_sum_exp(log_joint, axis=0) - np.log(len(R))
             fix = _paddle_fix(places, ln_prior + np.logaddexp(with_ball, -scale * sq_v))
         mean = np.array([float(x), float(y)])
         return Located(mean, geo.pixel_cov_to_world(cov_rc), log_bf, fix)
