@@ -141,8 +141,9 @@ def test_the_overlay_draws_the_block_the_heat_the_gaze_and_the_target(
 ) -> None:
     """Against the bare upscaled frame: the ring just outside the fixated block is the
     block's colour; the cell q(B) holds most likely is tinted (its table pixels) while the
-    ball stays white; cells q(B) rules out are untouched; the gaze cross and the y* bar are
-    drawn where the geometry puts them; the caption strip lies below."""
+    ball stays white (but where the gaze cross or another mark is drawn over it); cells
+    q(B) rules out are untouched; the gaze cross and the y* bar are drawn where the
+    geometry puts them; the caption strip lies below."""
     frame, ctx = a_looked_at_frame(recorded)
     picture = video.compose(frame, ctx, SCALE)
     height = geo.IMAGE_HEIGHT * SCALE
@@ -160,7 +161,13 @@ def test_the_overlay_draws_the_block_the_heat_the_gaze_and_the_target(
     table = raw[cell][:, :, 0] < 100
     assert changed[cell][table].mean() > 0.9
     ball = raw[cell][:, :, 0] == 255
-    assert np.all(image[cell][ball] >= 250)  # the ball shows through the heat
+    # The ball shows through the heat: each of its pixels white, or under a mark drawn on
+    # top (the gaze cross sits on the ball when level 2 looks at it).
+    marks = np.array([video.BLOCK_COLOUR, video.GAZE_COLOUR, video.TARGET_COLOUR])
+    shown = image[cell][ball]
+    marked = np.any(np.all(shown[:, None, :] == marks[None], axis=2), axis=1)
+    assert np.all(np.all(shown >= 250, axis=1) | marked)
+    assert np.all(shown >= 250, axis=1).mean() > 0.5
     unlikely = video.upscale(q < 1e-4, geo.IMAGE_HEIGHT // q.shape[0] * SCALE)
     assert unlikely.sum() > 0 and (~changed[unlikely]).mean() > 0.95
 
