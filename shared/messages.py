@@ -344,6 +344,9 @@ class ProprioBelief(Message):
     """
 
     SCHEMA: ClassVar[str] = "proprio.belief"
+    # Where the paddles' y lie in mean and cov, for the levels that read them.
+    PADDLE_Y: ClassVar[int] = 4
+    OPPONENT_Y: ClassVar[int] = 6
     mean: np.ndarray = spec(Array("f8", (8,), bound=WORLD_BOUND))
     cov: np.ndarray = spec(Array("f8", (8, 8), bound=VARIANCE_BOUND))
     y_star: float = spec(Num(-WORLD_BOUND, WORLD_BOUND))

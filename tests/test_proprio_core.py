@@ -21,7 +21,7 @@ from services.proprio.core import (
     OracleEvidence,
     ProprioCore,
 )
-from services.proprio.model import OY
+from services.proprio.model import OY, PY
 from shared import world
 from shared.config import Config, load_config
 from shared.messages import (
@@ -194,6 +194,11 @@ def test_level_two_findings_reach_the_embedding_once_each(cfg: Config) -> None:
     core.handle("sensory/belief", level_two_finding(0.04, [0, 1, 0, 0], *box, 50.0, seen))
     outputs_of(core, make_state(0.05))
     assert core.ball.sightings == 1 and core.ball.misses == 1
+
+
+def test_the_published_layout_is_the_model_s() -> None:
+    """The paddles' indices other levels read off proprio/belief are the model's own."""
+    assert (ProprioBelief.PADDLE_Y, ProprioBelief.OPPONENT_Y) == (PY, OY)
 
 
 def test_level_two_sightings_of_the_opponent_set_its_published_place(cfg: Config) -> None:

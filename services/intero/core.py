@@ -153,7 +153,8 @@ class InteroCore:
         """
         bins = self.bins
         o_ball = m.discretise(bins, p.mean[:4], p.cov[:4, :4])
-        o_paddle = m.discretise_paddle(bins, float(p.mean[4]), float(p.cov[4, 4]))
+        py = ProprioBelief.PADDLE_Y
+        o_paddle = m.discretise_paddle(bins, float(p.mean[py]), float(p.cov[py, py]))
         n = bins.n_states
         if self.q_ball is None or boundary:
             prior_ball = np.full(n, 1.0 / n)

@@ -61,9 +61,8 @@ PADDLE_FINDING_NATS = 3.0
 # the sample counts as a sighting of it (an h <= 4 sample that shows it gives 0.999 or more,
 # an h = 5 sample's one triplet 0.78 to 1; one that does not, up to 0.21).
 OPPONENT_SEEN_P = 0.9
-# Level 3's opponent y (its state index in proprio/belief) counts as known, and its blocks
-# are foreseen to read "opponent", within this standard deviation (m).
-OPPONENT_Y = 6
+# Level 3's opponent y counts as known, and its blocks are foreseen to read "opponent",
+# within this standard deviation (m).
 OPPONENT_KNOWN_SD = 0.05
 # Due times are k / rate; a tick a hair early still counts.
 TIME_EPS = 1e-9
@@ -333,9 +332,10 @@ class SensoryCore:
         if p is None:
             return None
         half = (world.PADDLE_HALF_THICKNESS, world.PADDLE_HALF_LENGTH)
-        paddles = [(mdp.PLAYER, self._player_x, float(p.mean[4]), *half)]
-        if p.cov[OPPONENT_Y, OPPONENT_Y] <= OPPONENT_KNOWN_SD**2:
-            paddles.append((mdp.OPPONENT, self._opponent_x, float(p.mean[OPPONENT_Y]), *half))
+        py, oy = ProprioBelief.PADDLE_Y, ProprioBelief.OPPONENT_Y
+        paddles = [(mdp.PLAYER, self._player_x, float(p.mean[py]), *half)]
+        if p.cov[oy, oy] <= OPPONENT_KNOWN_SD**2:
+            paddles.append((mdp.OPPONENT, self._opponent_x, float(p.mean[oy]), *half))
         return mdp.paddle_classes(self.model, self.x_edges, self.y_edges, paddles)
 
     def _block_pixels(self, L: int, h: int) -> tuple[slice, slice]:
@@ -425,7 +425,7 @@ class SensoryCore:
         not known: the locator fits it (``opponent_line``)."""
         if self.prediction is None:
             return None
-        centre = np.array([self._player_x, float(self.prediction.mean[4])])
+        centre = np.array([self._player_x, float(self.prediction.mean[ProprioBelief.PADDLE_Y])])
         half = np.array([world.PADDLE_HALF_THICKNESS, world.PADDLE_HALF_LENGTH])
         contrast = world.Grey().player - world.Grey().table
         return self.locator.rectangle(cells, centre, half, contrast)
