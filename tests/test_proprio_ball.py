@@ -21,7 +21,7 @@ from services.proprio.ball import (
     Rules,
     box_moments,
     corner_probability,
-    corner_share,
+    end_share,
     moment_match_miss,
     propagate,
     serve_moments,
@@ -158,6 +158,17 @@ def test_corner_probability_equals_sampling_the_ball_at_the_face(cfg: Config, of
     assert corner_probability(m, P, rules, 0.3) == pytest.approx(want, abs=3e-3)
 
 
+@pytest.mark.parametrize(("offset", "sd"), [(0.0, 0.15), (0.14, 0.01), (0.16, 0.01), (0.1, 0.2)])
+def test_end_share_equals_sampling_the_ball_at_the_face(cfg: Config, offset, sd) -> None:
+    """p(|d| > e | |d| <= r), e the paddle's half length, for d ~ N(offset, sd^2), against
+    400,000 draws."""
+    rules = Rules.of(cfg.physics)
+    d = np.random.default_rng(2).normal(offset, sd, 400_000)
+    covered = np.abs(d) <= rules.reach
+    want = np.mean(np.abs(d[covered]) > world.PADDLE_HALF_LENGTH)
+    assert end_share(offset, sd, rules) == pytest.approx(want, abs=3e-3)
+
+
 def test_a_hit_near_the_paddles_end_widens_the_velocity_a_central_one_does_not(cfg) -> None:
     """The world deflects a ball meeting the paddle's end (and reflects one at its centre
     specularly): with corner_sd the return's vy variance grows by p_corner corner_sd^2, the
@@ -225,11 +236,11 @@ def test_at_the_opponent_a_deflection_off_its_end_is_followed_beside_the_return(
 ) -> None:
     """With the opponent's aim known (it steers at the ball, d ~ N(0, 0.15^2)), the other
     outcome followed at its line is the ball deflected off its end along its face (vx ~ 0,
-    vy widened), at the prior odds of a hit there, p / (1 - p). Sightings of a ball
+    vy widened), at the prior odds of a hit at its end edge, p / (1 - p). Sightings of a ball
     crawling along the face settle it within seven sightings and the belief follows;
     sightings of a plain return drop it."""
     rules = Rules.of(cfg.physics)
-    p = corner_share(0.0, 0.15, rules)
+    p = end_share(0.0, 0.15, rules)
     e = flying(cfg, [rules.opponent_line - 0.1, 0.0, 1.5, 0.0], opponent_aim_sd=0.15)
     e.predict(0.1, 0.0)  # the contact at 1/15 s
     assert e.alt is not None and e.alt[2].opponent_deflects
@@ -252,27 +263,28 @@ def test_at_the_opponent_a_deflection_off_its_end_is_followed_beside_the_return(
         assert e.m[2] == pytest.approx(-RESTITUTION * 1.5, abs=0.1)
 
 
-@pytest.mark.parametrize("offset", [0.0, 0.13, -0.13])
+@pytest.mark.parametrize("offset", [0.0, 0.1, 0.165, -0.165])
 def test_where_the_opponent_is_known_sets_the_odds_of_a_deflection(
     cfg: Config, offset: float
 ) -> None:
     """The opponent's place known (level 3's track: oy, sd 1 cm) with the ball meeting it
-    at d = by - oy: at its centre (d = 0) the deflection is all but ruled out and the
-    return stays the belief; at its end (|d| = 0.13 m, beyond the flat reach) the deflection
-    is the likelier, becomes the belief (which level 2's predictions follow), and the
-    return is followed beside it, at the odds p / (1 - p) of corner_share(d, s)."""
+    at d = by - oy: at its centre (d = 0) or a corner of its face (0.1 m: beyond the flat
+    reach, within the face, a return with vy changed) the deflection is unlikely and the
+    return stays the belief; at its end edge (|d| = 0.165 m, the ball's centre beyond the
+    face) the deflection is the likelier, becomes the belief (which level 2's predictions
+    follow), and the return is followed beside it, at the odds p / (1 - p) of end_share(d, s)."""
     rules = Rules.of(cfg.physics)
     e = flying(cfg, [rules.opponent_line - 0.1, 0.2, 1.5, 0.0], opponent_aim_sd=0.15)
     e.opponent = (0.2 - offset, 0.01**2)
     e.predict(0.1, 0.0)  # the contact at 1/15 s
     assert e.alt is not None
-    returned = e.P if offset == 0.0 else e.alt[1]
-    p = corner_share(offset, math.sqrt(returned[1, 1] + 0.01**2), rules)
-    if offset == 0.0:
-        assert p < 0.01 and e.m[2] < -1.0 and e.alt[2].opponent_deflects
+    returned = e.P if abs(offset) < 0.15 else e.alt[1]
+    p = end_share(offset, math.sqrt(returned[1, 1] + 0.01**2), rules)
+    if abs(offset) < 0.15:
+        assert p < 0.05 and e.m[2] < -1.0 and e.alt[2].opponent_deflects
         assert e.alt[4] == pytest.approx(math.log(p / (1 - p)), abs=1e-6)
     else:
-        assert p > 0.95 and abs(e.m[2]) < 0.5 and not e.alt[2].opponent_deflects
+        assert p > 0.5 and abs(e.m[2]) < 0.5 and not e.alt[2].opponent_deflects
         assert e.alt[0][2] < -1.0 and e.alt[4] == pytest.approx(-math.log(p / (1 - p)), rel=1e-3)
 
 
@@ -576,14 +588,17 @@ def test_a_felt_touch_settles_the_miss_followed_beside_the_return(cfg) -> None:
     assert e.alt is None and e.m[2] > 1.0
 
 
-@pytest.mark.parametrize("offset", [0.0, 0.15])
-def test_a_touch_near_the_paddle_s_end_follows_its_deflection_beside(cfg, offset) -> None:
+@pytest.mark.parametrize("offset", [0.0, 0.13, 0.165])
+def test_a_touch_at_the_paddle_s_end_edge_follows_its_deflection_beside(cfg, offset) -> None:
     """The paddle (at y 0.3) feels a ball it foresaw returning, at offset d = by - paddle_y
-    (its y known to 1 cm): at its centre (d = 0) the deflection along its face is ruled out
-    (p = corner_probability under 1e-6) and nothing is followed beside; at its end (d =
-    0.15 m) it is the likelier, so it is the belief (vx 0) and the return is followed
-    beside at odds (1 - p) / p (p at most 1 - MIN_OUTCOME_P). A late sighting from before
-    the touch, replayed across it, leaves the same two outcomes."""
+    (its y known to 1 cm). At its centre (d = 0) the deflection along its face is ruled out
+    (p = end_share under 1e-6) and nothing is followed beside. At a corner of its face (d
+    = 0.13 m: beyond the flat reach, within the face; traced, such a ball returned at 1.2
+    m/s) the return stays the belief, the deflection beside at odds p / (1 - p) < 1/20. At
+    its end edge (d = 0.165 m, the ball's centre beyond the face) the deflection is the
+    likelier, so it is the belief (vx 0) and the return is followed beside at odds (1 - p)
+    / p (p at most 1 - MIN_OUTCOME_P). A late sighting from before the touch, replayed
+    across it, leaves the same two outcomes."""
     rules = Rules.of(cfg.physics)
     P = np.diag([1e-6, 1e-4, 1e-4, 1e-4])
     m = [rules.player_line + 0.03, 0.3 + offset, -1.5, 0.0]
@@ -595,9 +610,15 @@ def test_a_touch_near_the_paddle_s_end_follows_its_deflection_beside(cfg, offset
         assert e.alt is None and e.m[2] > 1.0
         return
     assert e.alt is not None and e.alt[2] == e.rules
+    if offset < rules.end_reach:
+        (rm, rP), dm = (e.m, e.P), e.alt[0]
+        p = end_share(rm[1] - 0.3, math.sqrt(rP[1, 1]), rules)
+        assert rm[2] > 1.0 and dm[2] == 0.0
+        assert p < 0.05 and e.alt[4] == pytest.approx(math.log(p / (1 - p)))
+        return
     (dm, _), (rm, rP) = (e.m, e.P), e.alt[:2]
     assert dm[2] == 0.0 and rm[2] > 1.0
-    p = min(corner_probability(rm, rP, rules, 0.3), 1 - MIN_OUTCOME_P)
+    p = min(end_share(rm[1] - 0.3, math.sqrt(rP[1, 1]), rules), 1 - MIN_OUTCOME_P)
     assert p > 0.5 and e.alt[4] == pytest.approx(math.log((1 - p) / p))
     e.update(np.array([rules.player_line + 0.01, 0.3 + offset]), np.eye(2) * 1e-4, 2 * DT)
     assert e.alt is not None and e.m[2] == pytest.approx(0.0, abs=0.5) and e.alt[0][2] > 1.0

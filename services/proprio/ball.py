@@ -28,14 +28,16 @@ knowledge, from the physics config):
   fact returned (the scoreboard would have said otherwise): turned back, widened;
 - a paddle's outcome: at either paddle's line the other outcome is followed beside (at the
   player's, returned or missed; at the opponent's, returned or deflected off its end along
-  its face, at the odds of a hit there: from where the opponent is believed (level 3's
-  track of it) when known, else its aim's prior), the likelier the belief, the sightings
-  and negative findings weighing the two until one is DECIDE_NATS likelier;
+  its face, at the odds of a hit at its end edge (the ball's centre beyond the face's end,
+  :func:`end_share`; its aim's prior puts 10 % of its hits there): from where the
+  opponent is believed (level 3's track of it) when known, else its aim's prior), the
+  likelier the belief, the sightings and negative findings weighing the two until one is
+  DECIDE_NATS likelier;
 - a touch: when the player's paddle feels the ball (the scoreboard counts the hit), the ball
   is at the paddle's face within its reach, leaving; a belief elsewhere, or still coming
   in, is placed there (its speed kept, its velocity widened by the surprise spread); the
   miss followed beside is ruled out, and the ball deflected along the face is followed
-  beside instead, at the odds of a hit near the paddle's end;
+  beside instead, at the odds of a hit at the paddle's end edge;
 - surprise: a sighting beyond the chi-square gate of its prediction (an edge hit, a return
   faster than the rules foresee) is dropped once; a second in a row restarts the velocity
   from a wide prior (a change point);
@@ -127,6 +129,7 @@ class Rules:
     opponent_line: float
     reach: float
     flat_reach: float
+    end_reach: float
     goal_x: float
     player_returns: bool | None = None  # None: when the paddle covers the ball
     opponent_returns: bool = True  # the opponent is not sensed: assumed to return
@@ -146,6 +149,7 @@ class Rules:
             opponent_line=physics.opponent_x - face,
             reach=world.PADDLE_HALF_LENGTH + world.BALL_RADIUS,
             flat_reach=FLAT_FRACTION * world.PADDLE_HALF_LENGTH,
+            end_reach=world.PADDLE_HALF_LENGTH,
             goal_x=physics.goal_x,
         )
 
@@ -242,13 +246,31 @@ def corner_share(mu: float, s: float, rules: Rules) -> float:
 
         p = 1 - [Phi((f - mu)/s) - Phi((-f - mu)/s)] / [Phi((r - mu)/s) - Phi((-r - mu)/s)].
     """
+    return _share_beyond(mu, s, rules.flat_reach, rules.reach)
+
+
+def end_share(mu: float, s: float, rules: Rules) -> float:
+    """p(end | covered): the share of hits at offset d ~ N(mu, s^2) whose ball centre lies
+    beyond the face's end (|d| > e, e the paddle's half length), meeting its end edge:
+
+        p = 1 - [Phi((e - mu)/s) - Phi((-e - mu)/s)] / [Phi((r - mu)/s) - Phi((-r - mu)/s)].
+
+    Only these can leave along the face. Measured in the world (the ball's vx 0.05 s after
+    the hit): at the opponent's (400 serves), none of 354 hits within 1.05 e left slower
+    than 0.5 m/s, 6 of the 14 beyond did (9 under 1 m/s); at the player's (200 serves, the
+    oracle agent), 0 of 301 against 2 of 4. A corner hit (beyond the flat reach, within e)
+    is a return with its vy changed (:func:`corner_share`)."""
+    return _share_beyond(mu, s, rules.end_reach, rules.reach)
+
+
+def _share_beyond(mu: float, s: float, inner: float, reach: float) -> float:
+    """p(|d| > inner | |d| <= reach) for d ~ N(mu, s^2)."""
     s = max(s, 1e-6)
-    f, r = rules.flat_reach, rules.reach
-    covered = float(ndtr((r - mu) / s) - ndtr((-r - mu) / s))
+    covered = float(ndtr((reach - mu) / s) - ndtr((-reach - mu) / s))
     if covered < 1e-12:  # the mean alone said it covers; the edge is where it would meet
         return 1.0
-    flat = float(ndtr((f - mu) / s) - ndtr((-f - mu) / s))
-    return min(max(1.0 - flat / covered, 0.0), 1.0)
+    within = float(ndtr((inner - mu) / s) - ndtr((-inner - mu) / s))
+    return min(max(1.0 - within / covered, 0.0), 1.0)
 
 
 def propagate(
@@ -493,7 +515,7 @@ class BallEmbedding:
         R = np.diag([TOUCH_X_SD**2, self.rules.reach**2 / 3.0])
         if self.m[2] > 0 and abs(self.m[0] - line) < TOUCH_NEAR_M:
             self.m, self.P = _kalman(self.m, self.P, z, R, np.eye(2, 4))
-            self._deflection_beside(corner_probability(self.m, self.P, self.rules, paddle_y))
+            self._deflection_beside(self._player_end_share(paddle_y))
             return False
         vx, vy, vy_var = RESTITUTION * abs(self.m[2]), self.m[3], self.P[3, 3]
         self.m = np.array([line, paddle_y, vx, vy])
@@ -503,15 +525,24 @@ class BallEmbedding:
         self.P[3, 3] = vy_var + self.change_var
         self._history, self.strikes = [], 0
         self.seen_t = t
-        self._deflection_beside(corner_probability(self.m, self.P, self.rules, paddle_y))
+        self._deflection_beside(self._player_end_share(paddle_y))
         return True
 
+    def _player_end_share(self, paddle_y: float) -> float:
+        """p(end) of a touch: :func:`end_share` of d = by - paddle_y ~ N(m_y - paddle_y,
+        P_yy) (the paddle felt, so known)."""
+        mu, s = float(self.m[1]) - paddle_y, math.sqrt(max(self.P[1, 1], 1e-12))
+        return end_share(mu, s, self.rules)
+
     def _deflection_beside(self, p: float) -> None:
-        """After a touch with probability p of a hit near the paddle's end: the ball
+        """After a touch with probability p of a hit at the paddle's end edge: the ball
         deflected along the face (:func:`_deflected`, as at the opponent's) followed beside
         the return at odds p / (1 - p), the likelier of the two the belief. Traced (seed 2):
         a ball off the paddle's very end crawled along its face for a second, level 2
-        looking along the return's path."""
+        looking along the return's path. The odds were once a corner hit's (beyond the flat
+        reach), and traced (seed 1): a touch at 0.89 of the half length made the crawl the
+        belief at odds 10^6 to 1, the ball returned at 1.2 m/s, and the belief sat at the
+        paddle for 0.9 s."""
         if not p > MIN_OUTCOME_P or self.rules.opponent_aim_sd <= 0.0:
             return  # ruled out, or not modelled (opponent_aim_sd 0: the plain rules)
         p = min(p, 1.0 - MIN_OUTCOME_P)
@@ -579,7 +610,7 @@ class BallEmbedding:
                 # Returned, or deflected off its end, at the odds of a hit there (a miss the
                 # scoreboard tells within a tenth of a second).
                 rules = replace(self.rules, opponent_deflects=True)
-                p = self._opponent_corner_share()
+                p = self._opponent_end_share()
                 log_odds = math.log(max(p, 1e-12) / max(1.0 - p, 1e-12))
             else:
                 rules = replace(self.rules, opponent_returns=not reflected)
@@ -593,16 +624,16 @@ class BallEmbedding:
                 rules, log_odds = self.rules, -log_odds
             self.alt = (am, aP, rules, 0.0, log_odds)
 
-    def _opponent_corner_share(self) -> float:
-        """p(corner) of the opponent's hit: :func:`corner_share` of d = by - oy at its line,
+    def _opponent_end_share(self) -> float:
+        """p(end) of the opponent's hit: :func:`end_share` of d = by - oy at its line,
         d ~ N(by - oy, P_yy + var(oy)) from the opponent's believed place when it is known
         more closely than its aim, else N(0, opponent_aim_sd^2) (it steers at the ball)."""
         aim_sd = self.rules.opponent_aim_sd
         if self.opponent is not None and self.opponent[1] < aim_sd**2:
             oy, var = self.opponent
             s = math.sqrt(max(self.P[1, 1] + var, 1e-12))
-            return corner_share(float(self.m[1]) - oy, s, self.rules)
-        return corner_share(0.0, aim_sd, self.rules)
+            return end_share(float(self.m[1]) - oy, s, self.rules)
+        return end_share(0.0, aim_sd, self.rules)
 
     def _weigh(self, z: Array, R: Array, H: Array) -> bool:
         """A sighting's evidence between the outcomes: log odds of the other one grow by
