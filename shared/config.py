@@ -144,6 +144,7 @@ class SensoryConfig:
     diffusion_stay: float = rng(0.0, 1.0)
     prior_floor: float = rng(0.0, 0.5)
     eye_kappa: float = rng(0.1, 1e5)
+    landing_aware: bool = rng()
 
 
 @dataclass(frozen=True)

@@ -96,6 +96,54 @@ def test_expected_free_energy_by_blocks_equals_dense_brute_force(seed: int) -> N
 
 
 @pytest.mark.parametrize("seed", [0, 1])
+def test_landing_scales_the_information_and_keeps_the_preference(seed: int) -> None:
+    """With p_land (5, n): G = -p_land I - E_q(o)[ln C], I = H[q(o)] - sum_B q(B)
+    H[A[:, B, L, h]], from the dense A, to 1e-12; p_land = 1 everywhere is the plain G."""
+    m, q, background, A = random_problem(seed)
+    p_land = np.random.default_rng(seed + 10).random((N_ACUITY, m.n_cells))
+    got = m.expected_free_energy(q, background, p_land)
+    want = np.empty_like(got)
+    for h in range(N_ACUITY):
+        for L in range(m.n_cells):
+            a = A[:, :, L, h]
+            qo = a @ q
+            information = float(entropy(qo) - q @ entropy(a.T))
+            want[h, L] = -p_land[h, L] * information - float(qo @ m.ln_C)
+    assert np.abs(got - want).max() < 1e-12
+    plain = m.expected_free_energy(q, background)
+    assert np.abs(m.expected_free_energy(q, background, np.ones_like(p_land)) - plain).max() < 1e-12
+
+
+def test_a_flat_prior_is_searched_within_the_eye_s_reach() -> None:
+    """A flat q(B), the eye near the table's lower right corner (0.9, -0.6): the plain G,
+    the same for every block of an acuity, takes the grid's first block (the upper left
+    corner), out of reach within a 40 ms fixation (p_land < 0.5); weighed by p_land from
+    where the eye is, the look chosen is one it can reach (p_land > 0.5)."""
+    from services.sensory.oculomotor import landing_probability, landing_time
+
+    m = model()
+    q = np.full(m.n_cells, 1.0 / m.n_cells)
+    eye = np.array([0.9, -0.6])
+    targets = m.block_centres(geo.grid_centres_norm(3))
+    half = np.array([size * np.array([1 / 32, 1 / 16]) for size in BLOCK_CELLS])[:, None, :]
+    p_land = landing_probability(landing_time(eye, targets, half, 20.0, 150.0), 0.04, 0.004)
+    L, h = choose(m.expected_free_energy(q))
+    assert p_land[h - 1, L] < 0.5
+    L, h = choose(m.expected_free_energy(q, p_land=p_land))
+    assert p_land[h - 1, L] > 0.5 and h == 5
+    assert np.mean(p_land[4] > 0.5) < 0.5  # most of the table is out of reach
+
+
+def test_block_centres_are_the_means_of_their_cells() -> None:
+    m = model()
+    cells = geo.grid_centres_norm(3)
+    centres = m.block_centres(cells)
+    for h, L in [(1, 0), (3, 37), (4, 5 * 32 + 9), (5, 511), (5, 7 * 32 + 21)]:
+        inside = [B for B in range(m.n_cells) if m.in_block(B, L, h)]
+        assert centres[h - 1, L] == pytest.approx(cells[inside].mean(axis=0))
+
+
+@pytest.mark.parametrize("seed", [0, 1])
 def test_update_is_exact_bayes_on_the_dense_likelihood(seed: int) -> None:
     """q(B) r . A against the dense A, with the paddle outcomes' rows set to 1 for every B
     (a paddle seen says nothing of the ball)."""

@@ -26,7 +26,13 @@ from aifpong.bench_sensory import (
     saccade_ms,
     saccade_times_ms,
 )
-from services.sensory.oculomotor import EyeBelief, clip_norm
+from services.sensory.oculomotor import (
+    EyeBelief,
+    clip_norm,
+    landing_probability,
+    landing_time,
+    saccade_time,
+)
 from shared.geometry import cell_index, grid_centres_norm, norm_to_cell
 
 SPEED = 20.0  # camera.eye_speed
@@ -177,3 +183,31 @@ def test_typical_saccades_take_under_40_ms_of_sim_time(cfg) -> None:
     assert saccade_ms() < 40.0
     out = bench_sensory(cfg, quick=True)
     assert {"saccade_ms", "sensory_step_ms"} <= set(out) and out["saccade_ms"] < 40.0
+
+
+@pytest.mark.parametrize("size", [1, 2, 4])
+def test_landing_time_is_the_filter_and_plant_s_landing_within_a_tick(size: int) -> None:
+    """oculomotor.landing_time (the servo min(V, kappa r) along the line) against the DEM
+    and the camera's plant, from rest, 15 random saccades each into a block of size x size
+    level-3 cells (the acuities' blocks): within one eye tick (the simulation lands on whole
+    ticks; measured -2.7 to +3.7 ms)."""
+    rng = np.random.default_rng(size)
+    half = size * half_cell()
+    for _ in range(15):
+        start, target = rng.uniform(-0.9, 0.9, 2), rng.uniform(-0.9, 0.9, 2)
+        eye = EyeBelief(speed_limit=SPEED, dt=DT, x0=start)
+        for _ in range(25):
+            eye.step(start, start)
+        landed, _ = saccade_time(eye, camera_plant(SPEED), start, target, half)
+        want = landing_time(start, target, half, SPEED, eye.kappa)
+        assert abs(landed - float(want)) <= DT + 1e-9, (start, target, landed, want)
+
+
+def test_a_target_inside_the_block_needs_no_time_and_a_far_one_is_not_reached() -> None:
+    """Already within the block: 0 s, p_land about 1; across the table (1.8 units) at 20
+    units/s: over 0.08 s, p_land about 0 within a 40 ms fixation."""
+    half = 4 * half_cell()
+    t = landing_time(np.zeros(2), np.array([[0.05, 0.1], [1.8, 0.0]]), half, SPEED, 150.0)
+    assert t[0] == 0.0 and t[1] > 0.08
+    p = landing_probability(t, 0.04, DT)
+    assert p[0] > 0.99 and p[1] < 1e-6

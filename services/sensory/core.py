@@ -40,7 +40,7 @@ from shared.vision.locate import BALL_RADIUS_PX, BallLocator, Located, PaddleFix
 from shared.vision.model import WeakModels
 
 from . import mdp
-from .oculomotor import EyeBelief
+from .oculomotor import EyeBelief, landing_probability, landing_time
 
 FOVEA_TOPIC = "camera/fovea"
 PROPRIO_TOPIC = "proprio/belief"
@@ -130,6 +130,11 @@ class SensoryCore:
             speed_limit=cfg.camera.eye_speed, dt=1.0 / s.rate_hz, kappa=s.eye_kappa
         )
         self.rng = np.random.default_rng(s.seed)
+        # Every saccade's target and how near the eye must come (normalised), for p_land.
+        self._targets = self.model.block_centres(self.centres)
+        cell = 2.0 / np.array([cols, rows], dtype=float)
+        self._target_half = np.array([size * cell / 2 for size in mdp.BLOCK_CELLS])[:, None, :]
+        self._eye_speed, self._eye_tick = cfg.camera.eye_speed, 1.0 / s.rate_hz
         n = self.model.n_cells
         self.q = np.full(n, 1.0 / n)
         # What this level alone has found (its negative findings since the ball was last
@@ -228,7 +233,7 @@ class SensoryCore:
                 shared_ratio = 1.0 if self._paddle_reading() else ratio
             out.append((BELIEF_TOPIC, self._belief(t, what, sighting, shared_ratio, opponent)))
         prior = self._prior(t + self.period)
-        G = self.model.expected_free_energy(prior, background)
+        G = self.model.expected_free_energy(prior, background, self._landing())
         alpha = self.cfg.alpha if self.cfg.selection == "sample" else None
         L, h = mdp.choose(G, alpha, self.rng)
         self.q, self.fixation, self.fixation_t = prior, (L, h), t
@@ -237,6 +242,18 @@ class SensoryCore:
         self.fixations += 1
         self._g_best = np.sort(G.ravel())[:N_BEST]
         return out
+
+    def _landing(self) -> Array | None:
+        """p_land (5, n): whether the eye, from where it is sensed now, lands in each block
+        in time for a sample within the fixation (oculomotor.landing_time; None before the
+        eye is sensed, or with cfg.landing_aware off)."""
+        eye = None if self.fovea is None else np.asarray(self.fovea.eye, dtype=float)
+        if not self.cfg.landing_aware or eye is None or not np.all(np.isfinite(eye)):
+            return None
+        t_land = landing_time(
+            eye, self._targets, self._target_half, self._eye_speed, self.cfg.eye_kappa
+        )
+        return landing_probability(t_land, self.period, self._eye_tick)
 
     def _prior(self, when: float) -> Array:
         """The prior over B for the next fixation (and o(B) advanced by the fixation).

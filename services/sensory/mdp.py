@@ -170,15 +170,43 @@ class SaccadeModel:
         told = BESIDE_PADDLE_TOLD[background, np.arange(N_ACUITY)[:, None]][..., None]
         return told * ball + (1.0 - told) * self.outside_rows(background)
 
-    def expected_free_energy(self, q: Array, background: Array | None = None) -> Array:
-        """G[h-1, L] = risk + ambiguity for every saccade (L, h), by block masses."""
+    def expected_free_energy(
+        self, q: Array, background: Array | None = None, p_land: Array | None = None
+    ) -> Array:
+        """G[h-1, L] = risk + ambiguity for every saccade (L, h), by block masses.
+
+        risk + ambiguity = -I - E_q(o)[ln C(o)], I = H[q(o)] - E_q(B)[H[p(o | B)]] the
+        expected information gain. With p_land (5, n): the probability that the eye lands
+        in the block in time for a sample, the sample, and so the information, comes only
+        then, the outcome's preference still counted: G = -p_land I - E_q(o)[ln C(o)]. A
+        search of a flat prior then looks near the eye first; without it, traced in two
+        losses, 10 of 66 and 25 of 101 looks went to a block too far to reach within the
+        fixation and taught nothing."""
         m = self.block_masses(q)[..., None]  # (5, n, 1)
         inside = self.inside_rows(background)  # (5, n or 1, 4)
         outside = self.outside_rows(background)  # (5, n, 4)
         q_what = m * inside + (1.0 - m) * outside
-        risk = np.sum(q_what * (np.log(q_what) - self.ln_C), axis=-1)
+        outcome_entropy = entropy(q_what)
+        risk = -outcome_entropy - q_what @ self.ln_C
         ambiguity = m[..., 0] * entropy(inside) + (1.0 - m[..., 0]) * entropy(outside)
-        return risk + ambiguity
+        G = risk + ambiguity
+        if p_land is None:
+            return G
+        return G + (1.0 - p_land) * (outcome_entropy - ambiguity)
+
+    def block_centres(self, centres: Array) -> Array:
+        """(5, n, 2): the centre of block_h(L) for every acuity and fixation, from the
+        cells' centres (n, 2) (the mean over the block's cells)."""
+        grid = np.asarray(centres, dtype=float).reshape(self.rows, self.cols, 2)
+        return np.stack(
+            [
+                np.stack([self._block_sum(grid[..., k], size) for k in range(2)], axis=-1).reshape(
+                    -1, 2
+                )
+                / size**2
+                for size in BLOCK_CELLS
+            ]
+        )
 
     def update(
         self, q: Array, L: int, h: int, recognised: Array, background: Array | None = None

@@ -58,6 +58,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.special import ndtr
 
 from shared.aif.continuous import GeneralizedFilter
 from shared.aif.link import bmr_shifted_means, posterior_over_states
@@ -277,6 +278,43 @@ class EyeBelief:
 
     def stop_accumulating(self) -> None:
         self._accumulated = None
+
+
+def landing_time(
+    start: Array, centres: Array, half: Array, speed_limit: float, kappa: float
+) -> Array:
+    """Time (s) for the eye at ``start`` to come within ``half`` per axis of each target
+    centre c (..., 2) under the servo the DEM's reflex carries out, x' = clip_norm(kappa (c
+    - x), V): a straight line at speed min(V, kappa r), r the distance left.
+
+    Along u = d / D (d = c - start, D = |d|) the eye is inside once r <= r_in = min_i
+    half_i / |u_i| (no time when D <= r_in). With r* = V / kappa (where the speed limit lets
+    go):
+
+        t = (D - max(r_in, r*)) / V  [if D > r*]  +  ln(min(D, r*) / r_in) / kappa  [if r_in < r*].
+
+    Measured against the filter and the camera's plant (45 saccades of 0.05-1.75 units, the
+    cell, 2 x 2 and 4 x 4 blocks): the simulated landing, a whole number of 4 ms ticks, lies
+    0-4 ms after this time."""
+    d = np.asarray(centres, dtype=float) - np.asarray(start, dtype=float)
+    D = np.hypot(d[..., 0], d[..., 1])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        reach = np.where(np.abs(d) > 0.0, np.asarray(half) * D[..., None] / np.abs(d), np.inf)
+    r_in = np.minimum(reach.min(axis=-1), D)
+    r_star = speed_limit / kappa
+    flight = np.maximum(D - np.maximum(r_in, r_star), 0.0) / speed_limit
+    with np.errstate(divide="ignore", invalid="ignore"):
+        settle = np.where(
+            r_in < r_star, np.log(np.minimum(D, r_star) / np.maximum(r_in, 1e-12)) / kappa, 0.0
+        )
+    return np.where(r_in >= D, 0.0, flight + np.maximum(settle, 0.0))
+
+
+def landing_probability(t_land: Array, available: float, tick: float) -> Array:
+    """p(the eye lands and a sample is taken inside the block within the fixation) =
+    Phi((T - tick - t_land) / tick): T the time available (the fixation), a tick for the
+    sample after the landing, the landing itself known to about a tick (landing_time)."""
+    return ndtr((available - tick - np.asarray(t_land)) / tick)
 
 
 def saccade_time(
