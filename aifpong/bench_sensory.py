@@ -1,12 +1,13 @@
 """Level 2 benchmark.
 
 ``sensory_step_ms``: one decision of the saccade MDP, wall time: the prior from a level-3
-prediction integrated over the 512 cells, the paddles' classes of every block, G over all
-2560 (L, h), the choice, the finding's likelihood ratio, the exact update by a soft
-outcome and the sighting for level 3 (the ball located in an h = 3 sample's Haar details,
-the felt paddle taken off; the confusions are a fixed stand-in: the cost does not depend
-on their values). ``sensory_step_opponent_ms``: the same with the ball at the opponent's
-face, the costliest case, where the locator fits the opponent's paddle beside it.
+prediction integrated over the 512 cells, the paddles' classes of every block, each
+block's landing probability from the eye, G over all 2560 (L, h), the choice, the
+finding's likelihood ratio, the exact update by a soft outcome and the sighting for level
+3 (the ball located in an h = 3 sample's Haar details, the felt paddle taken off; the
+confusions are a fixed stand-in: the cost does not depend on their values).
+``sensory_step_opponent_ms``: the same with the ball at the opponent's face, the costliest
+case, where the locator fits the opponent's paddle beside it.
 
 ``saccade_ms``: the sim time a typical saccade of the oculomotor DEM takes, from the
 target change until the eye is within half a level-3 cell of it.
@@ -103,6 +104,7 @@ def sensory_step_ms(repeats: int, at_opponent: bool = False) -> float:
     import time
 
     from services.sensory import mdp
+    from services.sensory.oculomotor import landing_probability, landing_time
     from shared import geometry as geo
     from shared import world
     from shared.vision.locate import BallLocator, PaddleLine
@@ -127,11 +129,17 @@ def sensory_step_ms(repeats: int, at_opponent: bool = False) -> float:
     r0, c0 = 8 * (int(row) // 8), 8 * (int(col) // 8)
     box = (r0 - 3.0, r0 + 11.0), (c0 - 3.0, c0 + 11.0)
     paddle = (np.array([-1.3, 0.1]), np.array(half), 0.45)
+    # Every saccade's block and how near the eye must come (as the core holds them).
+    targets = model.block_centres(geo.grid_centres_norm(GRID_LEVEL))
+    target_half = np.array([size * half_cell() for size in mdp.BLOCK_CELLS])[:, None, :]
+    eye = np.array(geo.world_to_norm(*mean)) + 0.05  # the eye near the ball, just off it
 
     def decide() -> None:
         prior = mdp.gaussian_cell_prior(mean, cov, x_edges, y_edges)
         background = mdp.paddle_classes(model, x_edges, y_edges, paddles)
-        L, h = mdp.choose(model.expected_free_energy(prior, background))
+        t_land = landing_time(eye, targets, target_half, 20.0, 150.0)
+        p_land = landing_probability(t_land, 0.04, 1.0 / 250.0)
+        L, h = mdp.choose(model.expected_free_energy(prior, background, p_land))
         model.reweigh(prior, L, h, model.likelihood_ratio(L, h, seen, background))
         others = locator.rectangle(cells, *paddle)
         locator.locate_with_evidence(cells, coeffs, *box, others, opponent)
