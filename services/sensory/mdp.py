@@ -198,15 +198,11 @@ class SaccadeModel:
         """(5, n, 2): the centre of block_h(L) for every acuity and fixation, from the
         cells' centres (n, 2) (the mean over the block's cells)."""
         grid = np.asarray(centres, dtype=float).reshape(self.rows, self.cols, 2)
-        return np.stack(
-            [
-                np.stack([self._block_sum(grid[..., k], size) for k in range(2)], axis=-1).reshape(
-                    -1, 2
-                )
-                / size**2
-                for size in BLOCK_CELLS
-            ]
-        )
+        out = []
+        for size in BLOCK_CELLS:
+            sums = np.stack([self._block_sum(grid[..., k], size) for k in range(2)], axis=-1)
+            out.append(sums.reshape(-1, 2) / size**2)
+        return np.stack(out)
 
     def update(
         self, q: Array, L: int, h: int, recognised: Array, background: Array | None = None

@@ -295,7 +295,7 @@ def landing_time(
 
     Measured against the filter and the camera's plant (45 saccades of 0.05-1.75 units, the
     cell, 2 x 2 and 4 x 4 blocks): the simulated landing, a whole number of 4 ms ticks, lies
-    0-4 ms after this time."""
+    within a tick of this time (-2.7 to +3.7 ms)."""
     d = np.asarray(centres, dtype=float) - np.asarray(start, dtype=float)
     D = np.hypot(d[..., 0], d[..., 1])
     with np.errstate(divide="ignore", invalid="ignore"):
