@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from shared.geometry import Cell, cell_centre_norm, level_shape
+from shared.geometry import Cell, cell_centre_norm, cell_half_norm
 
 Array = np.ndarray
 Plant = Callable[[Array, Array, float], Array]
@@ -45,9 +45,8 @@ TYPICAL_SACCADES: tuple[tuple[tuple[int, int], tuple[int, int]], ...] = (
 
 
 def half_cell() -> Array:
-    """Half a level-3 cell in normalised units, (x, y): (1 / n_cols, 1 / n_rows)."""
-    rows, cols = level_shape(GRID_LEVEL)
-    return np.array([1.0 / cols, 1.0 / rows])
+    """Half a level-3 cell in normalised units, (x, y): where a saccade has landed."""
+    return cell_half_norm(GRID_LEVEL)
 
 
 def cell_norm(rc: tuple[int, int]) -> Array:
@@ -104,6 +103,7 @@ def sensory_step_ms(repeats: int, at_opponent: bool = False) -> float:
     import time
 
     from services.sensory import mdp
+    from services.sensory.core import saccade_targets
     from services.sensory.oculomotor import landing_probability, landing_time
     from shared import geometry as geo
     from shared import world
@@ -129,9 +129,7 @@ def sensory_step_ms(repeats: int, at_opponent: bool = False) -> float:
     r0, c0 = 8 * (int(row) // 8), 8 * (int(col) // 8)
     box = (r0 - 3.0, r0 + 11.0), (c0 - 3.0, c0 + 11.0)
     paddle = (np.array([-1.3, 0.1]), np.array(half), 0.45)
-    # Every saccade's block and how near the eye must come (as the core holds them).
-    targets = model.block_centres(geo.grid_centres_norm(GRID_LEVEL))
-    target_half = np.array([size * half_cell() for size in mdp.BLOCK_CELLS])[:, None, :]
+    targets, target_half = saccade_targets(model)  # as the core holds them
     eye = np.array(geo.world_to_norm(*mean)) + 0.05  # the eye near the ball, just off it
 
     def decide() -> None:

@@ -216,6 +216,12 @@ def index_to_cell(index, k: int):
     return np.divmod(np.asarray(index), level_shape(k)[1])
 
 
+def cell_half_norm(k: int) -> np.ndarray:
+    """Half a level-k cell in normalised units, (x, y): (1 / n_cols, 1 / n_rows)."""
+    rows, cols = level_shape(k)
+    return np.array([1.0 / cols, 1.0 / rows])
+
+
 def grid_centres_norm(k: int) -> np.ndarray:
     """Normalised centres of every cell of level k, shape (n_cells(k), 2) in index order."""
     rows, cols = level_shape(k)

@@ -119,13 +119,13 @@ def test_a_flat_prior_is_searched_within_the_eye_s_reach() -> None:
     the same for every block of an acuity, takes the grid's first block (the upper left
     corner), out of reach within a 40 ms fixation (p_land < 0.5); weighed by p_land from
     where the eye is, the look chosen is one it can reach (p_land > 0.5)."""
+    from services.sensory.core import saccade_targets
     from services.sensory.oculomotor import landing_probability, landing_time
 
     m = model()
     q = np.full(m.n_cells, 1.0 / m.n_cells)
     eye = np.array([0.9, -0.6])
-    targets = m.block_centres(geo.grid_centres_norm(3))
-    half = np.array([size * np.array([1 / 32, 1 / 16]) for size in BLOCK_CELLS])[:, None, :]
+    targets, half = saccade_targets(m)
     p_land = landing_probability(landing_time(eye, targets, half, 20.0, 150.0), 0.04, 0.004)
     L, h = choose(m.expected_free_energy(q))
     assert p_land[h - 1, L] < 0.5

@@ -70,14 +70,19 @@ TIME_EPS = 1e-9
 Array = np.ndarray
 
 
+def saccade_targets(model: mdp.SaccadeModel) -> tuple[Array, Array]:
+    """Every saccade's target and how near the eye must come to land in its block: the
+    normalised centre of block_h(L), (5, n, 2) (the level-3 cell for h <= 3, the aligned 2 x
+    2 or 4 x 4 block, the level-h cell the sample will cover, for h = 4, 5), and the
+    block's half extent, (5, 1, 2)."""
+    centres = model.block_centres(geo.grid_centres_norm(GRID_LEVEL))
+    half = np.array(mdp.BLOCK_CELLS, dtype=float)[:, None, None] * geo.cell_half_norm(GRID_LEVEL)
+    return centres, half
+
+
 def block_centre(model: mdp.SaccadeModel, L: int, h: int) -> Array:
-    """Normalised centre of block_h(L): the level-3 cell for h <= 3, the aligned 2 x 2 or
-    4 x 4 block (the level-h cell the sample will cover) for h = 4, 5."""
-    row, col = divmod(L, model.cols)
-    size = mdp.BLOCK_CELLS[h - 1]
-    cells = geo.grid_centres_norm(GRID_LEVEL).reshape(model.rows, model.cols, 2)
-    r0, c0 = (row // size) * size, (col // size) * size
-    return cells[r0 : r0 + size, c0 : c0 + size].reshape(-1, 2).mean(axis=0)
+    """Normalised centre of block_h(L) (see saccade_targets)."""
+    return saccade_targets(model)[0][h - 1, L]
 
 
 def widened(r: slice, c: slice) -> tuple[tuple[int, int], tuple[int, int]]:
@@ -131,9 +136,7 @@ class SensoryCore:
         )
         self.rng = np.random.default_rng(s.seed)
         # Every saccade's target and how near the eye must come (normalised), for p_land.
-        self._targets = self.model.block_centres(self.centres)
-        cell = 2.0 / np.array([cols, rows], dtype=float)
-        self._target_half = np.array([size * cell / 2 for size in mdp.BLOCK_CELLS])[:, None, :]
+        self._targets, self._target_half = saccade_targets(self.model)
         self._eye_speed, self._eye_tick = cfg.camera.eye_speed, 1.0 / s.rate_hz
         n = self.model.n_cells
         self.q = np.full(n, 1.0 / n)
@@ -237,7 +240,7 @@ class SensoryCore:
         alpha = self.cfg.alpha if self.cfg.selection == "sample" else None
         L, h = mdp.choose(G, alpha, self.rng)
         self.q, self.fixation, self.fixation_t = prior, (L, h), t
-        self.target = block_centre(self.model, L, h)
+        self.target = self._targets[h - 1, L]
         self.landed = self.landed_sample = None
         self.fixations += 1
         self._g_best = np.sort(G.ravel())[:N_BEST]
