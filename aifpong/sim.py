@@ -483,6 +483,7 @@ def _summary(
         "serves": done,
         "serves_asked": serves,
         "hits": stats["hits"],
+        "touches": stats["touches"],
         "misses": stats["misses"],
         "hit_rate": stats["hit_rate"],
         "score": {"player": stats["score"][0], "opponent": stats["score"][1]},

@@ -172,6 +172,9 @@ class PhysicsState(Message):
     score_opponent: int = spec(Int(0))
     serve: int = spec(Int(0))  # serve (rally) number, from 1
     rally_hits: int = spec(Int(0))  # player hits in the current rally
+    # contacts the player's paddle felt in the current rally: its hits, and meetings with its
+    # end edge that did not turn the ball (its touch sense; level 3 reads it)
+    rally_touches: int = spec(Int(0))
     in_play: bool = spec(Bool())
     cmd_t: float = spec(Num(-1.0, MAX_SIM_T))  # t stamp of the paddle command in force (-1: none)
     cmd_fresh: bool = spec(Bool())  # False when the command timed out (treated as zero)

@@ -128,6 +128,7 @@ def make_state(
         score_opponent=0,
         serve=1,
         rally_hits=0,
+        rally_touches=0,
         in_play=True,
         cmd_t=-1.0,
         cmd_fresh=False,

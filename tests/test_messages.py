@@ -43,6 +43,7 @@ def sample_messages() -> list[m.Message]:
             score_opponent=3,
             serve=6,
             rally_hits=1,
+            rally_touches=2,
             in_play=True,
             cmd_t=1.24,
             cmd_fresh=True,

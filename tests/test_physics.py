@@ -177,6 +177,27 @@ def test_hit_event_when_the_paddle_returns_the_ball(cfg):
     assert core.extra_stats()["hit_rate"] == 1.0
 
 
+@pytest.mark.parametrize(
+    ("offset", "touched", "hit"), [(0.0, True, True), (0.165, True, False), (0.185, False, False)]
+)
+def test_the_paddle_feels_each_contact_the_scoreboard_counts_returns(cfg, offset, touched, hit):
+    """A straight serve along y = 0 onto the still paddle, its centre at y = -offset: met by
+    its face (offset 0) the ball is returned, a touch and a hit; met by its end edge (the
+    ball's centre 0.165 m from the paddle's, beyond the face's 0.15) it is not turned back,
+    a touch without a hit, and it goes on past the goal line; passing 1 cm clear of the
+    end (0.185 m) it is neither."""
+    core = PhysicsCore(
+        with_keys(cfg, physics={"serve_angle_max_deg": 0.0, "serve_toward": "player"})
+    )
+    core.data.qpos[core.layout.player_y] = -offset
+    mujoco.mj_forward(core.model, core.data)
+    out = run(core, cfg.physics.serve_delay_s + 1.2)
+    rally = [s for s in states(out) if s.serve == 1]
+    assert rally[-1].rally_touches == int(touched) and rally[-1].rally_hits == int(hit)
+    assert core.extra_stats()["touches"] == int(touched)
+    assert bool(events(out, "point")) is not hit
+
+
 def test_point_and_score_when_the_player_misses(cfg):
     """Paddle driven to the far wall, a straight serve passes the goal line: opponent's point."""
     core = PhysicsCore(with_keys(cfg, physics={"serve_angle_max_deg": 0.0}))

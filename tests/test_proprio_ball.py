@@ -551,7 +551,7 @@ def test_a_felt_touch_places_a_belief_that_was_elsewhere_at_the_paddle_leaving(c
     feels the ball: it is placed at the face within the paddle's reach, leaving at the
     restituted speed with the surprise spread; what came before is not replayed into it."""
     e = flying(cfg, [-0.3, 0.5, -1.2, 0.1], change_sd=1.0)
-    assert e.felt_hit(0.005, 0.4) is True
+    assert e.felt_touch(0.005, 0.4) is True
     line, reach = Rules.of(cfg.physics).player_line, Rules.of(cfg.physics).reach
     assert e.m == pytest.approx([line, 0.4, RESTITUTION * 1.2, 0.1])
     assert e.P[1, 1] == pytest.approx(reach**2 / 3) and e.P[2, 2] == pytest.approx(1.0)
@@ -563,7 +563,7 @@ def test_a_felt_touch_only_refines_a_belief_that_agrees(cfg) -> None:
     moves toward the paddle's centre by the touch's weight, never past it."""
     line = Rules.of(cfg.physics).player_line
     e = flying(cfg, [line + 0.02, 0.3, 1.5, -0.2], P=np.diag([1e-4, 0.01, 0.04, 0.04]))
-    assert e.felt_hit(0.0, 0.4) is False
+    assert e.felt_touch(0.0, 0.4) is False
     assert 0.3 < e.m[1] < 0.4 and e.m[2:] == pytest.approx([1.5, -0.2], abs=1e-9)
     assert e.touches == 1 and e.touch_placements == 0
 
@@ -578,7 +578,7 @@ def test_a_felt_touch_settles_the_miss_followed_beside_the_return(cfg) -> None:
     for k in range(1, 4):
         e.predict(k * DT, 0.3)
     assert e.alt is not None and e.alt[2].player_returns is False
-    e.felt_hit(3 * DT, 0.3)
+    e.felt_touch(3 * DT, 0.3)
     assert e.alt is None
     late = rules.player_line + 0.015 - 0.03 * 1.5 + 0.015  # where it was 0.02 s ago
     e.update(np.array([late, 0.3]), np.eye(2) * 1e-4, DT)
@@ -605,27 +605,49 @@ def test_a_touch_at_the_paddle_s_end_edge_follows_its_deflection_beside(cfg, off
     e = flying(cfg, m, P=P, opponent_aim_sd=0.15)
     for k in range(1, 4):
         e.predict(k * DT, 0.3)
-    e.felt_hit(3 * DT, 0.3)
+    met_y, met_sd = e.m[1], math.sqrt(e.P[1, 1])  # where the belief met the paddle
+    e.felt_touch(3 * DT, 0.3)
+    p = min(end_share(met_y - 0.3, met_sd, rules), 1 - MIN_OUTCOME_P)
     if not offset:
         assert e.alt is None and e.m[2] > 1.0
         return
     assert e.alt is not None and e.alt[2] == e.rules
     if offset < rules.end_reach:
-        (rm, rP), dm = (e.m, e.P), e.alt[0]
-        p = end_share(rm[1] - 0.3, math.sqrt(rP[1, 1]), rules)
+        rm, dm = e.m, e.alt[0]
         assert rm[2] > 1.0 and dm[2] == 0.0
         assert p < 0.05 and e.alt[4] == pytest.approx(math.log(p / (1 - p)))
         return
-    (dm, _), (rm, rP) = (e.m, e.P), e.alt[:2]
+    dm, rm = e.m, e.alt[0]
     assert dm[2] == 0.0 and rm[2] > 1.0
-    p = min(end_share(rm[1] - 0.3, math.sqrt(rP[1, 1]), rules), 1 - MIN_OUTCOME_P)
     assert p > 0.5 and e.alt[4] == pytest.approx(math.log((1 - p) / p))
     e.update(np.array([rules.player_line + 0.01, 0.3 + offset]), np.eye(2) * 1e-4, 2 * DT)
     assert e.alt is not None and e.m[2] == pytest.approx(0.0, abs=0.5) and e.alt[0][2] > 1.0
 
 
+@pytest.mark.parametrize("offset", [0.0, 0.165])
+def test_a_touch_felt_before_the_belief_reached_the_face_turns_it_there(cfg, offset) -> None:
+    """The contact is felt from its first millisecond, when the belief may still be 2 cm
+    short of the face, coming in: it agrees (no placement), it is turned (vx = e 1.5), its
+    place kept (known to a millimetre and a centimetre) beside the touch's. Met at the
+    paddle's end edge (the ball's centre 0.165 m from the paddle's, beyond the face: traced,
+    such a ball left at vx -0.14 and crawled behind the face, no hit counted), the crawl
+    along the face is the belief and the return is followed beside."""
+    rules = Rules.of(cfg.physics)
+    P = np.diag([1e-6, 1e-4, 1e-4, 1e-4])
+    e = flying(cfg, [rules.player_line + 0.02, 0.3 + offset, -1.5, 0.4], P=P, opponent_aim_sd=0.15)
+    assert e.felt_touch(0.0, 0.3) is False and e.touch_placements == 0
+    turned = e.alt[0] if offset else e.m
+    assert turned[2] == pytest.approx(RESTITUTION * 1.5)
+    assert turned[0] == pytest.approx(rules.player_line + 0.02, abs=0.002)
+    assert turned[1] == pytest.approx(0.3 + offset, abs=0.01)
+    if offset:
+        assert e.m[2] == 0.0 and e.alt[4] < 0.0  # the crawl, the likelier
+    else:
+        assert e.alt is None
+
+
 def test_a_ball_at_rest_feels_no_touch(cfg) -> None:
     e = embedding(cfg)
     e.rest_at_centre(0.0)
-    assert e.felt_hit(0.1, 0.0) is False and e.touches == 0
+    assert e.felt_touch(0.1, 0.0) is False and e.touches == 0
     assert np.allclose(e.m, 0.0)

@@ -354,14 +354,14 @@ def test_a_diverging_belief_is_reset_and_never_reaches_the_wire(cfg: Config) -> 
 
 def test_aif_agent_plays_reproducibly_in_the_lockstep_runner(cfg: Config) -> None:
     """10 serves: most balls returned (over 60 %, the tracker's regime), level 3's ball
-    belief within 5 mm in play, every return felt as a touch, and the same seed giving
-    the same game."""
+    belief within 5 mm in play, every contact felt as a touch (a return is one), and the
+    same seed giving the same game."""
     a = simulate(cfg, "aif", serves=10, seed=5, levels=("proprio",))
     b = simulate(cfg, "aif", serves=10, seed=5, levels=("proprio",))
     assert a["hit_rate"] > 0.6
     assert a["ball_rmse_in_play_m"] < 0.005
     assert a["agent_stats"]["proprio"]["resets"] == 0
-    assert a["agent_stats"]["proprio"]["touches"] == a["hits"]  # every return is felt
+    assert a["agent_stats"]["proprio"]["touches"] == a["touches"] >= a["hits"]
     for key in ("hits", "misses", "score", "steps", "ball_rmse_m"):
         assert a[key] == b[key], key
 

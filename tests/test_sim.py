@@ -115,6 +115,7 @@ def test_core_names_must_be_unique():
 
 KEYS = {
     "hits",
+    "touches",
     "misses",
     "hit_rate",
     "score",

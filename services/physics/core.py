@@ -39,6 +39,12 @@ MAX_CATCHUP_S = 0.1
 WALL_EVENT_BAND = 0.05
 # Serve draws per serve: speed, angle, direction (drawn even when unused).
 SERVE_DRAWS = 3
+# A change of the ball's velocity over a tick above this (m/s) is a contact: in flight it
+# keeps its velocity exactly (no gravity, no drag), so rounding is all that moves it.
+TOUCH_DV = 0.05
+# How near the player's paddle box (m, beyond the ball's reach of it and what ball and
+# paddle travel in the tick) the ball must be for that contact to be the paddle's.
+TOUCH_SLACK = 0.01
 
 
 # --- pure rules ---------------------------------------------------------------------------
@@ -89,6 +95,17 @@ def clip_speed(v: float, limit: float) -> float:
     if not math.isfinite(v):
         return 0.0
     return min(max(v, -limit), limit)
+
+
+def touch_gap(ball: np.ndarray, paddle: np.ndarray) -> float:
+    """The ball's surface's distance to the paddle's box (m, 0 or less: in contact):
+
+        d = |(max(|bx - px| - t, 0), max(|by - py| - l, 0))| - r,
+
+    t, l the paddle's half thickness and half length, r the ball's radius."""
+    dx = max(abs(float(ball[0] - paddle[0])) - world.PADDLE_HALF_THICKNESS, 0.0)
+    dy = max(abs(float(ball[1] - paddle[1])) - world.PADDLE_HALF_LENGTH, 0.0)
+    return math.hypot(dx, dy) - world.BALL_RADIUS
 
 
 def sign(v: float) -> int:
@@ -165,6 +182,10 @@ class PhysicsCore:
         self.serve = 1  # number of the current rally, from 1
         self.rallies_done = 0  # rallies ended by a point or a timeout
         self.rally_hits = 0
+        self.touches = 0  # contacts the player's paddle felt (returns or not)
+        self.rally_touches = 0
+        self._touching = False  # the paddle felt the ball at the last tick
+        self._ball_v_before: tuple[float, float] | None = None
         self.in_play = False
         self.catchups_capped = 0
         self.dropped_s = 0.0
@@ -214,9 +235,11 @@ class PhysicsCore:
     def tick(self, t: float) -> list[Output]:
         """Step to sim time t (whole steps, capped catch-up), apply the rules, report."""
         fresh = self._apply_command()
+        t_before = self.time
         self._advance(t)
         state = self._state_rows()
         out: list[Output] = []
+        self._feel(state, t_before)
         self._rules(state[0].tolist(), out)
         if out:  # a rule may have moved the ball (point, timeout, serve)
             state = self._state_rows()
@@ -230,6 +253,7 @@ class PhysicsCore:
             "hits": self.hits,
             "misses": self.misses,
             "hit_rate": self.hits / attempts if attempts else None,
+            "touches": self.touches,
             "serve": self.serve,
             "rallies": self.rallies_done,
             "timeouts": self.timeouts,
@@ -309,10 +333,40 @@ class PhysicsCore:
             score_opponent=self.score[1],
             serve=self.serve,
             rally_hits=self.rally_hits,
+            rally_touches=self.rally_touches,
             in_play=self.in_play,
             cmd_t=float(self._cmd.t) if self._cmd is not None else -1.0,
             cmd_fresh=fresh,
         )
+
+    # --- touch ----------------------------------------------------------------------------
+
+    def _feel(self, rows: np.ndarray, t_before: float) -> None:
+        """Count the onsets of the player's paddle's contacts with the ball (its touch
+        sense, which level 3 reads): the ball's velocity changed over the tick by
+        |dv| > TOUCH_DV, the impulse m dv the paddle took back (Newton's third law), while
+        the ball was within reach of its box (:func:`touch_reach`). A contact lasts about a
+        millisecond (the ball's 2.7 g on a 20 kN/m contact), under one MuJoCo step, so it
+        is known by what it did, not looked for in MjData's contact list at the tick. A hit
+        is a touch; so is a meeting with the paddle's end edge that does not turn the ball
+        (no hit: the ball crawls along the face). A wall's contact (vy alone, the ball at
+        the wall) nearer than the paddle's is the wall's."""
+        ball, player = rows[0], rows[1]
+        v = (float(ball[2]), float(ball[3]))
+        before, self._ball_v_before = self._ball_v_before, v
+        touching = False
+        if self.in_play and before is not None:
+            dvx, dvy = v[0] - before[0], v[1] - before[1]
+            if math.hypot(dvx, dvy) > TOUCH_DV:
+                travel = (math.hypot(*v) + self.p.paddle_speed) * (self.time - t_before)
+                gap = touch_gap(ball[:2], player[:2])
+                wall_gap = geo.FIELD_HALF_Y - world.BALL_RADIUS - abs(float(ball[1]))
+                by_wall = abs(dvx) <= TOUCH_DV and wall_gap < gap
+                touching = gap <= travel + TOUCH_SLACK and not by_wall
+        if touching and not self._touching:
+            self.touches += 1
+            self.rally_touches += 1
+        self._touching = touching
 
     # --- rules --------------------------------------------------------------------------
 
@@ -361,7 +415,7 @@ class PhysicsCore:
         """Ball back to rest at the centre; the next rally serves after the delay."""
         self.rallies_done += 1
         self.serve += 1
-        self.rally_hits = 0
+        self.rally_hits = self.rally_touches = 0
         self.in_play = False
         self._place_ball(0.0, 0.0)
         self._schedule_serve()
@@ -383,6 +437,7 @@ class PhysicsCore:
         d, lay = self.data, self.layout
         d.qpos[lay.ball_x] = d.qpos[lay.ball_y] = 0.0
         d.qvel[self._ball_v[0]], d.qvel[self._ball_v[1]] = vx, vy
+        self._ball_v_before = None  # a velocity the rules set is no contact's
         mujoco.mj_forward(self.model, d)
 
     def _event(self, kind: str, side: str, ball: list[float] | None) -> Output:

@@ -99,7 +99,8 @@ LOST_KEEP = 0.5
 # play a ball is seen about 20 times a second: a gap of 0.4 s is a loss, not bad luck.
 LOST_RESET_S = 0.4
 # A touch the player's paddle feels puts the ball at its face, leaving; a belief within this
-# (m) of the face and leaving agrees with it (it is only updated by where the touch was).
+# (m) of the face agrees with it (it is turned, if still coming in, and updated by where
+# the touch was).
 TOUCH_NEAR_M = 0.1
 # Standard deviation (m) of the ball's x at a felt touch: the state comes within a physics
 # step of the contact (0.01 s at up to 2.7 m/s).
@@ -486,17 +487,19 @@ class BallEmbedding:
         self.P[:2, :2] = np.eye(2) * CENTRE_VAR
         self.P[2:, 2:] = cov
 
-    def felt_hit(self, t: float, paddle_y: float) -> bool:
+    def felt_touch(self, t: float, paddle_y: float) -> bool:
         """The player's paddle felt the ball at t: it is at the face x = player_line, its y
         within reach r of the paddle's centre (uniform: N(paddle_y, r^2 / 3)), leaving (vx >
         0). The touch settles what was followed beside the belief (the miss, at this
         paddle: traced, a miss kept beside a felt return later took over on a look that
         missed the ball by 3 cm, and the belief sat behind the paddle for 0.2 s). A belief
-        leaving within TOUCH_NEAR_M of the face agrees: it is updated by that position. Any
-        other (the ball lost and believed elsewhere, or still coming in) is placed there:
-        vx = e |vx| and vy kept, each widened by the surprise variance, the replay history
-        dropped (nothing before the touch can undo it). Returns whether the belief was
-        placed anew."""
+        within TOUCH_NEAR_M of the face agrees: turned if still coming in (vx -> -e vx; a
+        contact is felt from its first millisecond), then updated by that position. Any
+        other (the ball lost and believed elsewhere) is placed there: vx = e |vx| and vy
+        kept, each widened by the surprise variance, the replay history dropped (nothing
+        before the touch can undo it). Either way a touch at the paddle's end edge may have
+        left the ball crawling along the face (:meth:`_deflection_beside`). Returns whether
+        the belief was placed anew."""
         if self.resting or self.t is None or not math.isfinite(paddle_y):
             return False
         self.touches += 1
@@ -507,15 +510,20 @@ class BallEmbedding:
         return placed
 
     def _touched(self, t: float, paddle_y: float) -> bool:
-        """The touch's effect on the belief at t (see felt_hit; replayed by _at when a late
+        """The touch's effect on the belief at t (see felt_touch; replayed by _at when a late
         finding goes back past it)."""
         self.alt = None
         line = self.rules.player_line
         z = np.array([line, paddle_y])
         R = np.diag([TOUCH_X_SD**2, self.rules.reach**2 / 3.0])
-        if self.m[2] > 0 and abs(self.m[0] - line) < TOUCH_NEAR_M:
+        if abs(self.m[0] - line) < TOUCH_NEAR_M:
+            p_end = self._player_end_share(paddle_y)  # where the belief met the paddle
+            if self.m[2] < 0:  # felt before the belief reached the face: it turns here
+                self.m[2] *= -RESTITUTION
+                self.P[2, :] *= -RESTITUTION
+                self.P[:, 2] *= -RESTITUTION
             self.m, self.P = _kalman(self.m, self.P, z, R, np.eye(2, 4))
-            self._deflection_beside(self._player_end_share(paddle_y))
+            self._deflection_beside(p_end)
             return False
         vx, vy, vy_var = RESTITUTION * abs(self.m[2]), self.m[3], self.P[3, 3]
         self.m = np.array([line, paddle_y, vx, vy])

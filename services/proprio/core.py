@@ -212,7 +212,7 @@ class ProprioCore:
         self.ball = embedding_from_config(cfg)
         self.opponent = opponent_from_config(cfg)
         self.opponent_used_t = -math.inf  # the newest level-2 belief whose sighting was used
-        self.rally: tuple[int, bool, int] | None = None  # (serve, in play, rally_hits) last seen
+        self.rally: tuple[int, bool, int] | None = None  # (serve, in play, rally_touches) last seen
         self.oracle = OracleEvidence(
             p.oracle_rate_hz, p.oracle_noise_m, p.oracle_dropout, p.ball_sd_m, p.oracle_seed
         )
@@ -259,17 +259,21 @@ class ProprioCore:
 
     def _follow_rally(self, state: PhysicsState) -> None:
         """The game's rules the scoreboard tells: a new rally puts the ball at rest at the
-        centre; the serve (the rally coming into play) launches it; a hit of the player's
-        in the rally (rally_hits up by one) is a touch the paddle felt (see
-        :meth:`.ball.BallEmbedding.felt_hit`)."""
-        now = (state.serve, state.in_play, state.rally_hits)
+        centre; the serve (the rally coming into play) launches it. And what the paddle
+        feels: a contact (rally_touches up by one: a hit, or a meeting with its end edge
+        that did not turn the ball) is a touch (see :meth:`.ball.BallEmbedding.felt_touch`).
+        Traced before it was felt (seed 2, 200 serves): 84 % of the squared error was two
+        balls met by the paddle's end edge, vx -1.23 -> -0.14, no hit on the scoreboard,
+        which crawled behind the face for a second while the belief took them as
+        returned."""
+        now = (state.serve, state.in_play, state.rally_touches)
         before = self.rally
         if before is None or now[0] != before[0] or (not now[1] and before[1]):
             self.ball.rest_at_centre(state.t)
         if now[1] and (before is None or not before[1]):
             self.ball.launch(state.t, state.serve)
         elif before is not None and now[:2] == before[:2] and now[1] and now[2] > before[2]:
-            self.ball.felt_hit(state.t, float(state.player[1]))
+            self.ball.felt_touch(state.t, float(state.player[1]))
         self.rally = now
 
     def tick(self, t: float) -> list[Output]:
