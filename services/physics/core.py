@@ -345,7 +345,7 @@ class PhysicsCore:
         """Count the onsets of the player's paddle's contacts with the ball (its touch
         sense, which level 3 reads): the ball's velocity changed over the tick by
         |dv| > TOUCH_DV, the impulse m dv the paddle took back (Newton's third law), while
-        the ball was within reach of its box (:func:`touch_reach`). A contact lasts about a
+        the ball was within reach of its box (:func:`touch_gap`). A contact lasts about a
         millisecond (the ball's 2.7 g on a 20 kN/m contact), under one MuJoCo step, so it
         is known by what it did, not looked for in MjData's contact list at the tick. A hit
         is a touch; so is a meeting with the paddle's end edge that does not turn the ball
