@@ -360,7 +360,7 @@ class PhysicsCore:
             if math.hypot(dvx, dvy) > TOUCH_DV:
                 travel = (math.hypot(*v) + self.p.paddle_speed) * (self.time - t_before)
                 gap = touch_gap(ball[:2], player[:2])
-                wall_gap = geo.FIELD_HALF_Y - world.BALL_RADIUS - abs(float(ball[1]))
+                wall_gap = world.BALL_HALF_Y - abs(float(ball[1]))
                 by_wall = abs(dvx) <= TOUCH_DV and wall_gap < gap
                 touching = gap <= travel + TOUCH_SLACK and not by_wall
         if touching and not self._touching:
