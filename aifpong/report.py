@@ -299,12 +299,10 @@ def crossings(data: Data) -> Crossings:
     """From physics/state: consecutive states with x_i > x_line >= x_(i+1) (the ball's
     centre reaching the paddle line, the contact line of the player's face), the crossing
     time and y interpolated linearly between the two."""
+    from aifpong.sim import line_crossings
+
     state = data.need(STATE)
-    x, y, t = state["ball"][:, 0], state["ball"][:, 1], state["t"]
-    line = data.line_x()
-    i = np.flatnonzero((x[:-1] > line) & (x[1:] <= line))
-    w = (x[i] - line) / (x[i] - x[i + 1])
-    tc, yc = t[i] + w * (t[i + 1] - t[i]), y[i] + w * (y[i + 1] - y[i])
+    tc, yc = line_crossings(state["t"], state["ball"][:, 0], state["ball"][:, 1], data.line_x())
     hits = np.array([e.t for e in data.events if e.kind == "hit" and e.side == "player"])
     returned = np.array(
         [bool(hits.size) and bool(np.min(np.abs(hits - c)) <= HIT_MATCH_S) for c in tc], dtype=bool
@@ -399,17 +397,31 @@ def gaze_on_ball(data: Data) -> float | None:
 
 def target_errors(data: Data) -> dict[str, Any]:
     """Mean |y*(t_c) - y_c| over the crossings of the paddle line (m), y* of level 3 and of
-    level 4 (the newest belief at or before each crossing), and the crossings counted."""
+    level 4 (the newest belief at or before each crossing); the p50 and p90 of |y*(t_c -
+    lead) - y_c|, the target in force sim.TARGET_LEAD_S before (as ``sim --json`` reports
+    them); and the crossings counted."""
+    from aifpong.sim import errors_before
+
     out: dict[str, Any] = {"crossings": None, "y_star_error_m": None, "intero_y_star_error_m": None}
+    for prefix in ("target_error_m", "l4_target_error_m"):
+        out.update({f"{prefix}_p50": None, f"{prefix}_p90": None})
     if data.get(STATE) is None:
         return out
     c = crossings(data)
     out["crossings"] = len(c.t)
-    for name, key in (("y_star_error_m", PROPRIO), ("intero_y_star_error_m", INTERO)):
+    for name, prefix, key in (
+        ("y_star_error_m", "target_error_m", PROPRIO),
+        ("intero_y_star_error_m", "l4_target_error_m", INTERO),
+    ):
         s = data.get(key)
         if s is not None and len(c.t):
             y = s["y_star"][truth_at(s, c.t)]
             out[name] = float(np.mean(np.abs(y - c.y)))
+            err = errors_before(c.t, c.y, s["t"], s["y_star"])
+            err = err[np.isfinite(err)]
+            if len(err):
+                out[f"{prefix}_p50"] = float(np.percentile(err, 50))
+                out[f"{prefix}_p90"] = float(np.percentile(err, 90))
     return out
 
 
@@ -866,7 +878,8 @@ def fig_paddle_target(data: Data, path: Path) -> str:
     """The paddle target y* (m) of level 3 (the target in force) and of level 4 (sum_u q(u)
     y_u, +- its sd) against y_c, where the ball's centre crossed the paddle line x =
     player_x + paddle half thickness + ball radius (from physics/state), with the paddle's
-    true y; below, y*(t_c) - y_c at each crossing, against the band the paddle covers."""
+    true y; below, each level's y* in force sim.TARGET_LEAD_S before each crossing minus y_c,
+    against the band the paddle covers."""
     data.need(STATE)
     proprio, intero = data.get(PROPRIO), data.get(INTERO)
     if proprio is None and intero is None:
@@ -923,15 +936,25 @@ def _draw_target_errors(
         lw=0,
         label=f"|error| < paddle half length + ball radius ({reach:.3f} m)",
     )
+    from aifpong.sim import TARGET_LEAD_S
+
     for key, s, colour, shift in ((PROPRIO, proprio, "C0", -0.04), (INTERO, intero, "C1", 0.04)):
         if s is None or not len(c.t):
             continue
-        err = s["y_star"][truth_at(s, c.t)] - c.y
+        # The target in force TARGET_LEAD_S before each crossing (sim --json's measure).
+        err = s["y_star"][truth_at(s, c.t - TARGET_LEAD_S)] - c.y
         level = "level 3" if key == PROPRIO else "level 4"
         ax.vlines(c.t + shift, 0, err, color=colour, lw=1.5)
-        ax.plot(c.t + shift, err, "o", color=colour, ms=4, label=f"{level}: y*(t_c) - y_c")
+        ax.plot(
+            c.t + shift,
+            err,
+            "o",
+            color=colour,
+            ms=4,
+            label=f"{level}: y*(t_c - {TARGET_LEAD_S:g} s) - y_c",
+        )
     ax.axhline(0, color="k", lw=0.6)
-    ax.set(xlabel="sim time t (s)", ylabel="y* − y_c (m)")
+    ax.set(xlabel="sim time t (s)", ylabel=f"y*(t_c − {TARGET_LEAD_S:g} s) − y_c (m)")
     ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8)
     _time_axes(ax, data, detail_span(data))
 
@@ -1208,6 +1231,10 @@ SUMMARY_ROWS = (  # (key, label, format)
     ("crossings", "crossings of the paddle line", "{}"),
     ("y_star_error_m", "mean |y* − y_c| at the crossings, level 3", "{:.3f} m"),
     ("intero_y_star_error_m", "mean |y* − y_c| at the crossings, level 4", "{:.3f} m"),
+    ("target_error_m_p50", "|y* − y_c| 0.3 s before, level 3, p50", "{:.3f} m"),
+    ("target_error_m_p90", "|y* − y_c| 0.3 s before, level 3, p90", "{:.3f} m"),
+    ("l4_target_error_m_p50", "|y* − y_c| 0.3 s before, level 4, p50", "{:.3f} m"),
+    ("l4_target_error_m_p90", "|y* − y_c| 0.3 s before, level 4, p90", "{:.3f} m"),
 )
 
 

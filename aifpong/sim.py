@@ -42,6 +42,7 @@ import numpy as np
 from aifpong.cli import progress_option
 from shared.config import Config, ConfigError, load_config
 from shared.messages import (
+    InteroBelief,
     Message,
     MessageError,
     PhysicsEvent,
@@ -313,6 +314,74 @@ class BallError:
 
 
 LEARNING_WINDOW = 50  # rallies in the first and last windows of a learning curve
+# How long (s) before each crossing of the paddle line the target in force is judged: about
+# the time the paddle needs to cover half its length at the default speed limit, so a
+# target right only later is one the paddle could not have followed.
+TARGET_LEAD_S = 0.3
+
+
+def line_crossings(
+    t: np.ndarray, x: np.ndarray, y: np.ndarray, line: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Where the ball, moving toward the player, reached the paddle line x = line: the
+    consecutive samples with x_i > line >= x_(i+1), the crossing's time and y interpolated
+    linearly between the two, w = (x_i - line) / (x_i - x_(i+1)), t_c = t_i + w (t_(i+1) -
+    t_i), y_c likewise."""
+    i = np.flatnonzero((x[:-1] > line) & (x[1:] <= line))
+    w = (x[i] - line) / (x[i] - x[i + 1])
+    return t[i] + w * (t[i + 1] - t[i]), y[i] + w * (y[i + 1] - y[i])
+
+
+def errors_before(
+    t_c: np.ndarray,
+    y_c: np.ndarray,
+    target_t: np.ndarray,
+    target_y: np.ndarray,
+    lead: float = TARGET_LEAD_S,
+) -> np.ndarray:
+    """|y*(t_c - lead) - y_c| per crossing, y* the newest target at or before t_c - lead
+    (target_t sorted); NaN where none was yet in force."""
+    out = np.full(len(t_c), np.nan)
+    if not len(target_t):
+        return out
+    i = np.searchsorted(target_t, np.asarray(t_c) - lead + DUE_TOLERANCE, side="right") - 1
+    ok = i >= 0
+    out[ok] = np.abs(np.asarray(target_y)[i[ok]] - np.asarray(y_c)[ok])
+    return out
+
+
+class TargetTap:
+    """A tap: the paddle targets against where the ball crossed the paddle line
+    (:func:`line_crossings` of physics/state): level 3's target in force (proprio/belief's
+    y_star) and level 4's own (intero/belief's y_star), each judged TARGET_LEAD_S before
+    every crossing (:func:`errors_before`)."""
+
+    def __init__(self, line: float) -> None:
+        self.line = line
+        self.ball: list[tuple[float, float, float]] = []  # (t, x, y)
+        self.targets: dict[str, list[tuple[float, float]]] = {"proprio": [], "intero": []}
+
+    def __call__(self, topic: str, msg: Message) -> None:
+        if isinstance(msg, PhysicsState):
+            self.ball.append((msg.t, float(msg.ball[0]), float(msg.ball[1])))
+        elif isinstance(msg, ProprioBelief):
+            self.targets["proprio"].append((msg.t, msg.y_star))
+        elif isinstance(msg, InteroBelief):
+            self.targets["intero"].append((msg.t, msg.y_star))
+
+    def summary(self) -> dict[str, float | int | None]:
+        """target_error_m_p50 / _p90 (level 3's), l4_target_error_m_p50 / _p90 (level 4's),
+        over the crossings where each had a target in force; crossings counted."""
+        b = np.asarray(self.ball, dtype=float).reshape(-1, 3)
+        t_c, y_c = line_crossings(b[:, 0], b[:, 1], b[:, 2], self.line)
+        out: dict[str, float | int | None] = {"crossings": len(t_c)}
+        for prefix, key in (("target_error_m", "proprio"), ("l4_target_error_m", "intero")):
+            y = np.asarray(self.targets[key], dtype=float).reshape(-1, 2)
+            err = errors_before(t_c, y_c, y[:, 0], y[:, 1])
+            err = err[np.isfinite(err)]
+            for q in (50, 90):
+                out[f"{prefix}_p{q}"] = float(np.percentile(err, q)) if len(err) else None
+        return out
 
 
 class RallyTap:
@@ -337,6 +406,13 @@ class RallyTap:
         if not self.hits:
             return None, None
         return float(np.mean(self.hits[:k])), float(np.mean(self.hits[-k:]))
+
+
+def player_line(cfg: Config) -> float:
+    """The player's paddle line: the ball centre's x at contact with its face."""
+    from services.baseline.core import player_line_x
+
+    return player_line_x(cfg.physics.player_x)
 
 
 def agent_cores(
@@ -398,8 +474,9 @@ def simulate(
     physics = PhysicsCore(cfg)
     players = agent_cores(cfg, agent, levels, vision_model)
     ball_error, gaze, rallies = BallError(), GazeTap(), RallyTap()
+    targets = TargetTap(player_line(cfg))
     taps: list[Callable[[str, Message], None]] = [rallies]
-    taps += [ball_error, gaze] if agent == AIF_AGENT else []
+    taps += [ball_error, gaze, targets] if agent == AIF_AGENT else []
     recording = None
     if record is not None:
         run = {"agent": agent, "seed": str(seed), "serves": str(serves)}
@@ -443,6 +520,7 @@ def simulate(
             gaze_on_ball_rate=gaze.rate(),
             fixations=gaze.fixations,
             agent_stats={core.name: core.extra_stats() for core in players},
+            **targets.summary(),
         )
     if recording is not None:
         result["record"] = recording.recorder.summary()

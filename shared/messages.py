@@ -328,7 +328,7 @@ class SensoryBelief(Message):
             raise MessageError(f"{self.SCHEMA}: q_ball has a negative probability")
 
 
-TARGET_SOURCES = ("tracking", "intero")
+TARGET_SOURCES = ("tracking", "prediction", "intero")
 MAX_PREDICTIONS = 16
 
 
@@ -343,7 +343,10 @@ class ProprioBelief(Message):
     in force and where it came from; ``free_energy`` F of the step; ``action`` the paddle
     velocity sent; ``evidence_age_s`` the time since the last ball evidence. ``pred_t``
     (sim times, s), ``pred_mean`` (m) and ``pred_cov`` (m^2) predict the ball position at
-    level 2's next fixation times: its empirical prior over the ball cell.
+    level 2's next fixation times: its empirical prior over the ball cell. ``crossing_known``
+    when the ball is predicted at the player's paddle line: there at y ~ N(``crossing_y``,
+    ``crossing_var``) (m, m^2), ``crossing_dt`` (s) after t (walls folded, a return by the
+    opponent on the way): the evidence level 4 reads its crossing bin from.
     """
 
     SCHEMA: ClassVar[str] = "proprio.belief"
@@ -365,6 +368,10 @@ class ProprioBelief(Message):
     pred_cov: np.ndarray = spec(
         Array("f8", (None, 2, 2), max_elements=4 * MAX_PREDICTIONS, bound=VARIANCE_BOUND)
     )
+    crossing_known: bool = spec(Bool(), default=False)
+    crossing_y: float = spec(Num(-WORLD_BOUND, WORLD_BOUND), default=0.0)
+    crossing_var: float = spec(Num(0.0, VARIANCE_BOUND), default=0.0)
+    crossing_dt: float = spec(Num(0.0, MAX_SIM_T), default=0.0)
 
     def check_together(self) -> None:
         k = len(self.pred_t)
@@ -385,7 +392,9 @@ class InteroBelief(Message):
     """Level 4's belief at sim time t: the coarse game and the paddle target it chose.
 
     ``q_ball`` is q(s) over the coarse ball states (flat (ix ny + iy) nh + ih, shape given
-    by ``grid`` = (nx, ny, nh)); ``q_paddle`` q(p) over the paddle bins; ``q_target`` the
+    by ``grid`` = (nx, ny, nh)); ``q_crossing`` q(c) over the bins of where the ball will
+    cross the paddle line (as many as the paddle bins, edges midway between their centres);
+    ``q_paddle`` q(p) over the paddle bins; ``q_target`` the
     probability of each target bin (the policy posterior's action marginal), ``y_star`` its
     Bayesian model average sum_u q(u) y_u (m) and ``y_star_var`` its variance (m^2: the
     spread of q(u) over the bins plus a bin's own w^2 / 12), level 3's prior on its
@@ -397,6 +406,7 @@ class InteroBelief(Message):
     SCHEMA: ClassVar[str] = "intero.belief"
     grid: np.ndarray = spec(Array("<i4", (3,)))
     q_ball: np.ndarray = spec(Array("f4", (None,), max_elements=MAX_INTERO_STATES, bound=1.0))
+    q_crossing: np.ndarray = spec(Array("f8", (None,), max_elements=MAX_TARGET_BINS, bound=1.0))
     q_paddle: np.ndarray = spec(Array("f8", (None,), max_elements=MAX_TARGET_BINS, bound=1.0))
     q_target: np.ndarray = spec(Array("f8", (None,), max_elements=MAX_TARGET_BINS, bound=1.0))
     y_star: float = spec(Num(-10.0, 10.0))
@@ -412,6 +422,8 @@ class InteroBelief(Message):
         k = len(self.q_target)
         if len(self.G) != k or len(self.q_pi) != k or len(self.q_paddle) != k:
             raise MessageError(f"{self.SCHEMA}: q_paddle, q_target, G and q_pi lengths differ")
+        if len(self.q_crossing) != k:
+            raise MessageError(f"{self.SCHEMA}: q_crossing and q_target lengths differ")
 
 
 @schema

@@ -85,9 +85,9 @@ def test_level_four_speaks_at_its_rate_and_level_three_follows_it(with_level_fou
 
 def test_with_hits_preferred_level_four_aims_where_the_ball_will_cross(with_level_four) -> None:
     """0.4-0.8 s before the ball arrives (time the paddle needs to cross half the field),
-    level 4's target lies nearer where the ball will cross than the ball's y does (what
-    tracking would steer by): on average by a third at least. It moves the paddle before
-    the ball arrives, to where it will be."""
+    level 4's target lies within 10 cm of where the ball will cross on average, and three
+    times nearer than the ball's y (what tracking would steer by). It moves the paddle
+    before the ball arrives, to where it will be."""
     rows, _ = with_level_four
     early = rows[(rows[:, 0] >= 0.4) & (rows[:, 0] <= 0.8)]
     assert len(early) >= 15
@@ -95,7 +95,7 @@ def test_with_hits_preferred_level_four_aims_where_the_ball_will_cross(with_leve
     crossing = np.clip(early[:, 2], -travel, travel)
     planned = np.abs(early[:, 1] - crossing).mean()
     tracked = np.abs(np.clip(early[:, 3], -travel, travel) - crossing).mean()
-    assert planned < 0.67 * tracked
+    assert planned < 0.1 and planned < tracked / 3
 
 
 def test_learning_from_flat_counts_converges_to_the_frequencies_of_recorded_play() -> None:
@@ -139,7 +139,8 @@ def test_learning_from_flat_counts_converges_to_the_frequencies_of_recorded_play
         counts = m.Counts.initial(bins, cfg.physics, cfg.intero)
         eye = np.eye(n)
         for a, b in pairs[:upto]:
-            counts.learn(np.eye(3)[m.NOTHING], eye[a], np.eye(bins.n_paddle)[0], eye[b], 1.0)
+            one = np.eye(bins.n_paddle)[0]
+            counts.learn(np.eye(3)[m.NOTHING], eye[a], one, one, eye[b], 1.0)
         B = counts.transitions().dense()
         freq = empirical[:, often] / visits[often]
         return float(0.5 * np.abs(B[:, often] - freq).sum(axis=0).max())

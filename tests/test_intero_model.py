@@ -125,57 +125,139 @@ def test_paddle_transitions_move_by_the_speed_limit_and_never_past_the_target(cf
 
 
 def test_hit_mapping_from_the_rules(cfg) -> None:
-    """Hits and misses only where a ball in the first x-bin heads to the player; a paddle
-    bin centred on the ball's y-bin covers it (hit over miss), a far one does not."""
+    """Hits and misses only where a ball arrives (the first x-bin, heading to the player);
+    a paddle bin on the crossing's bin covers it (hit over miss), a far one does not, and
+    the mapping depends on the crossing and the paddle only through their offset."""
     bins = m.Bins.of(cfg.physics, cfg.intero)
     A = m.hit_likelihood(bins)
+    assert A.shape == (3, 2, bins.n_offsets)
     assert np.allclose(A.sum(axis=0), 1.0)
-    ix, iy, ih = bins.unravel(np.arange(bins.n_states))
-    toward = np.cos(bins.heading_angles()[ih]) < 0
-    elsewhere = ~((ix == 0) & toward)
-    assert A[m.NOTHING, elsewhere].min() > 1 - 3 * m.OUTCOME_FLOOR
-    s = int(bins.state_of(bins.x_edges[0] + 0.05, 0.1, -1.6, 0.3))
-    _, iy, _ = bins.unravel(s)
-    yc = 0.5 * (bins.y_edges[iy] + bins.y_edges[iy + 1])
-    near = int(np.argmin(np.abs(bins.paddle_y - yc)))
-    far = int(np.argmax(np.abs(bins.paddle_y - yc)))
-    assert A[m.HIT, s, near] > A[m.MISS, s, near] and A[m.MISS, s, far] > 10 * A[m.HIT, s, far]
+    assert A[m.NOTHING, 0].min() > 1 - 3 * m.OUTCOME_FLOOR  # not arriving: nothing happens
+    centre = bins.n_paddle - 1  # offset 0
+    assert A[m.HIT, 1, centre] > 10 * A[m.MISS, 1, centre]
+    assert A[m.MISS, 1, 0] > 10 * A[m.HIT, 1, 0] and A[m.MISS, 1, -1] > 10 * A[m.HIT, 1, -1]
+    # Symmetric: a crossing a bin above the paddle is hit as often as one a bin below.
+    assert np.allclose(A[:, 1], A[:, 1, ::-1])
 
 
-def test_the_hit_mapping_is_tied_across_the_sectors_of_a_cell(cfg) -> None:
-    """States that differ only in their heading's sector (same x- and y-bin, same sign of
-    vx) share one Dirichlet: they see the same A, the rules' mean over them; a contact
-    learned from one state teaches its whole cell and nothing else."""
+def test_the_hit_mapping_is_tied_by_the_offset_of_crossing_and_paddle(cfg) -> None:
+    """Every (s, c, p) with the same arrival and offset c - p shares one Dirichlet: a
+    contact learned at one crossing and paddle bin teaches every pair at that offset (the
+    paddle's face hits alike wherever along the line it stands), and nothing else."""
     bins = m.Bins.of(cfg.physics, cfg.intero)
     counts = m.Counts.initial(bins, cfg.physics, cfg.intero)
-    A, rules = counts.hit_mapping(), m.hit_likelihood(bins)
-    cells = bins.hit_cell(np.arange(bins.n_states))
-    assert cells.max() + 1 == bins.n_hit_cells == 2 * bins.nx * bins.ny
+    cells = bins.hit_cells()
+    assert cells.max() + 1 == bins.n_hit_cells == 2 * (2 * bins.n_paddle - 1)
     s = int(bins.state_of(bins.x_edges[0] + 0.05, 0.1, -1.6, 0.3))
-    mates = np.flatnonzero(cells == cells[s])
-    assert len(mates) == bins.headings // 2
-    assert np.allclose(A[:, mates], A[:, [s]])
-    assert np.allclose(A[:, s], rules[:, mates].mean(axis=1))
+    assert bins.arrives(s)
+    assert cells[s, 5, 3] == cells[s, 4, 2] == cells[s, 2, 0] != cells[s, 3, 3]
     before = counts.a.copy()
-    counts.learn(np.eye(3)[m.MISS], np.eye(bins.n_states)[s], np.eye(bins.n_paddle)[2], None, 1)
+    one = np.eye(bins.n_paddle)
+    counts.learn(np.eye(3)[m.MISS], np.eye(bins.n_states)[s], one[5], one[3], None, 1)
     changed = np.argwhere(counts.a != before)
-    assert changed.tolist() == [[m.MISS, cells[s], 2]]
+    assert changed.tolist() == [[m.MISS, cells[s, 5, 3]]]
+    A = counts.hit_mapping(2)  # over the arrival clock: (3, 2 (H + 1), nc, np)
+    assert A.shape == (3, 6, bins.n_crossing, bins.n_paddle)
+    assert np.allclose(A[:, 1, 4, 2], A[:, 1, 7, 5]) and np.allclose(A[:, 3], A[:, 1])
 
 
-def plan_for(cfg, ball: np.ndarray) -> tuple[m.Bins, np.ndarray]:
-    """q(target) for a sharp ball belief, the paddle at the centre, the rules' counts."""
+def test_the_arrival_clock_has_the_ball_states_marginals(cfg) -> None:
+    """The arrival clock's chain (model.arrival_clock) gives at every step the probability
+    that the ball arrives which the coarse ball chain B_s^tau q(s) gives, and planning over
+    it gives the same G as planning over the ball's states themselves."""
+    bins = small_bins(cfg, x_bins=4, y_bins=3, headings=8, paddle_bins=4, horizon=3)
+    counts = m.Counts.initial(bins, cfg.physics, dataclasses.replace(cfg.intero, horizon=3))
+    B_s = counts.transitions()
+    q = m.discretise(bins, np.array([-0.3, 0.2, -1.5, 0.4]), np.eye(4) * 0.01)
+    H = 3
+    Bz, z = m.arrival_clock(bins, q, B_s, H), m.arrival_start(bins, q, H)
+    arrive = bins.arrives(np.arange(bins.n_states))
+    qs = q.copy()
+    for tau in range(H + 1):
+        assert z.reshape(H + 1, 2).sum(axis=1) @ np.arange(H + 1) == pytest.approx(tau)
+        assert z[2 * tau + 1] == pytest.approx(qs[arrive].sum())
+        z, qs = Bz[:, :, 0] @ z, B_s @ qs
+    q_c = m.discretise_crossing(bins, True, 0.1, 0.01)
+    q_p = m.discretise_paddle(bins, 0.0, 1e-4)
+    C = [m.preferences(cfg.intero.hit_nats, cfg.intero.miss_nats)]
+    policies = m.hold_policies(bins.n_paddle, H)
+    B_c, B_p = m.crossing_transitions(bins), m.paddle_transitions(bins, cfg.physics.paddle_speed)
+    G_clock = dm.expected_free_energy(
+        [counts.hit_mapping(H)],
+        [Bz, B_c, B_p],
+        C,
+        [m.arrival_start(bins, q, H), q_c, q_p],
+        policies,
+        A_factor_list=[[0, 1, 2]],
+    )
+    A_states = (counts.a / counts.a.sum(axis=0))[:, counts.cells]
+    G_states = dm.expected_free_energy(
+        [A_states],
+        [B_s.dense()[:, :, None], B_c, B_p],
+        C,
+        [q, q_c, q_p],
+        policies,
+        A_factor_list=[[0, 1, 2]],
+    )
+    assert np.allclose(G_clock, G_states, rtol=1e-10, atol=1e-10)
+
+
+def test_the_crossing_is_read_from_level_threes_prediction_by_bmr(cfg) -> None:
+    """o_crossing: level 3's N(y_c, var) reduced against each crossing bin equals the
+    brute-force integral of N(y; y_c, var) r_c(y) / p(y) over y, bin by bin; unknown: flat."""
     bins = m.Bins.of(cfg.physics, cfg.intero)
+    y_c, var = 0.33, 0.05**2
+    q = m.discretise_crossing(bins, True, y_c, var)
+    edges = bins.crossing_edges
+    centres, widths = 0.5 * (edges[:-1] + edges[1:]), np.diff(edges)
+    y = np.linspace(-3.0, 3.0, 600_001)
+
+    def normal(x, mu, v):
+        return np.exp(-0.5 * (x - mu) ** 2 / v) / math.sqrt(2 * math.pi * v)
+
+    ratio = normal(y, y_c, var) / normal(y, 0.0, m.PADDLE_PRIOR_SD**2)
+    evidence = np.array(
+        [
+            np.trapezoid(ratio * normal(y, c, w**2 / 12), y)
+            for c, w in zip(centres, widths, strict=True)
+        ]
+    )
+    assert np.allclose(q, evidence / evidence.sum(), atol=1e-9)
+    assert int(np.argmax(q)) == int(np.searchsorted(edges, y_c) - 1)
+    assert np.allclose(m.discretise_crossing(bins, False, 0.0, 0.0), 1.0 / bins.n_crossing)
+
+
+def test_the_crossing_holds_through_a_flight(cfg) -> None:
+    """B_c keeps the crossing bin but for the chance eps = v dt / L of meeting a paddle
+    line within the step."""
+    bins = m.Bins.of(cfg.physics, cfg.intero)
+    B = m.crossing_transitions(bins)[:, :, 0]
+    eps = bins.speed * bins.dt / bins.line_gap
+    assert np.allclose(B.sum(axis=0), 1.0)
+    assert B[3, 3] == pytest.approx(1 - eps + eps / bins.n_crossing)
+
+
+def plan_for(cfg, ball: np.ndarray, crossing: float) -> tuple[m.Bins, np.ndarray]:
+    """q(target) for a sharp ball belief and its crossing known to 2 cm, the paddle at the
+    centre, the rules' counts."""
+    bins = m.Bins.of(cfg.physics, cfg.intero)
+    H = cfg.intero.horizon
     counts = m.Counts.initial(bins, cfg.physics, cfg.intero)
     q_ball = m.discretise(bins, ball, np.eye(4) * 1e-4)
+    q_c = m.discretise_crossing(bins, True, crossing, 0.02**2)
     q_paddle = m.discretise_paddle(bins, 0.0, 1e-6)
-    B = [[counts.transitions()], m.paddle_transitions(bins, cfg.physics.paddle_speed)]
+    B = [
+        m.arrival_clock(bins, q_ball, counts.transitions(), H),
+        m.crossing_transitions(bins),
+        m.paddle_transitions(bins, cfg.physics.paddle_speed),
+    ]
     G = dm.expected_free_energy(
-        [counts.hit_mapping()],
+        [counts.hit_mapping(H)],
         B,
         [m.preferences(cfg.intero.hit_nats, cfg.intero.miss_nats)],
-        [q_ball, q_paddle],
-        m.hold_policies(bins.n_paddle, cfg.intero.horizon),
-        A_factor_list=[[0, 1]],
+        [m.arrival_start(bins, q_ball, H), q_c, q_paddle],
+        m.hold_policies(bins.n_paddle, H),
+        A_factor_list=[[0, 1, 2]],
     )
     return bins, dm.policy_posterior(G, cfg.intero.gamma)
 
@@ -184,30 +266,28 @@ def plan_for(cfg, ball: np.ndarray) -> tuple[m.Bins, np.ndarray]:
     ("angle_deg", "x0"),
     [(-50.0, 0.2), (-20.0, 0.2), (10.0, 0.2), (35.0, 0.2), (-58.0, -0.6)],
 )
-def test_with_known_transitions_the_planner_picks_where_the_ball_will_cross(
-    cfg, angle_deg: float, x0: float
-) -> None:
-    """A ball at (x0, 0) heading to the player at speed 1.7: the target bin of most weight
-    is the one nearest the crossing y (walls folded), or its neighbour when the crossing
-    lies near the edge of two bins. (Steep balls are asked from nearer: a coarse chain
-    forgets where in its bin the ball was at every step, and two wall bounces from afar
-    blur its crossing over most of the line.)"""
+def test_the_planner_commits_to_the_bin_of_the_crossing(cfg, angle_deg: float, x0: float) -> None:
+    """A ball at (x0, 0) heading to the player at speed 1.7, its crossing known: the target
+    bin of most weight covers the crossing (walls folded), and y* = sum_u q(u) y_u lies
+    within a bin's spacing of it (clipped to the travel)."""
     v = 1.7 * np.array([-math.cos(math.radians(angle_deg)), math.sin(math.radians(angle_deg))])
-    bins, q_target = plan_for(cfg, np.array([x0, 0.0, *v]))
+    bins = m.Bins.of(cfg.physics, cfg.intero)
     line = bins.x_edges[0]
-    crossing = world.fold(v[1] * (line - x0) / v[0])
+    crossing = float(world.fold(v[1] * (line - x0) / v[0]))
+    bins, q_target = plan_for(cfg, np.array([x0, 0.0, *v]), crossing)
+    reach = world.PADDLE_HALF_LENGTH + world.BALL_RADIUS
     best = int(np.argmax(q_target))
-    nearest = int(np.argmin(np.abs(bins.paddle_y - np.clip(crossing, -0.6, 0.6))))
-    assert abs(best - nearest) <= 1
+    assert abs(bins.paddle_y[best] - crossing) < reach
     y_star = float(q_target @ bins.paddle_y)
-    assert abs(y_star - crossing) < abs(crossing) or abs(crossing) < 0.15
+    travel = np.clip(crossing, -world.PADDLE_HALF_Y, world.PADDLE_HALF_Y)
+    assert abs(y_star - travel) < bins.paddle_width
 
 
 def test_counts_save_and_load_and_refuse_a_foreign_grid(cfg, tmp_path) -> None:
     bins = m.Bins.of(cfg.physics, cfg.intero)
     counts = m.Counts.initial(bins, cfg.physics, cfg.intero)
     uniform = np.full(bins.n_states, 1 / bins.n_states)
-    counts.learn(np.eye(3)[m.HIT], uniform, np.eye(8)[2], None, 1)
+    counts.learn(np.eye(3)[m.HIT], uniform, np.eye(8)[4], np.eye(8)[2], None, 1)
     path = tmp_path / "counts.npz"
     counts.save(str(path))
     back = m.Counts.load(str(path), bins)
@@ -227,4 +307,4 @@ def test_naive_counts_are_flat(cfg) -> None:
     bins = m.Bins.of(cfg.physics, naive)
     counts = m.Counts.initial(bins, cfg.physics, naive)
     assert np.allclose(counts.transitions().dense(), 1.0 / bins.n_states)
-    assert np.allclose(counts.hit_mapping(), 1.0 / 3)
+    assert np.allclose(counts.hit_mapping(cfg.intero.horizon), 1.0 / 3)

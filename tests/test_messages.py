@@ -28,6 +28,10 @@ def proprio_belief(k: int = 3) -> m.ProprioBelief:
         pred_t=2.5 + 0.04 * np.arange(1, k + 1),
         pred_mean=np.zeros((k, 2)),
         pred_cov=np.tile(np.eye(2) * 1e-3, (k, 1, 1)),
+        crossing_known=True,
+        crossing_y=-0.2,
+        crossing_var=4e-4,
+        crossing_dt=0.6,
     )
 
 
@@ -90,6 +94,7 @@ def sample_messages() -> list[m.Message]:
             t=4.0,
             grid=np.array([2, 2, 4], dtype="<i4"),
             q_ball=np.full(16, 1 / 16, np.float32),
+            q_crossing=np.array([0.05, 0.15, 0.8]),
             q_paddle=np.array([0.7, 0.2, 0.1]),
             q_target=np.array([0.1, 0.3, 0.6]),
             y_star=0.25,

@@ -21,6 +21,8 @@ from services.proprio.ball import (
     Rules,
     box_moments,
     corner_probability,
+    crossing,
+    crossing_horizon,
     end_share,
     moment_match_miss,
     propagate,
@@ -89,6 +91,63 @@ def monte_carlo(mean, cov, tau, n=200_000, seed=0):
     x = s[:, 0] + tau * s[:, 2]
     y = world.fold(s[:, 1] + tau * s[:, 3])
     return np.array([x.mean(), y.mean()]), np.cov(np.stack([x, y]))
+
+
+def monte_carlo_crossing(mean, cov, line, opponent_line=None, e=1.0, n=200_000, seed=0):
+    """Draw the ball state and fly it to x = line (via the opponent's line x = opponent_line,
+    vx turned to -e vx there, when it heads away), folding y between the walls: the
+    crossing's y mean and variance."""
+    rng = np.random.default_rng(seed)
+    x, y, vx, vy = rng.multivariate_normal(mean, cov, n).T
+    tau = np.zeros(n)
+    if opponent_line is not None:
+        tau = (opponent_line - x) / vx
+        x, vx = np.full(n, opponent_line), -e * vx
+    tau = tau + (line - x) / vx
+    y_c = world.fold(y + tau * vy)
+    return y_c.mean(), y_c.var()
+
+
+@pytest.mark.parametrize(
+    ("mean", "away"),
+    [
+        ([0.3, 0.1, -1.6, 0.5], False),  # straight to the line
+        ([0.0, -0.2, -1.4, -1.6], False),  # a bounce off the bottom wall on the way
+        ([0.9, -0.1, 1.5, 0.3], True),  # away: the opponent returns it
+    ],
+)
+def test_the_crossing_is_where_sampled_balls_cross_the_paddle_line(cfg: Config, mean, away) -> None:
+    """crossing(): against 200,000 balls drawn from the belief and flown to the player's line
+    (walls folded; via the opponent's return when heading away, e = RESTITUTION, no noise
+    added; crossings away from a wall, where a fold would squeeze the spread a Gaussian
+    mirrored at its mean keeps): its y within 1 cm, its variance within 10 %; the time to
+    it is the mean flight's."""
+    rules = Rules.of(cfg.physics)
+    mean = np.array(mean)
+    cov = np.diag([1e-4, 1e-4, 4e-4, 4e-4])
+    c = crossing(mean, cov, 0.0, rules, 0.0, crossing_horizon(cfg.physics))
+    want_y, want_var = monte_carlo_crossing(
+        mean, cov, rules.player_line, rules.opponent_line if away else None, RESTITUTION
+    )
+    assert abs(c.y - want_y) < 0.01
+    assert c.var == pytest.approx(want_var, rel=0.1)
+    x, vx = mean[0], mean[2]
+    flight = (rules.player_line - x) / vx
+    if away:
+        flight = (rules.opponent_line - x) / vx + (rules.opponent_line - rules.player_line) / (
+            RESTITUTION * vx
+        )
+    assert c.dt == pytest.approx(flight, rel=1e-9)
+
+
+def test_no_crossing_is_predicted_for_a_ball_at_rest_or_crawling(cfg: Config) -> None:
+    """A resting ball, and one crawling along a face (vx = 0), meets no paddle line."""
+    e = embedding(cfg)
+    e.rest_at_centre(0.0)
+    assert e.crossing() is None
+    crawl = flying(cfg, [-1.2, 0.0, 0.0, 1.0])
+    assert crawl.crossing() is None
+    assert flying(cfg, [0.2, 0.0, -1.5, 0.0]).crossing().y == pytest.approx(0.0, abs=1e-12)
 
 
 @pytest.mark.parametrize(

@@ -3,12 +3,13 @@
 Every 1 / rate_hz of sim time (one step of the model in :mod:`.model`):
 
 1. the step's outcomes: level 3's newest belief as soft outcomes over the coarse ball
-   states and the paddle bins (Bayesian model reduction), and the interoceptive outcome
+   states, the crossing bins (its predicted crossing of the paddle line) and the paddle
+   bins (Bayesian model reduction), and the interoceptive outcome
    from the world's events since the last step (a player's hit: hit; a point to the
    opponent: miss; else nothing);
-2. state inference (exact: A = I for both), the prior being last step's posterior
-   carried by B (flat for the ball at a new rally: the serve puts it back at the centre,
-   which no transition foresees);
+2. state inference (exact: A = I for each), the prior being last step's posterior
+   carried by B (flat for the ball and its crossing at a new rally: the serve puts it back
+   at the centre, which no transition foresees);
 3. learning: the Dirichlet counts take the step just past, from its start's states (the
    hit mapping always: its outcome is what happened during the step; the ball's
    transition when the step continued a rally);
@@ -16,8 +17,10 @@ Every 1 / rate_hz of sim time (one step of the model in :mod:`.model`):
    interoceptive outcome, minus the hit mapping's novelty when on), q(pi) = softmax(ln E -
    gamma G) with the habit E leaning to the last step's q(pi) (uniform by default), and
    y* = sum_u q(u) y_u, the Bayesian model average of the target bins, with its variance;
-5. publishes ``intero/belief``: level 3 fuses y* with its own tracking by precision while
-   it is fresh, so a level 4 sure of its bin steers and an undecided one does not.
+5. publishes ``intero/belief``: level 3 fuses y* with its own prediction of the crossing
+   by precision while it is fresh (the empirical prior of a continuous cause set by a
+   discrete decision), so a level 4 sure of its bin steers and an undecided one leaves it
+   to level 3's prediction.
 
 The counts start from intero.load_counts when set and are written to intero.save_counts
 when the run ends (:meth:`InteroCore.close`).
@@ -79,11 +82,13 @@ class InteroCore:
         }
         self.counts = counts if counts is not None else initial_counts(cfg, self.bins)
         self.B_paddle = m.paddle_transitions(self.bins, cfg.physics.paddle_speed)
+        self.B_crossing = m.crossing_transitions(self.bins)
         self.C = m.preferences(i.hit_nats, i.miss_nats)
         self.policies = dm.Policies(m.hold_policies(self.bins.n_paddle, i.horizon))
         npad = self.bins.n_paddle
         self.q_ball: Array | None = None  # last step's posterior (None: no step yet)
         self.q_paddle = np.full(npad, 1.0 / npad)
+        self.q_crossing = np.full(self.bins.n_crossing, 1.0 / self.bins.n_crossing)
         self.q_target = np.full(npad, 1.0 / npad)
         self.proprio: ProprioBelief | None = None
         self.belief_t = -math.inf  # sim time of the level 3 belief the last step used
@@ -108,18 +113,20 @@ class InteroCore:
         self.hits += o == m.HIT
         self.misses += o == m.MISS
         B_ball = self.counts.transitions()
-        q_ball, q_paddle, F = self._infer(p, boundary, B_ball)
+        q_ball, q_crossing, q_paddle, F = self._infer(p, boundary, B_ball)
         if self.cfg.learn and self.q_ball is not None:
             self.counts.learn(
                 np.eye(3)[o],
                 self.q_ball,
+                self.q_crossing,
                 self.q_paddle,
                 q_ball_after=None if boundary else q_ball,
                 lr=self.cfg.learning_rate,
             )
             B_ball = self.counts.transitions()
-        G, q_pi = self._plan(q_ball, q_paddle, B_ball)
-        self.q_ball, self.q_paddle, self.q_target = q_ball, q_paddle, q_pi
+        G, q_pi = self._plan(q_ball, q_crossing, q_paddle, B_ball)
+        self.q_ball, self.q_crossing, self.q_paddle = q_ball, q_crossing, q_paddle
+        self.q_target = q_pi
         self.steps += 1
         y = self.bins.paddle_y
         y_star = float(q_pi @ y)
@@ -128,6 +135,7 @@ class InteroCore:
             t=p.t,
             grid=np.array([self.bins.nx, self.bins.ny, self.bins.headings], dtype="<i4"),
             q_ball=q_ball.astype(np.float32),
+            q_crossing=q_crossing,
             q_paddle=q_paddle,
             q_target=q_pi,
             y_star=y_star,
@@ -141,30 +149,37 @@ class InteroCore:
 
     def _infer(
         self, p: ProprioBelief, boundary: bool, B_ball: m.Transitions
-    ) -> tuple[Array, Array, float]:
-        """(q(s), q(p), F) from the step's exact outcomes under the prior B q(previous).
+    ) -> tuple[Array, Array, Array, float]:
+        """(q(s), q(c), q(p), F) from the step's exact outcomes under the prior B
+        q(previous).
 
-        q(s) ∝ D_s(s) O_ball(s) and q(p) ∝ D_p(p) O_paddle(p) (a soft outcome O under A = I
-        is its own likelihood, SPM's ln(O . A)); F = -ln of the two normalisers (the
-        evidence). The interoceptive outcome of this tick is not among them: it tells of
-        the step just past (the ball met the paddle line during it), so it is learned
-        against the previous step's states (:meth:`.model.Counts.learn`), as the hit
-        mapping predicts it in planning: from the states at a step's start.
+        q(f) ∝ D_f O_f per factor f (a soft outcome O under A = I is its own likelihood,
+        SPM's ln(O . A)); F = -ln of the normalisers (the evidence). The interoceptive
+        outcome of this tick is not among them: it tells of the step just past (the ball met
+        the paddle line during it), so it is learned against the previous step's states
+        (:meth:`.model.Counts.learn`), as the hit mapping predicts it in planning: from the
+        states at a step's start.
         """
         bins = self.bins
         o_ball = m.discretise(bins, p.mean[:4], p.cov[:4, :4])
+        o_crossing = m.discretise_crossing(bins, p.crossing_known, p.crossing_y, p.crossing_var)
         py = ProprioBelief.PADDLE_Y
         o_paddle = m.discretise_paddle(bins, float(p.mean[py]), float(p.cov[py, py]))
-        n = bins.n_states
+        n, nc = bins.n_states, bins.n_crossing
         if self.q_ball is None or boundary:
-            prior_ball = np.full(n, 1.0 / n)
+            prior_ball, prior_crossing = np.full(n, 1.0 / n), np.full(nc, 1.0 / nc)
         else:
             prior_ball = B_ball @ self.q_ball
+            prior_crossing = self.B_crossing[:, :, 0] @ self.q_crossing
         # The paddle went toward the targets as weighted last step.
         prior_paddle = np.einsum("ijk,j,k->i", self.B_paddle, self.q_paddle, self.q_target)
         F = 0.0
         posteriors = []
-        for prior, outcome in ((prior_ball, o_ball), (prior_paddle, o_paddle)):
+        for prior, outcome in (
+            (prior_ball, o_ball),
+            (prior_crossing, o_crossing),
+            (prior_paddle, o_paddle),
+        ):
             joint = prior * outcome
             total = float(joint.sum())
             if not total > 0 or not math.isfinite(total):
@@ -174,19 +189,24 @@ class InteroCore:
                 continue
             posteriors.append(joint / total)
             F -= math.log(total)
-        return posteriors[0], posteriors[1], F
+        return posteriors[0], posteriors[1], posteriors[2], F
 
-    def _plan(self, q_ball: Array, q_paddle: Array, B_ball: m.Transitions) -> tuple[Array, Array]:
-        """G per hold-target policy and q(pi) = softmax(-gamma G)."""
-        B = [[B_ball], self.B_paddle]
+    def _plan(
+        self, q_ball: Array, q_crossing: Array, q_paddle: Array, B_ball: m.Transitions
+    ) -> tuple[Array, Array]:
+        """G per hold-target policy and q(pi) = softmax(ln E - gamma G), over the ball's
+        arrival clock (:func:`.model.arrival_clock`: the same G as over its coarse states),
+        the crossing bin and the paddle bin."""
+        H = self.cfg.horizon
+        B = [m.arrival_clock(self.bins, q_ball, B_ball, H), self.B_crossing, self.B_paddle]
         G = dm.expected_free_energy(
-            [self.counts.hit_mapping()],
+            [self.counts.hit_mapping(H)],
             B,
             [self.C],
-            [q_ball, q_paddle],
+            [m.arrival_start(self.bins, q_ball, H), q_crossing, q_paddle],
             self.policies,
-            A_factor_list=[[0, 1]],
-            a=[self.counts.state_counts()] if self.cfg.novelty else None,
+            A_factor_list=[[0, 1, 2]],
+            a=[self.counts.state_counts(H)] if self.cfg.novelty else None,
         )
         return G, dm.policy_posterior(G, self.cfg.gamma, self._habit())
 

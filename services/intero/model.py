@@ -8,7 +8,15 @@ Hidden factors, one step lasting dt = 1 / rate_hz:
   (k + 1/2) 2 pi / nh from +x, so no sector straddles vx = 0). Not controlled. Its
   transitions B_s = E[Dir(b)] are learned: the counts b start from the game's rules (a
   ballistic ball reflected by the walls and returned at both paddle lines, sampled over
-  each state; :func:`rules_transitions`) or flat (naive), and play adds to them;
+  each state; :func:`rules_transitions`) or flat (naive), and play adds to them. It tells
+  *when* the ball meets the player's line;
+- c, the crossing bin: where the ball will next cross the player's line (nc = np bins, the
+  paddle bins' centres with edges midway between them and the outer ones at the ball's
+  band, |y| <= h). Not controlled. Between paddle lines a ballistic ball's crossing is a
+  constant of its flight (walls fold it, they do not move it); it changes where a paddle
+  meets the ball. So B_c = (1 - eps) I + eps / nc, eps = min(1, v dt / L) the chance that a
+  ball at the serves' mean speed v meets one of the paddle lines, L apart, within a step
+  (:func:`crossing_transitions`). It tells *where*;
 - p, the paddle's bin (np bins across its travel), controlled: under action u (the target
   bin) the paddle moves toward u by its speed limit, paddle_speed dt, at most
   (:func:`paddle_transitions`; the body is known, not learned).
@@ -18,22 +26,27 @@ Outcomes:
 - o_ball, the coarse ball state, A = I: level 3's Gaussian belief over (bx, by, bvx, bvy)
   becomes a soft outcome by Bayesian model reduction against each state's reduced prior
   (:func:`discretise`);
+- o_crossing, the crossing bin, A = I: level 3's prediction of the crossing N(y_c, var_c)
+  (walls folded, its uncertainty carried) by model reduction against each bin
+  (:func:`discretise_crossing`); flat when level 3 predicts none;
 - o_paddle, the paddle's bin, A = I, from level 3's paddle belief likewise;
-- o_intero in {nothing, hit, miss} (from the world's events), A[o, s, p] = E[Dir(a)] with
-  one Dirichlet per hit cell c(s) = (ix, iy, whether the ball comes toward the player) and
-  paddle bin: states that differ only in the sector of their heading share it (parameter
-  tying: what a paddle in bin p does to a ball arriving in y-bin iy hardly depends on the
-  angle it arrives at, and 2 nx ny cells are learned from a few hundred contacts, nx ny
-  nh of them would not be). The rules' prior: a ball in the first x-bin heading to the
-  player meets the paddle line within the step with probability |vx| dt / wx (averaged
-  over the cell's sectors), and is hit when the paddle in bin p covers it (the fraction of
-  the ball's y-bin within reach of the bin's centre).
+- o_intero in {nothing, hit, miss} (from the world's events), A[o, s, c, p] = E[Dir(a)]
+  with one Dirichlet per tied cell k = (arrives(s), c - p): whether a ball in s meets the
+  player's line soon (ix = 0, heading to the player) and the offset of the paddle's bin
+  from the crossing's. The tie is the game's symmetry: a paddle face hits what comes within
+  its reach of its centre wherever along the line it stands, so what matters is where the
+  ball crosses relative to the paddle, not where either is (2 (2 np - 1) cells, learned
+  from a few dozen contacts; nx ny nh nc np would need thousands). The rules' prior: a ball
+  arriving meets the line within the step with probability |vx| dt / wx (averaged over the
+  arriving states), and is hit when the paddle in bin p covers it (the fraction of the
+  crossing bin within reach of the paddle bin's centre, averaged over the bins of each
+  offset).
 
 Preferences C over o_intero: ln C(hit) = hit_nats, ln C(miss) = -miss_nats (normalised).
-Policies hold one target bin for the horizon (np of them, not np ** horizon). o_ball and
-o_paddle are exact and carry no preference: their information gain is the entropy of
-states no policy is chosen to learn about (under A = I it would reward a paddle whose bin
-is unpredictable), so G is taken over o_intero alone.
+Policies hold one target bin for the horizon (np of them, not np ** horizon). o_ball,
+o_crossing and o_paddle are exact and carry no preference: their information gain is the
+entropy of states no policy is chosen to learn about (under A = I it would reward a paddle
+whose bin is unpredictable), so G is taken over o_intero alone.
 """
 
 from __future__ import annotations
@@ -49,7 +62,7 @@ from scipy import sparse
 
 from shared import world
 from shared.aif import discrete as dm
-from shared.aif.link import posterior_over_states
+from shared.aif.link import bmr_log_evidence, posterior_over_states, softmax
 from shared.config import InteroConfig, PhysicsConfig
 
 Array = np.ndarray
@@ -76,6 +89,7 @@ class Bins:
     speed: float
     paddle_y: Array
     dt: float
+    line_gap: float  # L: the distance between the two paddle lines (m)
 
     @classmethod
     def of(cls, physics: PhysicsConfig, intero: InteroConfig) -> Bins:
@@ -91,6 +105,7 @@ class Bins:
             # only from there (half a bin inside, the paddle would miss it by millimetres).
             paddle_y=np.linspace(-travel, travel, intero.paddle_bins),
             dt=1.0 / intero.rate_hz,
+            line_gap=x_hi - x_lo,
         )
 
     @property
@@ -114,15 +129,43 @@ class Bins:
         return float(self.paddle_y[1] - self.paddle_y[0]) if self.n_paddle > 1 else 1.0
 
     @property
-    def n_hit_cells(self) -> int:
-        return self.nx * self.ny * 2
+    def n_crossing(self) -> int:
+        return self.n_paddle
 
-    def hit_cell(self, s: Array) -> Array:
-        """c(s) = 2 (ix ny + iy) + [vx < 0]: the cell of the tied hit mapping holding each
-        state (the sector's centre decides the sign of vx; none straddles vx = 0)."""
-        ix, iy, ih = self.unravel(s)
-        toward = np.cos(self.heading_angles()[ih]) < 0
-        return 2 * (np.asarray(ix) * self.ny + np.asarray(iy)) + toward
+    @property
+    def crossing_edges(self) -> Array:
+        """Edges of the crossing bins: midway between the paddle bins' centres, the outer
+        ones at the ball's band |y| <= h (a crossing beyond the travel is met from its stop)."""
+        mid = 0.5 * (self.paddle_y[:-1] + self.paddle_y[1:])
+        h = float(self.y_edges[-1])
+        return np.concatenate([[-h], mid, [h]])
+
+    @property
+    def n_offsets(self) -> int:
+        """Offsets c - p of a crossing bin from a paddle bin: -(np - 1) .. np - 1."""
+        return 2 * self.n_paddle - 1
+
+    @property
+    def n_hit_cells(self) -> int:
+        return 2 * self.n_offsets
+
+    def arrives(self, s: Array) -> Array:
+        """Whether a ball in state s meets the player's line soon: in the first x-bin,
+        heading to the player (the sector's centre decides the sign of vx; none straddles
+        vx = 0)."""
+        ix, _, ih = self.unravel(s)
+        return (np.asarray(ix) == 0) & (np.cos(self.heading_angles()[ih]) < 0)
+
+    def offsets(self) -> Array:
+        """(nc, np): c - p + np - 1, the tied offset index of each crossing and paddle bin."""
+        c, p = np.arange(self.n_crossing)[:, None], np.arange(self.n_paddle)[None, :]
+        return c - p + self.n_paddle - 1
+
+    def hit_cells(self) -> Array:
+        """(n, nc, np): the tied cell k = arrives(s) (2 np - 1) + offset(c, p) of each
+        state, crossing bin and paddle bin."""
+        arrive = self.arrives(np.arange(self.n_states)).astype(int)
+        return arrive[:, None, None] * self.n_offsets + self.offsets()[None, :, :]
 
     def heading_angles(self) -> Array:
         """Centre angle (rad) of each sector: (k + 1/2) 2 pi / nh."""
@@ -198,6 +241,34 @@ def discretise_paddle(bins: Bins, y: float, var: float) -> Array:
     return q
 
 
+def discretise_crossing(bins: Bins, known: bool, y: float, var: float) -> Array:
+    """o_crossing: level 3's predicted crossing N(y, var) by model reduction against each
+    crossing bin's N(centre, w_c^2 / 12) (as :func:`discretise`); flat when none is
+    known (``known`` false: no prediction says anything of it)."""
+    if not known:
+        return np.full(bins.n_crossing, 1.0 / bins.n_crossing)
+    edges = bins.crossing_edges
+    centres, widths = 0.5 * (edges[:-1] + edges[1:]), np.diff(edges)
+    qE, qC = np.array([y]), np.array([[max(var, 1e-12)]])
+    pE, pC = np.zeros(1), np.array([[PADDLE_PRIOR_SD**2]])
+    dF = np.array(
+        [
+            bmr_log_evidence(qE, qC, pE, pC, np.array([c]), np.array([[w**2 / 12]]))
+            for c, w in zip(centres, widths, strict=True)
+        ]
+    )
+    return softmax(dF)
+
+
+def crossing_transitions(bins: Bins) -> Array:
+    """B_c (nc, nc, 1) = (1 - eps) I + eps / nc with eps = min(1, v dt / L): see the module
+    docstring (the crossing holds through a flight; a paddle line, met every L / v s, makes
+    a new one)."""
+    n = bins.n_crossing
+    eps = min(1.0, bins.speed * bins.dt / bins.line_gap)
+    return ((1.0 - eps) * np.eye(n) + eps / n)[:, :, None]
+
+
 def rules_transitions(bins: Bins, physics: PhysicsConfig, samples: int, seed: int) -> Array:
     """B_s (n, n) from the game's rules, by sampling: per state, ``samples`` balls uniform
     over its bin and sector with a speed uniform over the serve's range fly dt, reflected
@@ -247,32 +318,29 @@ def paddle_transitions(bins: Bins, paddle_speed: float) -> Array:
 
 
 def hit_likelihood(bins: Bins) -> Array:
-    """The rules' p(o_intero | s, p) per state (3, n, np), before tying: see the module
-    docstring."""
-    n, npad = bins.n_states, bins.n_paddle
-    ix, iy, ih = bins.unravel(np.arange(n))
-    vx = bins.speed * np.cos(bins.heading_angles()[ih])
+    """The rules' p(o_intero | k) per tied cell k = (arrives, offset), (3, 2, 2 np - 1):
+    see the module docstring."""
+    n = bins.n_states
+    s = np.arange(n)
+    arrive = bins.arrives(s)
+    vx = bins.speed * np.cos(bins.heading_angles()[bins.unravel(s)[2]])
     wx = float(np.diff(bins.x_edges)[0])
-    meets = np.where((ix == 0) & (vx < 0), np.minimum(-vx * bins.dt / wx, 1.0), 0.0)
+    meets = float(np.mean(np.minimum(-vx[arrive] * bins.dt / wx, 1.0))) if arrive.any() else 0.0
     reach = world.PADDLE_HALF_LENGTH + world.BALL_RADIUS
-    y0, y1 = bins.y_edges[iy][:, None], bins.y_edges[iy + 1][:, None]
+    edges = bins.crossing_edges
+    y0, y1 = edges[:-1][:, None], edges[1:][:, None]
     lo, hi = bins.paddle_y[None, :] - reach, bins.paddle_y[None, :] + reach
-    covered = np.clip(np.minimum(y1, hi) - np.maximum(y0, lo), 0.0, None) / (y1 - y0)
-    A = np.empty((3, n, npad))
-    A[HIT] = meets[:, None] * covered
-    A[MISS] = meets[:, None] * (1.0 - covered)
-    A[NOTHING] = 1.0 - meets[:, None]
+    covered_cp = np.clip(np.minimum(y1, hi) - np.maximum(y0, lo), 0.0, None) / (y1 - y0)
+    offsets = bins.offsets().ravel()
+    covered = np.bincount(offsets, covered_cp.ravel(), bins.n_offsets) / np.bincount(
+        offsets, minlength=bins.n_offsets
+    )
+    A = np.empty((3, 2, bins.n_offsets))
+    A[HIT] = [np.zeros_like(covered), meets * covered]
+    A[MISS] = [np.zeros_like(covered), meets * (1.0 - covered)]
+    A[NOTHING] = 1.0 - A[HIT] - A[MISS]
     A = (1.0 - 3 * OUTCOME_FLOOR) * A + OUTCOME_FLOOR
     return A / A.sum(axis=0, keepdims=True)
-
-
-def tie(bins: Bins, per_state: Array) -> Array:
-    """(3, n, np) per state -> (3, cells, np): each hit cell's mean over its states."""
-    cells = bins.hit_cell(np.arange(bins.n_states))
-    total = np.zeros((per_state.shape[0], bins.n_hit_cells, per_state.shape[2]))
-    np.add.at(total, (slice(None), cells), per_state)
-    size = np.bincount(cells, minlength=bins.n_hit_cells)
-    return total / size[None, :, None]
 
 
 def preferences(hit_nats: float, miss_nats: float) -> Array:
@@ -280,11 +348,45 @@ def preferences(hit_nats: float, miss_nats: float) -> Array:
     return dm.normalise_C([np.array([0.0, hit_nats, -miss_nats])])[0]
 
 
+def arrival_clock(bins: Bins, q_ball: Array, B_ball: Transitions, horizon: int) -> Array:
+    """B_z (2 (H + 1), 2 (H + 1), 1): the ball's arrival unrolled on a clock, for planning.
+
+    The hit mapping sees a ball state s only through arrives(s) (its tied cells), and the
+    ball is not controlled: under every policy its marginal at step tau is B_s^tau q(s), so
+    the expected free energy of a mean-field rollout needs only q_tau(a) = sum_s
+    [arrives(s) = a] (B_s^tau q(s))(s). A chain z = (tau, a) whose transition moves the clock
+    on and draws a from q_{tau + 1}, B_z[(tau + 1, a'), (tau, a)] = q_{tau + 1}(a'), has
+    exactly those marginals from z_0 ~ q_0 (:func:`arrival_start`), so planning over (z, c,
+    p) gives the same G as over (s, c, p) at 2 (H + 1) states instead of nx ny nh. The last
+    clock state stays where it is."""
+    arrive = bins.arrives(np.arange(bins.n_states))
+    q, marg = np.asarray(q_ball, float), []
+    for _ in range(horizon + 1):
+        p = float(q[arrive].sum())
+        marg.append([1.0 - p, p])
+        q = B_ball @ q
+    marg = np.asarray(marg)
+    n = 2 * (horizon + 1)
+    B = np.zeros((n, n, 1))
+    for tau in range(horizon + 1):
+        nxt = min(tau + 1, horizon)
+        B[2 * nxt : 2 * nxt + 2, 2 * tau : 2 * tau + 2, 0] = marg[nxt][:, None]
+    return B
+
+
+def arrival_start(bins: Bins, q_ball: Array, horizon: int) -> Array:
+    """q(z_0): the clock at 0, a ~ q_0(a) (see :func:`arrival_clock`)."""
+    p = float(np.asarray(q_ball)[bins.arrives(np.arange(bins.n_states))].sum())
+    z = np.zeros(2 * (horizon + 1))
+    z[:2] = 1.0 - p, p
+    return z
+
+
 def hold_policies(n_paddle: int, horizon: int) -> Array:
-    """Policies (np, horizon, 2): policy u holds target bin u at every step; the ball
-    factor has one (null) action."""
-    policies = np.zeros((n_paddle, horizon, 2), dtype=np.int64)
-    policies[:, :, 1] = np.arange(n_paddle)[:, None]
+    """Policies (np, horizon, 3) over (ball, crossing, paddle): policy u holds target bin u
+    at every step; the ball and crossing factors have one (null) action."""
+    policies = np.zeros((n_paddle, horizon, 3), dtype=np.int64)
+    policies[:, :, 2] = np.arange(n_paddle)[:, None]
     return policies
 
 
@@ -330,28 +432,28 @@ def _support(q: Array) -> tuple[Array, Array]:
 
 @dataclass
 class Counts:
-    """The Dirichlet counts level 4 learns: a (3, cells, np) of the tied hit mapping (one
-    per hit cell and paddle bin: :meth:`Bins.hit_cell`); the ball's transitions as sparse
-    counts b (n, n; column s: where a ball in s went) with a flat pseudo-count on every
-    entry; and the grid they belong to (a saved file from another grid is refused)."""
+    """The Dirichlet counts level 4 learns: a (3, 2 (2 np - 1)) of the tied hit mapping (one
+    per cell k = (arrives, offset): :meth:`Bins.hit_cells`); the ball's transitions as
+    sparse counts b (n, n; column s: where a ball in s went) with a flat pseudo-count on
+    every entry; and the grid they belong to (a saved file from another grid is refused)."""
 
     a: Array
     b: sparse.csc_matrix
     flat: float
     shape: tuple[int, int, int, int]  # (nx, ny, headings, paddle bins)
-    cells: Array  # c(s) of every state
+    cells: Array  # (n, nc, np): the tied cell of every state, crossing bin and paddle bin
 
     @classmethod
     def initial(cls, bins: Bins, physics: PhysicsConfig, intero: InteroConfig) -> Counts:
         """The rules' prior, prior_counts per column (OUTCOME_FLOOR of them spread flat: no
         transition impossible); naive: one count per column spread flat, nothing else
         (everything is then learned from play)."""
-        n, npad = bins.n_states, bins.n_paddle
-        shape = (bins.nx, bins.ny, bins.headings, npad)
-        cells = bins.hit_cell(np.arange(n))
+        n = bins.n_states
+        shape = (bins.nx, bins.ny, bins.headings, bins.n_paddle)
+        cells = bins.hit_cells()
         if intero.naive:
             return cls(
-                a=np.full((3, bins.n_hit_cells, npad), 1.0 / 3),
+                a=np.full((3, bins.n_hit_cells), 1.0 / 3),
                 b=sparse.csc_matrix((n, n)),
                 flat=1.0 / n,
                 shape=shape,
@@ -360,7 +462,7 @@ class Counts:
         B = rules_transitions(bins, physics, intero.rule_samples, intero.seed)
         k = intero.prior_counts
         return cls(
-            a=k * tie(bins, hit_likelihood(bins)),
+            a=k * hit_likelihood(bins).reshape(3, -1),
             b=sparse.csc_matrix(k * (1.0 - OUTCOME_FLOOR) * B),
             flat=k * OUTCOME_FLOOR / n,
             shape=shape,
@@ -371,30 +473,45 @@ class Counts:
         """B_s = E[Dir(b)]."""
         return Transitions(self.b, self.flat)
 
-    def state_counts(self) -> Array:
-        """a as seen by each state (3, n, np): its cell's counts (what novelty weighs)."""
-        return self.a[:, self.cells, :]
+    def clock_cells(self, horizon: int) -> Array:
+        """(2 (H + 1), nc, np): the tied cell of each arrival-clock state z = (tau, a) (see
+        :func:`arrival_clock`), crossing bin and paddle bin."""
+        n_off = self.a.shape[1] // 2
+        offsets = self.cells[0] % n_off  # (nc, np): the same for every state
+        arrive = np.tile([0, 1], horizon + 1)
+        return arrive[:, None, None] * n_off + offsets[None]
 
-    def hit_mapping(self) -> Array:
-        """A_intero[o, s, p] = E[Dir(a)] of s's cell: normalised over outcomes."""
-        a = self.state_counts()
-        return a / a.sum(axis=0, keepdims=True)
+    def state_counts(self, horizon: int) -> Array:
+        """a as seen by each (z, c, p), (3, 2 (H + 1), nc, np): its tied cell's counts (what
+        novelty weighs)."""
+        return self.a[:, self.clock_cells(horizon)]
+
+    def hit_mapping(self, horizon: int) -> Array:
+        """A_intero[o, z, c, p] = E[Dir(a)] of its tied cell over the arrival clock's states
+        (:func:`arrival_clock`), normalised over outcomes."""
+        mean = self.a / self.a.sum(axis=0, keepdims=True)
+        return mean[:, self.clock_cells(horizon)]
 
     def learn(
         self,
         o: Array,
         q_ball: Array,
+        q_crossing: Array,
         q_paddle: Array,
         q_ball_after: Array | None,
         lr: float,
     ) -> None:
-        """One step learned from its start's beliefs q(s), q(p): a[:, c] += lr o (x) q(c)
-        (x) q(p) with q(c) = sum_{s in c} q(s), o the outcome of the step (what happened
-        during it); b += lr q(s') (x) q(s) when the step continued the same rally
-        (q_ball_after = q(s'), its end's belief; None: not), over the beliefs' supports
-        (LEARN_CUTOFF)."""
-        q_cell = np.bincount(self.cells, weights=q_ball, minlength=self.a.shape[1])
-        self.a += lr * np.einsum("o,c,p->ocp", o, q_cell, q_paddle)
+        """One step learned from its start's beliefs q(s), q(c), q(p): a[:, k] += lr o q(k),
+        q(k) = sum over (s, c, p) in k of q(s) q(c) q(p) (the tied cells' share of the
+        beliefs), o the outcome of the step (what happened during it); b += lr q(s') (x)
+        q(s) when the step continued the same rally (q_ball_after = q(s'), its end's belief;
+        None: not), over the beliefs' supports (LEARN_CUTOFF)."""
+        n_off = self.a.shape[1] // 2
+        arrive = self.cells[:, 0, 0] >= n_off  # (c, p) = (0, 0) is offset index np - 1 < n_off
+        q_arrive = float(q_ball[arrive].sum())
+        q_offset = np.convolve(q_crossing, q_paddle[::-1])  # index c - p + np - 1
+        q_cell = np.concatenate([(1.0 - q_arrive) * q_offset, q_arrive * q_offset])
+        self.a += lr * np.outer(o, q_cell)
         if q_ball_after is not None:
             (to, w_to), (frm, w_frm) = _support(q_ball_after), _support(q_ball)
             rows, cols = np.repeat(to, len(frm)), np.tile(frm, len(to))
@@ -439,7 +556,7 @@ class Counts:
                 data, row, col = f["b_data"], f["b_row"], f["b_col"]
         except (OSError, KeyError, ValueError, zipfile.BadZipFile) as exc:
             raise ValueError(f"{path}: not a level 4 counts file ({exc})") from None
-        if shape != want or a.shape != (3, bins.n_hit_cells, want[3]):
+        if shape != want or a.shape != (3, bins.n_hit_cells):
             raise ValueError(f"{path}: counts for grid {shape}, this config has {want}")
         bad_index = len(row) and (row.min() < 0 or col.min() < 0 or max(row.max(), col.max()) >= n)
         if bad_index or not (np.isfinite(a).all() and np.isfinite(data).all()):
@@ -447,4 +564,4 @@ class Counts:
         if a.min() <= 0 or (len(data) and data.min() < 0) or not flat >= 0:
             raise ValueError(f"{path}: counts must be positive")
         b = sparse.csc_matrix((data.astype(float), (row, col)), shape=(n, n))
-        return cls(a=a, b=b, flat=flat, shape=shape, cells=bins.hit_cell(np.arange(n)))
+        return cls(a=a, b=b, flat=flat, shape=shape, cells=bins.hit_cells())

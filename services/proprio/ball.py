@@ -67,6 +67,9 @@ Array = np.ndarray
 # Reflections resolved within one propagation (a ball crosses the table in about 1.5 s and
 # a wall in about 0.9 s: two per 0.2 s horizon are already generous).
 MAX_REFLECTIONS = 8
+# Turns a predicted crossing may take (walls and the opponent's return): walls come every
+# 2 h / |vy| s, so this covers |vy| up to 64 (2 h) / horizon (13 m/s over the default 7 s).
+MAX_CROSSING_TURNS = 64
 # Normal restitution of MuJoCo's contact here (tests/test_physics.py measures about 0.98).
 RESTITUTION = 0.98
 # Position variance of the ball placed at the centre (m^2): it sits there exactly.
@@ -301,24 +304,97 @@ def propagate(
             events.append((side, reflects))
         if not reflects:
             continue
-        if side == "opponent" and rules.opponent_deflects:
-            m, P = _deflected(m, P)
-            turns += 1
-            continue
-        added = 0.0  # velocity variance the reflection adds (none at a wall)
-        if axis == 0:
-            added = hit_var
-            if side == "player" and corner_var > 0.0:
-                added += corner_probability(m, P, rules, paddle_y) * corner_var
-            elif side == "opponent" and corner_var > 0.0:
-                # Not sensed, but it steers at the ball: d ~ N(0, aim_sd^2).
-                added += corner_share(0.0, rules.opponent_aim_sd, rules) * corner_var
-        m, P = _mirror(m, P, axis, line, 1.0 if axis == 1 else RESTITUTION)
-        P[2, 2] += added
-        P[3, 3] += added
+        m, P = _turn(m, P, axis, line, side, rules, paddle_y, hit_var, corner_var)
         turns += 1
     m, P = flight(m, P, max(tau, 0.0), q)
     return m, P, turns, events
+
+
+def _turn(
+    m: Array,
+    P: Array,
+    axis: int,
+    line: float,
+    side: str | None,
+    rules: Rules,
+    paddle_y: float,
+    hit_var: float,
+    corner_var: float,
+) -> tuple[Array, Array]:
+    """One reflection under the rules at its time: a wall mirrors specularly; a paddle
+    returns with restitution e, adding hit_var (and, by its probability, corner_var) to each
+    velocity's variance, or, at the opponent's under ``rules.opponent_deflects``, deflects
+    the ball along its face (:func:`_deflected`)."""
+    if side == "opponent" and rules.opponent_deflects:
+        return _deflected(m, P)
+    added = 0.0  # velocity variance the reflection adds (none at a wall)
+    if axis == 0:
+        added = hit_var
+        if side == "player" and corner_var > 0.0:
+            added += corner_probability(m, P, rules, paddle_y) * corner_var
+        elif side == "opponent" and corner_var > 0.0:
+            # Not sensed, but it steers at the ball: d ~ N(0, aim_sd^2).
+            added += corner_share(0.0, rules.opponent_aim_sd, rules) * corner_var
+    m, P = _mirror(m, P, axis, line, 1.0 if axis == 1 else RESTITUTION)
+    P[2, 2] += added
+    P[3, 3] += added
+    return m, P
+
+
+def crossing_horizon(physics: PhysicsConfig) -> float:
+    """How far ahead (s) a crossing is predicted: the slowest served approach there and
+    back, 2 (x_o - x_p) / (s_min cos a_max), the longest a ball in play takes from the
+    player's line to the opponent's and back at the serve's speeds (returns keep vx up to
+    the restitution)."""
+    rules = Rules.of(physics)
+    vx = physics.serve_speed_min * math.cos(math.radians(physics.serve_angle_max_deg))
+    return 2.0 * (rules.opponent_line - rules.player_line) / max(vx, 1e-3)
+
+
+@dataclass(frozen=True)
+class Crossing:
+    """Where and when the ball is next predicted at the player's line: y ~ N(y, var) (m,
+    m^2) of its centre there, dt (s) from now."""
+
+    y: float
+    var: float
+    dt: float
+
+
+def crossing(
+    m: Array,
+    P: Array,
+    q: float,
+    rules: Rules,
+    hit_var: float,
+    horizon: float,
+    corner_var: float = 0.0,
+) -> Crossing | None:
+    """The ball's next arrival at the player's line x_p under the rules, with its
+    uncertainty carried: the flight, the walls folded and a return by the opponent on the
+    way (exact reflections at their times, as :func:`propagate`), stopped where x reaches
+    x_p; the arrival's y-variance is P_yy there, the position's spread at the line's time
+    (the spread of the time of arrival, var(x) / vx^2, moves y by vy per second of it:
+    var(y_c) = P_yy - 2 (vy / vx) P_xy + (vy / vx)^2 P_xx). None when the ball is not
+    predicted there within ``horizon`` (s; :func:`crossing_horizon`), e.g. at rest,
+    crawling along a face, or missed by the opponent."""
+    rules = replace(rules, player_returns=False, opponent_deflects=False)
+    elapsed = 0.0
+    for _ in range(MAX_CROSSING_TURNS):
+        nxt = _next_turn(m, rules, math.inf, horizon - elapsed)
+        if nxt is None:
+            return None
+        t_turn, axis, line, reflects, side = nxt
+        m, P = flight(m, P, t_turn, q)
+        elapsed += t_turn
+        if side == "player":
+            r = m[3] / m[2]
+            var = P[1, 1] - 2.0 * r * P[0, 1] + r * r * P[0, 0]
+            return Crossing(float(m[1]), max(float(var), 0.0), float(elapsed))
+        if not reflects:
+            return None
+        m, P = _turn(m, P, axis, line, side, rules, math.inf, hit_var, corner_var)
+    return None
 
 
 def _deflected(m: Array, P: Array) -> tuple[Array, Array]:
@@ -438,6 +514,7 @@ class BallEmbedding:
         self.rules = replace(Rules.of(physics), opponent_aim_sd=opponent_aim_sd)
         self.q, self.gate = q, gate
         self.change_var, self.hit_var, self.corner_var = change_sd**2, hit_sd**2, corner_sd**2
+        self.horizon = crossing_horizon(physics)
         self.t: float | None = None
         self.resting = False  # at the centre before the serve: known exactly, nothing to learn
         self.m = np.zeros(4)
@@ -842,6 +919,15 @@ class BallEmbedding:
         self.sightings += 1
         self.seen_t = max(self.seen_t, self.t)
         return surprise
+
+    def crossing(self) -> Crossing | None:
+        """The belief's next arrival at the player's line (:func:`crossing`); None while the
+        ball rests, or when it is not predicted there (see :func:`crossing`)."""
+        if self.resting or self.t is None:
+            return None
+        return crossing(
+            self.m, self.P, self.q, self.rules, self.hit_var, self.horizon, self.corner_var
+        )
 
     def ahead(self, horizons: Array, paddle_y: float) -> tuple[Array, Array]:
         """Ball position moments tau ahead for each horizon: (k, 2) means, (k, 2, 2) covs."""

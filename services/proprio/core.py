@@ -44,7 +44,7 @@ from shared.messages import (
 )
 from shared.service import Output, Subscription
 
-from .ball import BallEmbedding
+from .ball import BallEmbedding, Crossing
 from .filter import BeliefState, GameBelief
 from .model import BVX, BVY, BX, BY, OVY, OY, PVY, PY, GameModel
 from .opponent import OpponentTrack
@@ -72,6 +72,11 @@ STOP_MARGIN_M = 0.002
 EARLY_FRACTION = 0.25
 # Due times are k / rate; a state stamped a hair before one still counts as on time.
 TIME_EPS = 1e-9
+# Floor of a target source's variance (m^2; 1 mm sd): a source known exactly would silence
+# the other, and below a millimetre the paddle's servo cannot tell the difference.
+MIN_TARGET_VAR = 1e-6
+# The largest crossing variance published (m^2): beyond, a crossing says nothing.
+MAX_CROSSING_VAR = 1e4
 
 Array = np.ndarray
 
@@ -128,6 +133,11 @@ def stop_bounds(paddle_y: float) -> tuple[float, float]:
     elif paddle_y <= -world.PADDLE_HALF_Y + STOP_MARGIN_M:
         lo = 0.0
     return lo, hi
+
+
+def _within_travel(y: float) -> float:
+    """y clipped to the paddle centre's travel, |y| <= PADDLE_HALF_Y."""
+    return min(max(y, -world.PADDLE_HALF_Y), world.PADDLE_HALF_Y)
 
 
 def _sane(result: BeliefState) -> bool:
@@ -207,6 +217,7 @@ class ProprioCore:
         self.sensory: SensoryBelief | None = None
         self.intero: InteroBelief | None = None
         self.target_source = "tracking"  # where the newest y* came from
+        self.crossing: Crossing | None = None  # the newest predicted crossing (target's)
         self.sensory_used_t = -math.inf
         self.belief = belief_from_config(cfg)
         self.ball = embedding_from_config(cfg)
@@ -363,33 +374,45 @@ class ProprioCore:
         self.opponent.update(s.opponent_y, s.opponent_var, float(s.sample_t))
 
     def target(self, t: float) -> float:
-        """y*, within the paddle's travel: tracking (:meth:`tracking_target`, the believed
-        ball y, taken as N(y_track, tracking_sd_m^2)) and, while level 4's newest belief is
-        at most intero_timeout_s old, its target N(y4, var4) too, the two fused by
-        precision: y* = (y4 / var4 + y_track / var_t) / (1 / var4 + 1 / var_t). A level 4
-        sure of its bin steers; one that cannot tell the targets apart (the ball going
-        away, or meeting the paddle within its step) leaves it to tracking. With
-        fuse_tracking off (a naive agent: no reflex built in), a fresh level 4 steers
-        alone: y* = y4."""
-        y = self.tracking_target()
+        """y*, within the paddle's travel: level 3's own prediction of where the ball will
+        cross the paddle line, N(y_c, var_c) (:meth:`.ball.BallEmbedding.crossing`: walls
+        folded, a return by the opponent on the way, its uncertainty carried), fused by
+        precision with level 4's empirical prior N(y4, var4) while that is at most
+        intero_timeout_s old:
+
+            y* = (y_c / var_c + y4 / var4) / (1 / var_c + 1 / var4).
+
+        A ball close to the line is known to centimetres and steers within level 4's bin; a
+        far or returning one is known to decimetres, and level 4's choice of where to wait
+        leads. Without a prediction (the ball at rest, crawling along a face, or past the
+        line) level 4 steers alone; without either, the paddle tracks the believed ball
+        (:meth:`tracking_target`), the last resort of a lost belief. With fuse_tracking off
+        (a naive agent: no reflex built in), a fresh level 4 steers alone: y* = y4."""
+        self.crossing = self.ball.crossing()
         i = self.intero
-        self.target_source = "tracking"
-        if i is not None and 0.0 <= t - i.t <= self.cfg.intero_timeout_s:
+        fresh = i is not None and 0.0 <= t - i.t <= self.cfg.intero_timeout_s
+        if fresh and not self.cfg.fuse_tracking:
             self.target_source = "intero"
-            if not self.cfg.fuse_tracking:
-                return min(max(i.y_star, -world.PADDLE_HALF_Y), world.PADDLE_HALF_Y)
-            precision_t = 1.0 / self.cfg.tracking_sd_m**2
-            precision_4 = 1.0 / max(i.y_star_var, 1e-12)
-            y = (precision_4 * i.y_star + precision_t * y) / (precision_4 + precision_t)
-        return min(max(y, -world.PADDLE_HALF_Y), world.PADDLE_HALF_Y)
+            return _within_travel(i.y_star)
+        parts = []  # (mean, variance) of each source of y*
+        if self.crossing is not None:
+            self.target_source = "prediction"
+            parts.append((self.crossing.y, max(self.crossing.var, MIN_TARGET_VAR)))
+        if fresh:
+            self.target_source = "intero"
+            parts.append((i.y_star, max(i.y_star_var, MIN_TARGET_VAR)))
+        if not parts:
+            self.target_source = "tracking"
+            return self.tracking_target()
+        precision = sum(1.0 / var for _, var in parts)
+        return _within_travel(sum(y / var for y, var in parts) / precision)
 
     def tracking_target(self) -> float:
         """y_track = the ball y believed for the coming step, by + dt bvy, within the
         paddle's travel (the belief stands one step behind the sample it is about to
         take)."""
         x = self.belief.gf.x[0]
-        y = float(x[BY] + self.dt * x[BVY])
-        return min(max(y, -world.PADDLE_HALF_Y), world.PADDLE_HALF_Y)
+        return _within_travel(float(x[BY] + self.dt * x[BVY]))
 
     def _belief_message(self, t: float, result: BeliefState) -> ProprioBelief:
         pred_mean, pred_cov = self.ball.ahead(self.horizons, float(self.state.player[1]))
@@ -412,7 +435,20 @@ class ProprioCore:
             pred_t=t + self.horizons,
             pred_mean=pred_mean,
             pred_cov=pred_cov,
+            **self._crossing_fields(),
         )
+
+    def _crossing_fields(self) -> dict[str, Any]:
+        """The newest predicted crossing as proprio/belief's crossing_* fields."""
+        c = self.crossing
+        if c is None:
+            return {"crossing_known": False}
+        return {
+            "crossing_known": True,
+            "crossing_y": c.y,
+            "crossing_var": min(c.var, MAX_CROSSING_VAR),
+            "crossing_dt": c.dt,
+        }
 
     def extra_stats(self) -> dict[str, Any]:
         return {
