@@ -123,7 +123,6 @@ class ProprioConfig:
     surprise_speed_sd: float = rng(0.0, 100.0)
     hit_speed_sd: float = rng(0.0, 100.0)
     corner_speed_sd: float = rng(0.0, 100.0)
-    opponent_aim_sd_m: float = rng(0.0, 10.0)
     opponent_q: float = rng(1e-6, 1e4)
     negative_findings: bool = rng()
     prediction_horizons_s: list = rng()

@@ -10,6 +10,7 @@ joints with ctrlrange = the speed limit, so a paddle never moves faster than its
 
 from __future__ import annotations
 
+import math
 import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering; must precede `import mujoco`
@@ -40,7 +41,25 @@ CLASSES = ("background", "ball", "player", "opponent")
 # about 0.3 % per bounce from the discrete integration; a damping of 2 1/s brings the normal
 # restitution to about 0.98 (wall and paddle, still or moving; tests/test_physics.py measures
 # it). Steps much above 2 ms make this stiffness erratic (about +-5 % at 4 ms).
-CONTACT = 'solref="-20000 -2" solimp="0.99 0.99 0.001" condim="1" margin="0"'
+CONTACT_STIFFNESS = 20000.0  # k (1/s^2): solref's direct stiffness
+CONTACT_DAMPING = 2.0  # b (1/s): solref's direct damping
+CONTACT = (
+    f'solref="{-CONTACT_STIFFNESS:g} {-CONTACT_DAMPING:g}" solimp="0.99 0.99 0.001" '
+    'condim="1" margin="0"'
+)
+
+
+def contact_restitution(k: float = CONTACT_STIFFNESS, b: float = CONTACT_DAMPING) -> float:
+    """The normal restitution of a contact whose penetration r obeys MuJoCo's direct
+    reference dynamics r'' = -b r' - k r (a damped spring, mass-free): it leaves after half
+    a damped period with its speed scaled by e = exp(-pi zeta / sqrt(1 - zeta^2)), zeta = b /
+    (2 sqrt(k)). 0.978 for the contact here (tests/test_physics.py measures it on the wall
+    at normal incidence); frictionless (condim 1), so the tangential velocity is kept."""
+    zeta = b / (2.0 * math.sqrt(k))
+    return math.exp(-math.pi * zeta / math.sqrt(1.0 - zeta * zeta))
+
+
+RESTITUTION = contact_restitution()
 
 
 def fold(y: float | np.ndarray, half: float = BALL_HALF_Y) -> float | np.ndarray:

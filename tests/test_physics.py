@@ -94,6 +94,18 @@ def test_restitution_on_a_wall(model):
     assert min(ratios) >= 0.95 and max(ratios) <= 1.0, ratios
 
 
+def test_the_restitution_derived_from_the_contact_is_the_measured_one(model):
+    """world.RESTITUTION, derived from the contact's solref as a damped spring, is what a ball
+    meeting a wall at normal incidence keeps of its speed (within 0.005 at 0.3-3.5 m/s)."""
+    data = mujoco.MjData(model)
+    layout = world.Layout.of(model)
+    for speed in SPEEDS:
+        mujoco.mj_resetData(model, data)
+        data.qpos[layout.ball_y] = 0.5
+        data.qvel[1] = speed
+        assert bounce(model, data, normal_axis=1) == pytest.approx(world.RESTITUTION, abs=0.005)
+
+
 @pytest.mark.parametrize("paddle_vy", [0.0, 0.8, -0.8])
 def test_restitution_on_the_player_paddle(model, paddle_vy):
     """Still and sliding paddle (servoed by its actuator), ball hitting its face."""

@@ -206,13 +206,14 @@ def test_the_player_paddle_returns_a_ball_it_covers_and_lets_one_it_misses(cfg: 
         assert e.alt is not None and bool(e.alt[0][2] > 0) is not returned
 
 
-@pytest.mark.parametrize(("offset", "sd"), [(0.0, 0.02), (0.07, 0.03), (0.12, 0.01), (0.1, 0.2)])
+@pytest.mark.parametrize(("offset", "sd"), [(0.0, 0.02), (0.14, 0.03), (0.16, 0.01), (0.1, 0.2)])
 def test_corner_probability_equals_sampling_the_ball_at_the_face(cfg: Config, offset, sd) -> None:
-    """p(|d| > f | |d| <= r) for d = by - paddle_y ~ N(offset, sd^2), against 400,000 draws."""
+    """p(|d| > e | |d| <= r) for d = by - paddle_y ~ N(offset, sd^2), e the face's end,
+    against 400,000 draws."""
     rules = Rules.of(cfg.physics)
     d = np.random.default_rng(0).normal(offset, sd, 400_000)
     covered = np.abs(d) <= rules.reach
-    want = np.mean(np.abs(d[covered]) > rules.flat_reach)
+    want = np.mean(np.abs(d[covered]) > rules.end_reach)
     m, P = np.array([rules.player_line, 0.3 + offset, -1.0, 0.0]), np.diag([0.0, sd**2, 0.0, 0.0])
     assert corner_probability(m, P, rules, 0.3) == pytest.approx(want, abs=3e-3)
 
@@ -235,7 +236,7 @@ def test_a_hit_near_the_paddles_end_widens_the_velocity_a_central_one_does_not(c
     line = Rules.of(cfg.physics).player_line
     P0 = np.diag([1e-6, 1e-6, 1e-4, 1e-4])
     vy_var = {}
-    for name, ball_y in (("centre", 0.0), ("end", 0.13)):
+    for name, ball_y in (("centre", 0.0), ("end", 0.16)):
         e = flying(cfg, [line + 0.15, ball_y, -1.5, 0.0], P0, q=0.0, hit_sd=0.1, corner_sd=0.8)
         for k in range(1, 21):
             e.predict(k * DT, 0.0)
@@ -251,12 +252,12 @@ def test_a_return_off_the_opponent_widens_by_the_share_of_its_hits_near_its_end(
 ) -> None:
     """The opponent is not sensed but steers at the ball, meeting it at d = by - oy ~
     N(0, aim_sd^2): its return's vy variance grows by p_corner corner_sd^2, p_corner the
-    share of d beyond the flat reach among those within reach (against 400,000 draws), the
+    share of d beyond the face's end among those within reach (against 400,000 draws), the
     mean untouched; aim_sd 0 (always at its centre) adds only hit_sd^2."""
     rules = Rules.of(cfg.physics)
     d = np.random.default_rng(1).normal(0.0, max(aim_sd, 1e-9), 400_000)
     covered = np.abs(d) <= rules.reach
-    share = np.mean(np.abs(d[covered]) > rules.flat_reach)
+    share = np.mean(np.abs(d[covered]) > rules.end_reach)
     e = flying(
         cfg,
         [rules.opponent_line - 0.15, 0.2, 1.5, 0.0],

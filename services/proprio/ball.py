@@ -18,10 +18,10 @@ knowledge, from the physics config):
 - paddles: reflection at the paddle's face, bvx -> -e bvx, at the player's only when the
   sensed paddle covers the ball's y there, at the opponent's always (it is not sensed, and
   a miss ends the rally, which the scoreboard tells); each adds velocity variance, and a
-  hit near a paddle's end (beyond FLAT_FRACTION of its half length, where the world
+  hit at a paddle's end edge (the ball's centre beyond the flat face, where the world
   deflects the ball) adds the corner variance by its probability: at the player's from
   where the felt paddle meets the believed ball, at the opponent's from its aim (it steers
-  at the ball, meeting it at d ~ N(0, opponent_aim_sd^2): 45 % of its hits at 0.15 m);
+  at the ball, meeting it at d ~ N(0, opponent_aim_sd^2), the opponent's aim noise);
 - the serve: a new rally puts the ball at rest at the centre; the launch gives it the serve
   distribution's velocity moments (speed and angle uniform, toward the player);
 - the goal: a ball believed past a goal line while the rally goes on was in
@@ -45,9 +45,9 @@ knowledge, from the physics config):
   finding, ball in the box against elsewhere) cuts the belief there, moment-matched
   (:func:`moment_match_miss`); a look the belief cannot explain (it was sure the ball was
   there) first widens it, the velocity half kept, half started over; a look that misses
-  after LOST_RESET_S without a sighting says the ball is nowhere the belief can reach: it
+  after lost_reset_s without a sighting says the ball is nowhere the belief can reach: it
   starts over from the table's moments (anywhere between the paddles, any velocity; at most
-  once per LOST_RESET_S), so level 2's looks, led by it, search the whole table;
+  once per lost_reset_s), so level 2's looks, led by it, search the whole table;
 - late sightings and findings: replayed at their own time through the kept steps.
 """
 
@@ -70,8 +70,8 @@ MAX_REFLECTIONS = 8
 # Turns a predicted crossing may take (walls and the opponent's return): walls come every
 # 2 h / |vy| s, so this covers |vy| up to 64 (2 h) / horizon (13 m/s over the default 7 s).
 MAX_CROSSING_TURNS = 64
-# Normal restitution of MuJoCo's contact here (tests/test_physics.py measures about 0.98).
-RESTITUTION = 0.98
+# Normal restitution of the world's contact, derived from its solref (world.contact_restitution).
+RESTITUTION = world.RESTITUTION
 # Position variance of the ball placed at the centre (m^2): it sits there exactly.
 CENTRE_VAR = 1e-6
 # A ball seen this far (m) past the opponent's line is still at the contact (MuJoCo's contact
@@ -96,24 +96,16 @@ SERVE_NODES = 64
 LOST_LOOK_NATS = math.log(0.1)
 # The weight a belief shown wrong keeps on its old velocity (see BallEmbedding._lost).
 LOST_KEEP = 0.5
-# Unseen this long (s) in play when a look misses it: the ball has gone where widening
-# cannot follow (a deflection along a paddle's face, a return the rules did not
-# foresee), and the belief starts over from the whole table (BallEmbedding._anywhere). In
-# play a ball is seen about 20 times a second: a gap of 0.4 s is a loss, not bad luck.
-LOST_RESET_S = 0.4
+# Unseen for this many of level 2's looks in play when a look misses it: the ball has gone
+# where widening cannot follow (a deflection along a paddle's face, a return the rules did
+# not foresee), and the belief starts over from the whole table (BallEmbedding._anywhere).
+# In play level 2 sees the ball at most of its looks: ten missed in a row are a loss, not
+# bad luck, whatever its rate (BallEmbedding's lost_reset_s = LOST_RESET_LOOKS / its rate).
+LOST_RESET_LOOKS = 10
 # A touch the player's paddle feels puts the ball at its face, leaving; a belief within this
 # (m) of the face agrees with it (it is turned, if still coming in, and updated by where
 # the touch was).
 TOUCH_NEAR_M = 0.1
-# Standard deviation (m) of the ball's x at a felt touch: the state comes within a physics
-# step of the contact (0.01 s at up to 2.7 m/s).
-TOUCH_X_SD = 0.03
-# The part of a paddle's half length within which a hit is specular: measured in the world
-# (200 serves, tracker), the ball's vy changes by 0.00 m/s RMS when it meets the face within
-# 0.55 of the half length from the centre and by 0.3-2 m/s beyond (the paddle's end).
-FLAT_FRACTION = 0.55
-# The velocity spread (m/s) of a ball deflected off the end of the opponent's paddle.
-DEFLECTED_SPEED_SD = 1.0
 # An outcome less likely than this is not followed beside the belief.
 MIN_OUTCOME_P = 1e-6
 # Gauss-Legendre nodes over a box's x span for its Gaussian moments, and how far (sd) from
@@ -125,16 +117,18 @@ BOX_SPAN_SD = 8.0
 @dataclass(frozen=True)
 class Rules:
     """Where the ball turns: the wall line h, the paddle faces' x lines, the reach of the
-    player's paddle about its centre (half length + ball radius), and the flat part of that
-    reach, where a hit is specular."""
+    player's paddle about its centre (half length + ball radius), and the end of its flat
+    face (its half length: a hit within it is specular, the contact being frictionless;
+    beyond, the ball meets the end edge)."""
 
     wall_h: float
     player_line: float
     opponent_line: float
     reach: float
-    flat_reach: float
     end_reach: float
     goal_x: float
+    # The spread (m/s) of each velocity component of a ball deflected off a paddle's end.
+    deflected_sd: float
     player_returns: bool | None = None  # None: when the paddle covers the ball
     opponent_returns: bool = True  # the opponent is not sensed: assumed to return
     # Where the opponent's paddle meets the ball: d = by - oy ~ N(0, opponent_aim_sd^2)
@@ -152,9 +146,9 @@ class Rules:
             player_line=physics.player_x + face,
             opponent_line=physics.opponent_x - face,
             reach=world.PADDLE_HALF_LENGTH + world.BALL_RADIUS,
-            flat_reach=FLAT_FRACTION * world.PADDLE_HALF_LENGTH,
             end_reach=world.PADDLE_HALF_LENGTH,
             goal_x=physics.goal_x,
+            deflected_sd=0.5 * (physics.serve_speed_min + physics.serve_speed_max) / math.sqrt(3),
         )
 
 
@@ -239,18 +233,9 @@ def _next_turn(m: Array, rules: Rules, paddle_y: float, horizon: float):
 
 
 def corner_probability(m: Array, P: Array, rules: Rules, paddle_y: float) -> float:
-    """p(corner | covered) for a ball at the player's line: :func:`corner_share` of the
-    offset d = by - paddle_y ~ N(m_y - paddle_y, P_yy) (the paddle felt, so known)."""
-    return corner_share(m[1] - paddle_y, math.sqrt(max(P[1, 1], 1e-12)), rules)
-
-
-def corner_share(mu: float, s: float, rules: Rules) -> float:
-    """p(corner | covered) for a ball meeting a paddle at offset d = by - paddle_y ~
-    N(mu, s^2), f the flat reach and r the reach:
-
-        p = 1 - [Phi((f - mu)/s) - Phi((-f - mu)/s)] / [Phi((r - mu)/s) - Phi((-r - mu)/s)].
-    """
-    return _share_beyond(mu, s, rules.flat_reach, rules.reach)
+    """p(end | covered) for a ball at the player's line: :func:`end_share` of the offset
+    d = by - paddle_y ~ N(m_y - paddle_y, P_yy) (the paddle felt, so known)."""
+    return end_share(m[1] - paddle_y, math.sqrt(max(P[1, 1], 1e-12)), rules)
 
 
 def end_share(mu: float, s: float, rules: Rules) -> float:
@@ -259,11 +244,9 @@ def end_share(mu: float, s: float, rules: Rules) -> float:
 
         p = 1 - [Phi((e - mu)/s) - Phi((-e - mu)/s)] / [Phi((r - mu)/s) - Phi((-r - mu)/s)].
 
-    Only these can leave along the face. Measured in the world (the ball's vx 0.05 s after
-    the hit): at the opponent's (400 serves), none of 354 hits within 1.05 e left slower
-    than 0.5 m/s, 6 of the 14 beyond did (9 under 1 m/s); at the player's (200 serves, the
-    oracle agent), 0 of 301 against 2 of 4. A corner hit (beyond the flat reach, within e)
-    is a return with its vy changed (:func:`corner_share`)."""
+    Within e the ball meets the flat, frictionless face and leaves specularly; beyond, the
+    end edge's normal turns toward y and the ball leaves deflected, some of it along the
+    face."""
     return _share_beyond(mu, s, rules.end_reach, rules.reach)
 
 
@@ -326,7 +309,7 @@ def _turn(
     velocity's variance, or, at the opponent's under ``rules.opponent_deflects``, deflects
     the ball along its face (:func:`_deflected`)."""
     if side == "opponent" and rules.opponent_deflects:
-        return _deflected(m, P)
+        return _deflected(m, P, rules.deflected_sd)
     added = 0.0  # velocity variance the reflection adds (none at a wall)
     if axis == 0:
         added = hit_var
@@ -334,7 +317,7 @@ def _turn(
             added += corner_probability(m, P, rules, paddle_y) * corner_var
         elif side == "opponent" and corner_var > 0.0:
             # Not sensed, but it steers at the ball: d ~ N(0, aim_sd^2).
-            added += corner_share(0.0, rules.opponent_aim_sd, rules) * corner_var
+            added += end_share(0.0, rules.opponent_aim_sd, rules) * corner_var
     m, P = _mirror(m, P, axis, line, 1.0 if axis == 1 else RESTITUTION)
     P[2, 2] += added
     P[3, 3] += added
@@ -397,19 +380,20 @@ def crossing(
     return None
 
 
-def _deflected(m: Array, P: Array) -> tuple[Array, Array]:
-    """The ball deflected off the end of the opponent's paddle, along its face: vx' ~ N(0,
-    s^2), vy' ~ N(vy, P_vy + s^2), s = DEFLECTED_SPEED_SD, vx' independent of the rest.
+def _deflected(m: Array, P: Array, sd: float) -> tuple[Array, Array]:
+    """The ball deflected off the end of a paddle, along its face: vx' ~ N(0, sd^2), vy' ~
+    N(vy, P_vy + sd^2), vx' independent of the rest; sd = Rules.deflected_sd.
 
-    Measured in the world (a held paddle, the ball meeting it within its radius of the
-    end, 1.4-2.7 m/s at +-50 degrees): vx' from -1.5 to +0.6 m/s about the line's normal,
-    vy' - vy from -3.5 to +3.5 m/s; a ball deflected at about 0 crawls along the face,
-    zigzagging between the walls, for seconds (traced: the longest losses of the game)."""
+    The end edge is frictionless and the contact near-elastic, so the ball keeps about its
+    speed s while the edge's normal turns it anywhere from along the face to back out: each
+    component moves by up to s either way, taken as uniform over [-s, s] (sd s / sqrt(3)),
+    s the serves' mean speed. A ball deflected at vx about 0 crawls along the face,
+    zigzagging between the walls, for seconds."""
     m, P = m.copy(), P.copy()
     m[2] = 0.0
     P[2, :] = P[:, 2] = 0.0
-    P[2, 2] = DEFLECTED_SPEED_SD**2
-    P[3, 3] += DEFLECTED_SPEED_SD**2
+    P[2, 2] = sd**2
+    P[3, 3] += sd**2
     return m, P
 
 
@@ -504,17 +488,26 @@ class BallEmbedding:
         hit_sd: float = 0.2,
         corner_sd: float = 0.0,
         opponent_aim_sd: float = 0.0,
+        look_rate_hz: float = 25.0,
     ) -> None:
         """q: random acceleration (m^2/s^3); gate: chi^2 (2 dof) beyond which a sighting is
         a surprise (13.8: p = 0.001); change_sd: the velocity's standard deviation after a
         surprise (m/s); hit_sd: velocity noise a paddle reflection adds (m/s); corner_sd:
         what a hit near the end of either paddle adds (m/s), at the opponent's by the share
-        of its hits there, d ~ N(0, opponent_aim_sd^2) (m)."""
+        of its hits there, d ~ N(0, opponent_aim_sd^2) (m); look_rate_hz: level 2's looks
+        per second (sensory.mdp_rate_hz), which sets how long unseen is lost
+        (LOST_RESET_LOOKS of them).
+
+        The touch's x spread: a felt touch comes with the first state after the contact,
+        within a state period 1 / state_rate_hz, in which the ball moves at most the
+        fastest serve's speed plus the paddle's (a moving paddle's end can add its speed)."""
         self.physics = physics
         self.rules = replace(Rules.of(physics), opponent_aim_sd=opponent_aim_sd)
         self.q, self.gate = q, gate
         self.change_var, self.hit_var, self.corner_var = change_sd**2, hit_sd**2, corner_sd**2
         self.horizon = crossing_horizon(physics)
+        self.lost_reset_s = LOST_RESET_LOOKS / look_rate_hz
+        self.touch_x_sd = (physics.serve_speed_max + physics.paddle_speed) / physics.state_rate_hz
         self.t: float | None = None
         self.resting = False  # at the centre before the serve: known exactly, nothing to learn
         self.m = np.zeros(4)
@@ -527,7 +520,7 @@ class BallEmbedding:
         self.touches = 0  # hits the player's paddle felt
         self.touch_placements = 0  # of them, ones that placed a belief that was elsewhere
         self.lost_looks = 0  # of them, ones the belief could not explain (it was widened)
-        self.searches = 0  # looks that missed after LOST_RESET_S unseen: started over (table)
+        self.searches = 0  # looks that missed after lost_reset_s unseen: started over (table)
         self.seen_t = -math.inf  # when a sighting was last fused (or the ball put by the rules)
         self.searched_t = -math.inf  # when the belief last started over from the whole table
         # The other outcome at the last paddle line: (m, P, its rules, its age in s, its
@@ -592,7 +585,7 @@ class BallEmbedding:
         self.alt = None
         line = self.rules.player_line
         z = np.array([line, paddle_y])
-        R = np.diag([TOUCH_X_SD**2, self.rules.reach**2 / 3.0])
+        R = np.diag([self.touch_x_sd**2, self.rules.reach**2 / 3.0])
         if abs(self.m[0] - line) < TOUCH_NEAR_M:
             p_end = self._player_end_share(paddle_y)  # where the belief met the paddle
             if self.m[2] < 0:  # felt before the belief reached the face: it turns here
@@ -631,7 +624,7 @@ class BallEmbedding:
         if not p > MIN_OUTCOME_P or self.rules.opponent_aim_sd <= 0.0:
             return  # ruled out, or not modelled (opponent_aim_sd 0: the plain rules)
         p = min(p, 1.0 - MIN_OUTCOME_P)
-        dm, dP = _deflected(self.m, self.P)
+        dm, dP = _deflected(self.m, self.P, self.rules.deflected_sd)
         log_odds = math.log(p / (1.0 - p))
         if log_odds > 0.0:
             self.m, self.P, dm, dP = dm, dP, self.m, self.P
@@ -840,7 +833,7 @@ class BallEmbedding:
         (by their ln Z)."""
         if self.resting:
             return 0.0
-        if self.t - max(self.seen_t, self.searched_t) > LOST_RESET_S:
+        if self.t - max(self.seen_t, self.searched_t) > self.lost_reset_s:
             # Looks have missed the ball for that long: it is nowhere the belief reaches.
             self.searches += 1
             self.searched_t, self.alt = self.t, None

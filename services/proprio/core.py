@@ -155,7 +155,9 @@ def _sane(result: BeliefState) -> bool:
 
 
 def embedding_from_config(cfg: Config) -> BallEmbedding:
-    """The ball's evidence embedding with ``cfg.proprio``'s noise and surprise settings."""
+    """The ball's evidence embedding with ``cfg.proprio``'s noise and surprise settings; the
+    opponent's aim spread is the world's (opponent.noise_m: it aims at the ball with that
+    error), the looks' rate level 2's (sensory.mdp_rate_hz)."""
     p = cfg.proprio
     return BallEmbedding(
         cfg.physics,
@@ -164,16 +166,17 @@ def embedding_from_config(cfg: Config) -> BallEmbedding:
         change_sd=p.surprise_speed_sd,
         hit_sd=p.hit_speed_sd,
         corner_sd=p.corner_speed_sd,
-        opponent_aim_sd=p.opponent_aim_sd_m,
+        opponent_aim_sd=cfg.opponent.noise_m,
+        look_rate_hz=cfg.sensory.mdp_rate_hz,
     )
 
 
 def opponent_from_config(cfg: Config) -> OpponentTrack:
     """The opponent's track: its travel (the world's), its policy (the rules': speed limit,
-    gain, reaction time), its aim's spread and the model's noise (``cfg.proprio``)."""
+    gain, reaction time, aim noise) and the model's noise (``cfg.proprio``)."""
     o, p = cfg.opponent, cfg.proprio
     return OpponentTrack(
-        world.PADDLE_HALF_Y, o.speed, o.gain, o.reaction_s, p.opponent_aim_sd_m, p.opponent_q
+        world.PADDLE_HALF_Y, o.speed, o.gain, o.reaction_s, o.noise_m, p.opponent_q
     )
 
 
