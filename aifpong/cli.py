@@ -280,6 +280,13 @@ def _add_up_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--log-dir", metavar="DIR", help="write each service's log to DIR/<name>.log")
     p.add_argument(
+        "--run-dir",
+        metavar="DIR",
+        help="where the run keeps what it learns (level 4's checkpoints in DIR/intero; a "
+        "restarted intero resumes from them); default: a new runs/up-<time> under the "
+        "repository root",
+    )
+    p.add_argument(
         "--secure",
         action="store_true",
         help="user/password auth + access control (configs/zenoh/router-secure.json5): each "

@@ -34,6 +34,7 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
@@ -221,12 +222,15 @@ def _check_evidence(names: list[str], cfg: Config) -> None:
         )
 
 
-def _child_argv(args: argparse.Namespace, name: str, connect: list[str]) -> list[str]:
+def _child_argv(
+    args: argparse.Namespace, name: str, connect: list[str], kept: Sequence[str] = ()
+) -> list[str]:
     argv = [sys.executable, "-m", "aifpong.cli"]
     if args.config:
         argv += ["--config", str(Path(args.config).resolve())]
     for text in args.overrides:
         argv += ["--set", text]
+    argv += list(kept)
     if args.secure:  # its identity only: the password travels in its environment
         argv += ["--set", f"bus.user='{name}'"]
     if args.log_level:
@@ -302,9 +306,11 @@ class Run:
         self.listen = args.listen or list(cfg.bus.router_listen)
         connect = [_connectable(ep) for ep in self.listen]
         self.log_dir = self._log_dir()
+        self.run_dir = self._run_dir()
         self.credentials = self._credentials()
+        kept = self._kept_settings()
         children = [
-            Child(name, _child_argv(args, name, connect), cfg.up.restart_backoff_s)
+            Child(name, _child_argv(args, name, connect, kept), cfg.up.restart_backoff_s)
             for name in self.names
         ]
         if self.credentials is not None:
@@ -323,6 +329,24 @@ class Run:
         if not self.args.no_monitor:  # logs would tear the live table apart
             return Path(tempfile.mkdtemp(prefix="aifpong-up-"))
         return None
+
+    def _run_dir(self) -> Path:
+        """The run's folder (--run-dir, else a new runs/up-<UTC time>-<pid> under the
+        repository root), made now."""
+        if self.args.run_dir:
+            path = Path(self.args.run_dir).resolve()
+        else:
+            stamp = time.strftime("%Y%m%d-%H%M%S", time.gmtime())
+            path = repo_path(f"runs/up-{stamp}-{os.getpid()}")
+        path.mkdir(parents=True, exist_ok=True)
+        return path
+
+    def _kept_settings(self) -> list[str]:
+        """The --set options that keep what the run learns in its folder: level 4's
+        checkpoints in <run>/intero, unless intero.checkpoint_dir is set already."""
+        if self.cfg.intero.checkpoint_dir:
+            return []
+        return ["--set", f"intero.checkpoint_dir='{self.run_dir / 'intero'}'"]
 
     def _credentials(self) -> Credentials | None:
         if self.args.secure:
@@ -398,6 +422,7 @@ class Run:
         wall = time.monotonic() - started
         cpu = _cpu_seconds() - cpu0
         summary.update(wall_s=wall, cpu_seconds=cpu, cpu_cores=cpu / wall if wall > 0 else 0.0)
+        summary["run_dir"] = str(self.run_dir)
         return summary
 
     def _supervise(self, watcher: Watcher) -> dict[str, Any]:

@@ -535,8 +535,10 @@ class Node:
         stats_period_s: float = 1.0,
         own_clock: bool = False,
         start_t: float = 0.0,
+        after_step: Callable[[], None] | None = None,
     ) -> None:
         self.core, self.bus = core, bus
+        self.after_step = after_step
         self.stats_period_s = stats_period_s
         self.own_clock = own_clock
         self.clock = SimClock()
@@ -568,6 +570,8 @@ class Node:
         for topic, msg in self.core.tick(t):
             self._remember_sent(msg.t)  # before the put: the loop time includes it
             self.bus.publish(topic, msg)
+        if self.after_step is not None:
+            self.after_step()  # the service's own side effects (files), off the core
         now = time.monotonic()
         if now - self._last_stats >= self.stats_period_s:
             self._last_stats = now
@@ -651,11 +655,13 @@ def run_service(
     queryables: dict[str, Callable[[], Message]] | None = None,
     duration_s: float | None = None,
     stop_event: threading.Event | None = None,
+    after_step: Callable[[], None] | None = None,
 ) -> None:
     """The imperative shell of every service: session, node, queryables, run, close.
 
     ``resume`` (own-clock cores) asks the bus, before the node starts, for the sim time to
-    start from, and the node's clock starts there.
+    start from, and the node's clock starts there. ``after_step`` runs after each loop step
+    (a service's own I/O, such as level 4's checkpoints, kept out of its pure core).
 
     SIGINT/SIGTERM stop the loop cleanly (tokens undeclared, session closed). ``cfg`` is the
     whole validated Config: its bus section sets the session, and the full config answers
@@ -666,7 +672,12 @@ def run_service(
     with connected_bus(cfg.bus, core.name, connect=connect) as bus:
         start_t = resume(bus) if resume is not None else 0.0
         node = Node(
-            core, bus, stats_period_s=cfg.bus.stats_period_s, own_clock=own_clock, start_t=start_t
+            core,
+            bus,
+            stats_period_s=cfg.bus.stats_period_s,
+            own_clock=own_clock,
+            start_t=start_t,
+            after_step=after_step,
         )
         if stop_event is not None:
             node.stop_event = stop_event

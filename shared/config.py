@@ -167,6 +167,8 @@ class InteroConfig:
     seed: int = rng(0, 2**31 - 1)
     load_counts: str = rng()
     save_counts: str = rng()
+    checkpoint_s: float = rng(0.0, 1e6)
+    checkpoint_dir: str = rng()
 
 
 @dataclass(frozen=True)

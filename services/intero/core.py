@@ -23,7 +23,9 @@ Every 1 / rate_hz of sim time (one step of the model in :mod:`.model`):
    to level 3's prediction.
 
 The counts start from intero.load_counts when set and are written to intero.save_counts
-when the run ends (:meth:`InteroCore.close`).
+when the run ends (:meth:`InteroCore.close`). The node also checkpoints them every
+intero.checkpoint_s of play (:meth:`InteroCore.checkpoint_due`, the core's pure decision;
+the writing is the node's) and resumes from the newest checkpoint.
 """
 
 from __future__ import annotations
@@ -94,6 +96,8 @@ class InteroCore:
         self.belief_t = -math.inf  # sim time of the level 3 belief the last step used
         self.events: list[PhysicsEvent] = []
         self.steps = self.hits = self.misses = 0
+        self.checkpoint_t = -math.inf  # sim time of the last checkpoint taken
+        self.resumed: dict[str, Any] = {}  # where the counts came from, when resumed
 
     def handle(self, topic: str, msg: Message) -> None:
         if topic == PROPRIO_TOPIC and isinstance(msg, ProprioBelief):
@@ -218,8 +222,31 @@ class InteroCore:
         k = self.cfg.persistence
         return k * self.q_target + (1.0 - k) / len(self.q_target)
 
+    def checkpoint_due(self) -> bool:
+        """Whether intero.checkpoint_s of play (sim time of the beliefs stepped on) has
+        passed since the last checkpoint taken (the first is due after one interval of
+        play; 0: never, only at a stop)."""
+        every = self.cfg.checkpoint_s
+        if every <= 0 or not math.isfinite(self.belief_t):
+            return False
+        if not math.isfinite(self.checkpoint_t):
+            self.checkpoint_t = self.belief_t  # play starts here
+            return False
+        return self.belief_t - self.checkpoint_t >= every
+
+    def checkpointed(self) -> None:
+        """A checkpoint of the counts as they stand was written."""
+        self.checkpoint_t = self.belief_t
+
     def extra_stats(self) -> dict[str, Any]:
-        return {"steps": self.steps, "hits": self.hits, "misses": self.misses}
+        return {
+            "steps": self.steps,
+            "hits": self.hits,
+            "misses": self.misses,
+            "counts_digest": self.counts.digest(),
+            "checkpoint_t": self.checkpoint_t if math.isfinite(self.checkpoint_t) else None,
+            **self.resumed,
+        }
 
     def close(self) -> Path | None:
         """The run is over: write the counts to intero.save_counts (if set); its path."""

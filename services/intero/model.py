@@ -51,6 +51,7 @@ whose bin is unpredictable), so G is taken over o_intero alone.
 
 from __future__ import annotations
 
+import hashlib
 import math
 import os
 import zipfile
@@ -418,6 +419,25 @@ class Transitions:
         return (self.counts.toarray() + self.flat) * self.scale[None, :]
 
 
+# The counts file's layout: 2 since the hit mapping is tied by (arrival, crossing - paddle
+# offset); files of another layout are refused, naming it.
+COUNTS_FORMAT = 2
+
+
+def _fsync_folder(folder: Path) -> None:
+    """Make a rename in ``folder`` durable (where the OS allows opening a folder)."""
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
 # Entries of q(s) below this fraction of its largest are left out of a learned transition
 # (a soft belief has every state nonzero; its outer product would fill all n^2 counts).
 LEARN_CUTOFF = 1e-3
@@ -520,9 +540,12 @@ class Counts:
             )
             self.b = self.b + step
 
-    def save(self, path: str | os.PathLike) -> None:
+    def save(self, path: str | os.PathLike, t: float = 0.0, steps: int = 0) -> None:
         """Write the counts to ``path`` (npz) whole or not at all: into a temporary file
-        beside it, then renamed over it (a run stopped mid-write leaves the old file)."""
+        beside it, flushed to the disk (fsync), then renamed over it and the rename made
+        durable (the folder fsynced): a run stopped or killed mid-write, or a machine that
+        loses power, leaves the old file. ``t`` and ``steps``: the sim time and the steps
+        of play they hold (:meth:`stamp` reads them back)."""
         path = Path(path)
         b = self.b.tocoo()
         tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
@@ -530,16 +553,45 @@ class Counts:
             with open(tmp, "wb") as f:
                 np.savez_compressed(
                     f,
+                    version=np.array(COUNTS_FORMAT),
                     a=self.a,
                     b_data=b.data,
                     b_row=b.row,
                     b_col=b.col,
                     flat=np.array(self.flat),
                     shape=np.array(self.shape),
+                    t=np.array(float(t)),
+                    steps=np.array(int(steps)),
                 )
+                f.flush()
+                os.fsync(f.fileno())
             os.replace(tmp, path)
+            _fsync_folder(path.parent)
         finally:
             tmp.unlink(missing_ok=True)
+
+    def digest(self) -> str:
+        """A short fingerprint of the counts (sha256 of a, b's entries in order, the flat
+        count): equal counts, equal digests, so a resumed process can be checked against
+        the file it resumed from."""
+        b = self.b.tocsc()
+        b.sum_duplicates()
+        b.sort_indices()
+        h = hashlib.sha256()
+        for part in (self.a, b.data, b.indices, b.indptr, np.array(self.flat)):
+            h.update(np.ascontiguousarray(part).tobytes())
+        return h.hexdigest()[:16]
+
+    @staticmethod
+    def stamp(path: str | os.PathLike) -> tuple[float, int]:
+        """(t, steps) a counts file was saved with ((0, 0) when it has none); ValueError
+        naming the file when it is unreadable."""
+        try:
+            with np.load(path) as f:
+                t = float(f["t"]) if "t" in f.files else 0.0
+                return t, int(f["steps"]) if "steps" in f.files else 0
+        except (OSError, KeyError, ValueError, zipfile.BadZipFile) as exc:
+            raise ValueError(f"{path}: not a level 4 counts file ({exc})") from None
 
     @classmethod
     def load(cls, path: str | os.PathLike, bins: Bins) -> Counts:
@@ -551,10 +603,19 @@ class Counts:
             raise ValueError(f"{path}: no such counts file")
         try:
             with np.load(path) as f:
+                version = int(f["version"]) if "version" in f.files else 1
+                if version != COUNTS_FORMAT:
+                    raise ValueError(
+                        f"{path}: counts format {version}, this build reads {COUNTS_FORMAT}"
+                    )
                 a, flat = f["a"].astype(float), float(f["flat"])
                 shape = tuple(int(v) for v in f["shape"])
                 data, row, col = f["b_data"], f["b_row"], f["b_col"]
-        except (OSError, KeyError, ValueError, zipfile.BadZipFile) as exc:
+        except (OSError, KeyError, zipfile.BadZipFile) as exc:
+            raise ValueError(f"{path}: not a level 4 counts file ({exc})") from None
+        except ValueError as exc:
+            if str(exc).startswith(f"{path}: counts format"):
+                raise
             raise ValueError(f"{path}: not a level 4 counts file ({exc})") from None
         if shape != want or a.shape != (3, bins.n_hit_cells):
             raise ValueError(f"{path}: counts for grid {shape}, this config has {want}")
