@@ -637,7 +637,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--naive",
         action="store_true",
         help="learn the game from scratch: level 4 starts from flat Dirichlet counts "
-        "(intero.naive) and steers level 3 alone (proprio.fuse_tracking=false)",
+        "(intero.naive) and steers level 3 alone (proprio.fuse_prediction=false)",
     )
     parser.add_argument(
         "--load-counts",
@@ -728,12 +728,12 @@ def run_variant(cfg: Config, name: str, serves: int, seed: int) -> dict[str, Any
 def naive_agent(cfg: Config) -> Config:
     """cfg for an agent that learns the game from scratch (``--naive``): level 4's counts
     start flat (intero.naive) and level 3 steers by level 4 alone while it speaks
-    (proprio.fuse_tracking off: no tracking reflex to lean on, so what it plays is what
-    it has learned)."""
+    (proprio.fuse_prediction off: level 3's own prediction of the crossing does not
+    steer, so where the paddle stands is what level 4 has learned)."""
     return dataclasses.replace(
         cfg,
         intero=dataclasses.replace(cfg.intero, naive=True),
-        proprio=dataclasses.replace(cfg.proprio, fuse_tracking=False),
+        proprio=dataclasses.replace(cfg.proprio, fuse_prediction=False),
     )
 
 

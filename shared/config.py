@@ -127,8 +127,7 @@ class ProprioConfig:
     negative_findings: bool = rng()
     prediction_horizons_s: list = rng()
     intero_timeout_s: float = rng(0.0, 10.0)
-    tracking_sd_m: float = rng(1e-4, 10.0)
-    fuse_tracking: bool = rng()
+    fuse_prediction: bool = rng()
 
 
 @dataclass(frozen=True)

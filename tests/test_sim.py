@@ -228,11 +228,11 @@ def test_the_defaults_run_the_whole_hierarchy_from_vision() -> None:
     from aifpong.sim import parse_levels
 
     cfg = load_config()
-    assert cfg.proprio.evidence == "fovea" and cfg.proprio.fuse_tracking
+    assert cfg.proprio.evidence == "fovea" and cfg.proprio.fuse_prediction
     assert parse_levels(None, cfg.proprio.evidence) == sim.LEVELS
     assert cfg.up.services == ["physics", "camera", "sensory", "proprio", "intero"]
     naive = sim.naive_agent(cfg)
-    assert naive.intero.naive and not naive.proprio.fuse_tracking
+    assert naive.intero.naive and not naive.proprio.fuse_prediction
 
 
 def test_learned_counts_are_saved_and_a_run_starts_from_them(capsys, tmp_path):

@@ -12,12 +12,14 @@ Each tick that finds a new ``physics/state``:
    rate, noise and dropout to emulate vision) or level 2's finding (a sighting, or a
    negative finding: :class:`Miss`), updates the embedding, which the filter takes as the
    ball's generalised data, beside the paddle's y (proprioception);
-4. the target y*: the believed ball y (tracking), fused by precision with level 4's target
-   (``intero/belief``: the Bayesian model average of its target bins and its variance)
-   while that is fresh (``intero_timeout_s``), clipped to the paddle's travel;
+4. the target y*: level 3's own prediction of where the ball will cross the paddle line,
+   fused by precision with level 4's target (``intero/belief``: the Bayesian model average
+   of its target bins and its variance, the cause's empirical prior) while that is fresh
+   (``intero_timeout_s``), clipped to the paddle's travel (:meth:`ProprioCore.target`);
 5. it publishes the action a = -dF/da as ``physics/cmd/paddle`` and the belief with ball
    predictions for level 2 (the embedding's, :meth:`BallEmbedding.ahead`) as
-   ``proprio/belief``, both stamped with the t of the state used.
+   ``proprio/belief`` (with the predicted crossing, level 4's evidence of where the ball
+   will arrive), both stamped with the t of the state used.
 
 The opponent's paddle, which no level feels, is believed from level 2's sightings of it
 (:class:`.opponent.OpponentTrack`); its published moments are the track's, as the ball's
@@ -389,12 +391,12 @@ class ProprioCore:
         far or returning one is known to decimetres, and level 4's choice of where to wait
         leads. Without a prediction (the ball at rest, crawling along a face, or past the
         line) level 4 steers alone; without either, the paddle tracks the believed ball
-        (:meth:`tracking_target`), the last resort of a lost belief. With fuse_tracking off
+        (:meth:`tracking_target`), the last resort of a lost belief. With fuse_prediction off
         (a naive agent: no reflex built in), a fresh level 4 steers alone: y* = y4."""
         self.crossing = self.ball.crossing()
         i = self.intero
         fresh = i is not None and 0.0 <= t - i.t <= self.cfg.intero_timeout_s
-        if fresh and not self.cfg.fuse_tracking:
+        if fresh and not self.cfg.fuse_prediction:
             self.target_source = "intero"
             return _within_travel(i.y_star)
         parts = []  # (mean, variance) of each source of y*
