@@ -224,7 +224,7 @@ def test_the_cache_mount_is_where_vision_train_writes_the_model() -> None:
     assert not model.is_absolute() and model.parts[0] == ".cache"
     assert Path(target) == Path(workdir) / ".cache"
     assert parse(PRODUCED[".cache"].split()[1:]).vision_command == "train"
-    readme = (ROOT / "README.md").read_text()
+    readme = (ROOT / "docs" / "usage.md").read_text()
     assert "aifpong vision train" in readme and str(model) in readme
 
 

@@ -258,7 +258,7 @@ def test_a_match_between_three_hosts(hosts: Hosts) -> None:
 
 def _linked_router_config() -> str:
     """README's config of a router that connects to another ("A router per host")."""
-    readme = (ROOT / "README.md").read_text()
+    readme = (ROOT / "docs" / "usage.md").read_text()
     section = readme.split("**A router per host.**", 1)[1]
     (block,) = re.findall(r"```json5\n(.*?)```", section.split("**The network.**", 1)[0], re.S)
     assert "HOST_A" in block
