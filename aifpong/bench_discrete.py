@@ -12,11 +12,13 @@ Keys (microseconds per call, best of interleaved rounds): ``discrete_infer_us_<m
 plus the policy posterior), ``pymdp_infer_us_<m>``, ``pymdp_efe_us_<m>`` (the same calls,
 ``run_factorized_fpi`` and ``update_posterior_policies`` under ``equinox.filter_jit``), and
 ``discrete_speedup_<m>`` = pymdp / ours for inference plus EFE. The headline keys without a
-suffix are the 3-factor model's (the larger one).
+suffix are the 3-factor model's (the larger one). Without the ``peers`` extra (pymdp and
+JAX) only ours are timed, and ``pymdp`` says how to install it.
 """
 
 from __future__ import annotations
 
+import importlib.util
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -156,22 +158,40 @@ def _interleaved_us(
     return {k: float(np.min(v) * 1e6) for k, v in times.items()}
 
 
-def bench_discrete(quick: bool) -> dict[str, float]:
-    """Per-model and headline timings of ours and pymdp's inference and EFE."""
+# What `bench` says in place of pymdp's figures when the peers extra is not installed.
+PEERS_MISSING = "not installed: pip install -e '.[peers]' to time pymdp beside ours"
+
+
+def peers_installed() -> bool:
+    """Whether pymdp and its JAX stack (the ``peers`` extra) can be imported."""
+    return all(importlib.util.find_spec(name) is not None for name in ("pymdp", "jax", "equinox"))
+
+
+def bench_discrete(quick: bool) -> dict[str, Any]:
+    """Per-model and headline timings of ours and pymdp's inference and EFE; without the
+    peers extra, ours alone and ``pymdp`` saying how to install it."""
     repeats, number = (15, 30) if quick else (31, 100)
-    out: dict[str, float] = {}
+    peers = peers_installed()
+    out: dict[str, Any] = {}
     for name, model in bench_models(np.random.default_rng(0)).items():
         fns: dict[str, Callable[[], Any]] = {}
-        for label, (infer, efe) in (("discrete", ours(model)), ("pymdp", pymdp_calls(model))):
+        calls = [("discrete", ours(model))] + ([("pymdp", pymdp_calls(model))] if peers else [])
+        for label, (infer, efe) in calls:
             qs = infer()
             fns[f"{label}_infer_us_{name}"] = infer
             fns[f"{label}_efe_us_{name}"] = lambda e=efe, q=qs: e(q)
         out.update(_interleaved_us(fns, repeats, number))
-        mine = out[f"discrete_infer_us_{name}"] + out[f"discrete_efe_us_{name}"]
-        theirs = out[f"pymdp_infer_us_{name}"] + out[f"pymdp_efe_us_{name}"]
-        out[f"discrete_speedup_{name}"] = theirs / mine
-    for key in ("discrete_infer_us", "discrete_efe_us", "pymdp_infer_us", "pymdp_efe_us"):
+        if peers:
+            mine = out[f"discrete_infer_us_{name}"] + out[f"discrete_efe_us_{name}"]
+            theirs = out[f"pymdp_infer_us_{name}"] + out[f"pymdp_efe_us_{name}"]
+            out[f"discrete_speedup_{name}"] = theirs / mine
+    headline = ("discrete_infer_us", "discrete_efe_us") + (
+        ("pymdp_infer_us", "pymdp_efe_us") if peers else ()
+    )
+    for key in headline:
         out[key] = out[f"{key}_3f"]
+    if not peers:
+        out["pymdp"] = PEERS_MISSING
     return out
 
 

@@ -99,3 +99,22 @@ def test_the_hierarchy_latency_pairs_messages_by_their_stamps() -> None:
     figures = summarise(hops)
     assert figures["latency_sensorimotor_ms_p99"] == pytest.approx(58.0)
     assert figures["latency_sightings"] == 1
+
+
+def test_without_pymdp_the_discrete_bench_times_ours_and_says_what_to_install(
+    monkeypatch,
+) -> None:
+    """A plain install lacks the peers extra (pymdp, JAX): the discrete section times our
+    engine alone and names the extra instead of failing on the import."""
+    import importlib.util
+
+    from aifpong import bench_discrete
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(
+        importlib.util, "find_spec", lambda name, *a: None if name == "pymdp" else real(name, *a)
+    )
+    out = bench_discrete.bench_discrete(quick=True)
+    assert out["pymdp"] == bench_discrete.PEERS_MISSING and "[peers]" in out["pymdp"]
+    assert out["discrete_infer_us"] > 0 and out["discrete_efe_us"] > 0
+    assert not [key for key in out if key.startswith("pymdp_")]
