@@ -37,8 +37,8 @@ COMMAND_TOPICS = ("physics/cmd/paddle", "camera/cmd/eye")
 BAD_LOG_PERIOD_S = 5.0
 LATENCY_WINDOW = 2000
 # A rate loop this far behind (s) catches up by running its missed ticks back to back: on
-# 2 cores, a 250 Hz loop is often pre-empted for a few ms, and skipping every tick more
-# than one period late cost the camera 9 % of its rate. Beyond it, the loop has stalled.
+# a busy machine a 250 Hz loop is often pre-empted for a few ms, and skipping every tick
+# more than one period late would cost it a share of its rate. Beyond it, it has stalled.
 CATCH_UP_S = 0.02
 # Samples a latest-value inbox holds between reads: the reader keeps the newest valid one
 # and decodes the rest only to count them, so a flood costs at most this many decodes a read.

@@ -419,8 +419,8 @@ class Transitions:
         return (self.counts.toarray() + self.flat) * self.scale[None, :]
 
 
-# The counts file's layout: 2 since the hit mapping is tied by (arrival, crossing - paddle
-# offset); files of another layout are refused, naming it.
+# The counts file's layout: 2, the hit mapping tied by (arrival, crossing - paddle offset);
+# files of another layout are refused, naming it.
 COUNTS_FORMAT = 2
 
 

@@ -561,8 +561,8 @@ class BallEmbedding:
         """The player's paddle felt the ball at t: it is at the face x = player_line, its y
         within reach r of the paddle's centre (uniform: N(paddle_y, r^2 / 3)), leaving (vx >
         0). The touch settles what was followed beside the belief (the miss, at this
-        paddle: traced, a miss kept beside a felt return later took over on a look that
-        missed the ball by 3 cm, and the belief sat behind the paddle for 0.2 s). A belief
+        paddle: a ball felt was met, and a miss kept beside it could take over on a look
+        that merely missed the ball, leaving the belief behind the paddle). A belief
         within TOUCH_NEAR_M of the face agrees: turned if still coming in (vx -> -e vx; a
         contact is felt from its first millisecond), then updated by that position. Any
         other (the ball lost and believed elsewhere) is placed there: vx = e |vx| and vy
@@ -615,12 +615,11 @@ class BallEmbedding:
     def _deflection_beside(self, p: float) -> None:
         """After a touch with probability p of a hit at the paddle's end edge: the ball
         deflected along the face (:func:`_deflected`, as at the opponent's) followed beside
-        the return at odds p / (1 - p), the likelier of the two the belief. Traced (seed 2):
-        a ball off the paddle's very end crawled along its face for a second, level 2
-        looking along the return's path. The odds were once a corner hit's (beyond the flat
-        reach), and traced (seed 1): a touch at 0.89 of the half length made the crawl the
-        belief at odds 10^6 to 1, the ball returned at 1.2 m/s, and the belief sat at the
-        paddle for 0.9 s."""
+        the return at odds p / (1 - p), the likelier of the two the belief. A ball off the
+        paddle's very end may crawl along its face for seconds, where looks that follow the
+        return's path would not find it. The odds are the end edge's (the ball's centre
+        beyond the face's end), so a touch within the flat face, which returns the ball
+        specularly, leaves the return the belief."""
         if not p > MIN_OUTCOME_P or self.rules.opponent_aim_sd <= 0.0:
             return  # ruled out, or not modelled (opponent_aim_sd 0: the plain rules)
         p = min(p, 1.0 - MIN_OUTCOME_P)

@@ -278,10 +278,8 @@ class ProprioCore:
         centre; the serve (the rally coming into play) launches it. And what the paddle
         feels: a contact (rally_touches up by one: a hit, or a meeting with its end edge
         that did not turn the ball) is a touch (see :meth:`.ball.BallEmbedding.felt_touch`).
-        Traced before it was felt (seed 2, 200 serves): 84 % of the squared error was two
-        balls met by the paddle's end edge, vx -1.23 -> -0.14, no hit on the scoreboard,
-        which crawled behind the face for a second while the belief took them as
-        returned."""
+        A ball met by the paddle's end edge may leave without turning and with no hit on
+        the scoreboard; only the touch tells it was met."""
         now = (state.serve, state.in_play, state.rally_touches)
         before = self.rally
         if before is None or now[0] != before[0] or (not now[1] and before[1]):

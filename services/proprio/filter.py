@@ -165,9 +165,8 @@ class GameBelief:
         cov = self.gf.cov[:NX, :NX].copy()
         # The ball's uncertainty is the embedding's (a filtering covariance); the filter's
         # curvature would only echo the sensing floor it was given. So is its mean: the
-        # filter's own ball velocity lags the embedding's at bounces and between sightings
-        # (over 0.5 m/s off on a fifth of the steps in play, the embedding's on 2-6 %), and
-        # a mean without its own covariance would mislead whoever reads the two together.
+        # filter's own ball velocity lags the embedding's at bounces and between sightings,
+        # and a mean without its own covariance would mislead whoever reads the two together.
         cov[:4, :] = cov[:, :4] = 0.0
         cov[:4, :4] = ball_P
         mean = self.gf.x[0].copy()

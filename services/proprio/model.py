@@ -17,17 +17,16 @@ Flow x' = f(x, v), linear::
 Walls: reflection at the bounce (:meth:`GameModel.reflect`), not a force in f. When the
 believed ball centre passes the wall line |by| = h = FIELD_HALF_Y - BALL_RADIUS moving
 out, the generalised ball state is mirrored: by -> 2 h sign(by) - by, and every order of
-motion of by and bvy changes sign. Why not a smooth stiff restoring force in f (tried
-first): the filter descends dF/du on prediction errors linearised at order 0, and a stiff
-force gives eps_x of bvy' a Jacobian of thousands in by; without ball evidence the belief
-then found it cheaper to stop the ball short of the wall than to reverse its velocity
-(the believed ball stuck 3 cm from the wall for the rest of a 1 s gap). Mirroring keeps
-f linear (its Jacobians constant), is exact for a specular bounce, and agrees with the
-intercept baseline's wall folding. The opponent is not in g (below), so the filter's
-belief about it is its prior; it is not coupled to the ball, so its flow error can never
-pull the ball's belief. What level 3 publishes about the opponent is its track
-(:mod:`.opponent`, from level 2's sightings and the opponent's policy), as the ball's is its
-evidence embedding.
+motion of by and bvy changes sign. Why not a smooth stiff restoring force in f: the
+filter descends dF/du on prediction errors linearised at order 0, and a stiff force gives
+eps_x of bvy' a Jacobian of thousands in by; without ball evidence the belief then finds
+it cheaper to stop the ball short of the wall than to reverse its velocity, and sticks
+there until a sighting comes. Mirroring keeps f linear (its Jacobians constant), is exact
+for a specular bounce, and agrees with the intercept baseline's wall folding. The opponent
+is not in g (below), so the filter's belief about it is its prior; it is not coupled to
+the ball, so its flow error can never pull the ball's belief. What level 3 publishes about
+the opponent is its track (:mod:`.opponent`, from level 2's sightings and the opponent's
+policy), as the ball's is its evidence embedding.
 
 Observation y = g(x, v) = [py, bx, by]: own paddle y (proprioception) and ball position.
 """

@@ -271,8 +271,7 @@ class SensoryCore:
         the ball. o(B) holds none of level 3's predictions: multiplying a diffused q(B)
         that already holds the last one by the next would raise the prediction to a power
         over the fixations, and a lost ball's table-wide prediction (sd 0.84 x 0.42 m) would
-        shrink into a search of the middle (traced: 8.5 s of looks within x -0.4 to 0.75 m,
-        the ball at x 0.8-1.26 m).
+        shrink into a search of the middle, never reaching the ends where the ball is.
         """
         p, s = self.prediction, self.cfg
         if p is None or not len(p.pred_t) or when - p.t > s.prediction_timeout_s + self.period:
@@ -289,7 +288,7 @@ class SensoryCore:
 
         A lost ball's prediction is the moments of that uniform: as a Gaussian it still
         peaks at the table's centre (there 20 times its density at a corner of the play
-        area), and the search it led never reached the ends, where a ball deflected along
+        area), and a search led by it does not reach the ends, where a ball deflected along
         a paddle's face goes.
         """
         floor = self.cfg.prior_floor
@@ -310,12 +309,12 @@ class SensoryCore:
         exp(BALL_IN_SAMPLE_NATS) (beyond which the ball counts as seen).
 
         The weak models give a block to its largest object, so "paddle" says nothing of
-        the ball; the locator's disk model does (measured, 40 serves: a paddle block
-        without the ball gives ln B about -1.6, one with it beside the paddle a median
-        of 18). Taken as saying nothing, the opponent's block was looked at again and
-        again in a search (traced: every 0.3 s for 3.5 s, ratio 1 each time). Only this
-        level's search takes it: sent up, such weak misses at the player's paddle (5 % of
-        balls beside it give ln B < -0.9) cut level 3's belief as the ball meets it.
+        the ball; the locator's disk model does (a paddle block without the ball gives ln B
+        about -1.6, one with the ball beside the paddle far more). Taken as saying nothing
+        (ratio 1), a look at a paddle's block would teach nothing and stay the best look,
+        and a search would look there again and again. Only this level's search takes it:
+        sent up, such weak misses at the player's paddle (a ball beside it can still give a
+        negative ln B) would cut level 3's belief as the ball meets it.
         """
         if self._paddle_reading() and math.isfinite(log_bf):
             return math.exp(max(min(log_bf, BALL_IN_SAMPLE_NATS), -PADDLE_FINDING_NATS))
@@ -341,12 +340,12 @@ class SensoryCore:
         player's, which it feels, and the opponent's while level 3 knows its y to within
         OPPONENT_KNOWN_SD (from level 2's sightings of it and its policy).
 
-        Not an opponent known only by its prior: marked at the centre, its blocks were
+        Not an opponent known only by its prior: marked at the centre, its blocks would be
         foreseen to read "paddle" whatever the ball did, so a look that read background
-        while the opponent was elsewhere had likelihood ratio 1 (both outcomes at the
-        confusion floor): nothing learnt, the same look stayed best, and a search looked at
-        one block for 3 s (traced). A block that does hold it reads "paddle", which the
-        locator's Bayes factor weighs (:meth:`_finding_ratio`).
+        while the opponent was elsewhere would have likelihood ratio 1 (both outcomes at the
+        confusion floor): nothing learnt, the same look best again, and a search stuck on
+        one block. A block that does hold it reads "paddle", which the locator's Bayes
+        factor weighs (:meth:`_finding_ratio`).
         """
         p = self.prediction
         if p is None:
@@ -405,16 +404,16 @@ class SensoryCore:
         """Whether a sample the weak models call a paddle holds the ball beside it: their
         labels give a block to its largest object, so a ball at a paddle's face is
         "paddle" to them; the locator's Bayes factor (ball and paddle against the paddle
-        alone) tells them apart (measured on renders: above 4 nats with the ball there at
-        h <= 4, under -0.8 without)."""
+        alone) tells them apart (above 4 nats with the ball there at h <= 4, under -0.8
+        without)."""
         return self._paddle_reading() and log_bf > BALL_IN_SAMPLE_NATS
 
     def _ball_in_periphery(self, log_bf: float) -> bool:
         """Whether a sample the weak models call background holds the ball in its coarser
         cells: they read the block's own finest cell, empty, while the level-4 and 5 cells
-        around it show the ball, and the locator's Bayes factor says so (traced, 15 serves:
-        10 of 102 background readings, ln B 40-160, the ball 2-7 cm outside the block; the
-        rest at -1.6). The block itself is still found empty."""
+        around it show the ball, a few cm outside the block, and the locator's Bayes factor
+        says so (far above BALL_IN_SAMPLE_NATS; an empty sample gives about -1.6). The block
+        itself is still found empty."""
         landed = self.landed
         return (
             landed is not None

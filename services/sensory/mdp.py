@@ -58,9 +58,9 @@ BLOCK_CELLS = (1, 1, 1, 2, 4)
 CONFUSION_FLOOR = 1e-3
 # s_h[c]: the share of samples holding the ball beside paddle c (rows: background, ball,
 # player, opponent; columns h = 1..5) in which the ball is told apart (the locator's ln B
-# above 3). Measured (60 serves on each of seeds 0 and 1, samples the weak models called a
-# paddle): 1.0 at h <= 4 for both; at h = 5, 0.90-0.92 beside the felt player's paddle
-# (taken off first) and 0.57-0.62 beside the opponent's (fitted).
+# above 3, in samples the weak models call a paddle): every one at h <= 4 for both; at
+# h = 5, about 0.9 beside the felt player's paddle (taken off first) and 0.6 beside the
+# opponent's (fitted).
 BESIDE_PADDLE_TOLD = np.array(
     [[1.0] * 5, [1.0] * 5, [1.0, 1.0, 1.0, 1.0, 0.9], [1.0, 1.0, 1.0, 1.0, 0.6]]
 )
@@ -179,9 +179,8 @@ class SaccadeModel:
         expected information gain. With p_land (5, n): the probability that the eye lands
         in the block in time for a sample, the sample, and so the information, comes only
         then, the outcome's preference still counted: G = -p_land I - E_q(o)[ln C(o)]. A
-        search of a flat prior then looks near the eye first; without it, traced in two
-        losses, 10 of 66 and 25 of 101 looks went to a block too far to reach within the
-        fixation and taught nothing."""
+        search of a flat prior then looks near the eye first; without it, a search sends
+        looks to blocks too far to reach within the fixation, which teach nothing."""
         m = self.block_masses(q)[..., None]  # (5, n, 1)
         inside = self.inside_rows(background)  # (5, n or 1, 4)
         outside = self.outside_rows(background)  # (5, n, 4)

@@ -38,15 +38,15 @@ Why the defaults (kappa = 150/s, n = 2, Pi_z = 1e8, Pi_w = 1e4, Pi_v = 1e10, s =
 - n = 2 (position and velocity): the plant holds a velocity over each tick, so the sensed
   eye path is piecewise linear; the quadratic through 3 samples (n = 3) reads
   y' = 1.5 a(t-1) - 0.5 a(t-2), and the reflex a(t) = x' - 0.5 a(t-1) + 0.5 a(t-2) then
-  has a root at -1: a sustained tick-to-tick oscillation (measured). With n = 2,
+  has a root at -1: a sustained tick-to-tick oscillation. With n = 2,
   y' = a(t-1) exactly and the reflex is a = x' (the belief's velocity).
 - The belief's velocity must follow the flow, not the sensed velocity (else action only
   confirms what the eye already does): Pi_w R_00 >> Pi_z R_11 = Pi_z 2 s^2 (1e4 >> 200).
 - The believed position must follow the sense, not be dragged to the target through
   eps_x. eps_x is mostly absorbed by the believed velocity (its sensed precision is low),
-  so Pi_z = 1e8 against Pi_w kappa^2 = 2.25e8 leaves a lead of 0.018 at a target change
-  (measured); kappa = 250 drags the believed eye 0.21 ahead of the real one and slows
-  the landing, Pi_w = 1e5 likewise.
+  so Pi_z = 1e8 against Pi_w kappa^2 = 2.25e8 leaves a lead of about 0.02 at a target
+  change; a larger kappa or Pi_w drags the believed eye well ahead of the real one and
+  slows the landing.
 - The cause must stay at eta through the flight (a cause drifting past eta overshoots):
   Pi_v >> Pi_w kappa^2. Its posterior then narrows by only ~2 %, but BMR reads the
   likelihood's mean exactly, and that likelihood (precision ~ Pi_w kappa^2) is sharp.
@@ -293,9 +293,9 @@ def landing_time(
 
         t = (D - max(r_in, r*)) / V  [if D > r*]  +  ln(min(D, r*) / r_in) / kappa  [if r_in < r*].
 
-    Measured against the filter and the camera's plant (45 saccades of 0.05-1.75 units, the
-    cell, 2 x 2 and 4 x 4 blocks): the simulated landing, a whole number of 4 ms ticks, lies
-    within a tick of this time (-2.7 to +3.7 ms)."""
+    The landing of the filter driving the camera's plant, a whole number of ticks, lies
+    within about a tick of this time, from the cell to the 4 x 4 block, short saccades
+    and long."""
     d = np.asarray(centres, dtype=float) - np.asarray(start, dtype=float)
     D = np.hypot(d[..., 0], d[..., 1])
     with np.errstate(divide="ignore", invalid="ignore"):

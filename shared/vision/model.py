@@ -369,8 +369,8 @@ class WeakModels:
         out. Each cell's model is of its own label, and one z stands for all the sample's
         cells, so an empty fine cell beside a paddle whose coarser cells hold that paddle
         has no class at all (background never saw the paddle's edges, the paddle never an
-        empty cell). Summed whole, such a sample said nothing (q uniform) just where the
-        ball meets a paddle; its own block still says what is in it.
+        empty cell). Summed whole, such a sample would say nothing (q uniform) just where
+        the ball meets a paddle; its own block still says what is in it.
         """
         index = [int(_OFFSET[k] + row * _COLS[k] + col) for k, row, col in cells.tolist()]
         running = np.cumsum(self.loglik_cells(index, coeffs), axis=0)

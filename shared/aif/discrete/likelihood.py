@@ -318,7 +318,7 @@ def _contract_rows(
     """
     n_o = T.shape[0]
     # A C-ordered right operand: numpy's matmul against a transposed view of a small
-    # matrix takes a slow path (30x here).
+    # matrix takes a far slower path.
     X = T.reshape(-1, T.shape[-1]) @ np.ascontiguousarray(rows[-1].T)  # (n_o * n_1.., K_k)
     rest = rows[-1].shape[0]
     for i in range(len(rows) - 2, -1, -1):
