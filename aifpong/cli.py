@@ -38,6 +38,8 @@ LAZY_COMMANDS = {
     "info": ("aifpong.recording", "what an MCAP recording holds: topics, counts, rates"),
     "video": ("aifpong.video", "draw a recording (.mcap) as a film with the beliefs laid over it"),
     "report": ("aifpong.report", "figures of a recording (.mcap) and an index.html of them"),
+    "export": ("aifpong.foxglove", "convert a recording (.mcap) for Foxglove: --foxglove OUT.mcap"),
+    "foxglove": ("aifpong.foxglove", "serve the live bus to Foxglove on its WebSocket protocol"),
 }
 # Set by `up` in its children: the supervisor's pid, so a child dies with its supervisor.
 SUPERVISOR_ENV = "AIFPONG_SUPERVISOR_PID"

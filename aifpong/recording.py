@@ -17,6 +17,7 @@ here yield them all and stop quietly at the cut.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import heapq
 import json
@@ -560,6 +561,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
             "--duration", type=_positive_finite, metavar="S", help="stop after S seconds"
         )
         _add_common(parser)
+        parser.add_argument(
+            "--foxglove",
+            metavar="FOX.mcap",
+            help="also write every sample, converted as `aifpong export --foxglove` does, to "
+            "an MCAP file Foxglove opens (needs the foxglove extra)",
+        )
         parser.epilog = (
             "Every sample is stored byte for byte with its receive wall time as log time "
             "and its zenoh timestamp as publish time (liveliness tokens and query replies "
@@ -666,8 +673,8 @@ class _Owners:
         return owner == index
 
 
-def _drain(taps: list[Any], owners: _Owners, recorder: Recorder) -> None:
-    """Write what every tap holds, in receive order."""
+def _drain(taps: list[Any], owners: _Owners, recorder: Recorder, fox: Any = None) -> None:
+    """Write what every tap holds, in receive order (and to the Foxglove file ``fox``)."""
     batch = []
     for index, tap in enumerate(taps):
         for key, payload, recv_wall, stamp in tap.drain():
@@ -677,6 +684,24 @@ def _drain(taps: list[Any], owners: _Owners, recorder: Recorder) -> None:
     for recv_wall, key, payload, stamp in batch:
         log_ns = int(recv_wall * 1e9)
         recorder.write(key, payload, log_ns, _stamp_ns(stamp, log_ns))
+        if fox is not None:
+            fox.sink.log_payload(key, payload, log_ns)
+
+
+def _foxglove_file(args: argparse.Namespace, out: Path, meta: dict[str, str]) -> Any:
+    """The Foxglove file `record --foxglove` writes as it records (aifpong.foxglove, the
+    conversion `export --foxglove` makes), or a null context without the option."""
+    if args.foxglove is None:
+        return contextlib.nullcontext()
+    from aifpong import foxglove
+
+    if Path(args.foxglove).resolve() == out.resolve():
+        raise RecordingError("--foxglove names the recording itself: give another file")
+    meta = {"prefix": args.cfg.bus.prefix, **meta}
+    try:
+        return foxglove.foxglove_file(args.foxglove, meta, args.cfg, "--foxglove")
+    except foxglove.FoxgloveError as exc:
+        raise RecordingError(str(exc)) from None
 
 
 def _record(args: argparse.Namespace) -> int:
@@ -690,7 +715,8 @@ def _record(args: argparse.Namespace) -> int:
         key_filter([pattern])  # refuse a bad expression before connecting
     stop = wait_for_signal()
     meta = {"source": "bus", "clock": "wall", "keys": " ".join(patterns)}
-    with connected_bus(args.cfg.bus, "record", connect=args.connect) as bus:
+    fox_file = _foxglove_file(args, out, meta)  # a missing extra is refused before connecting
+    with fox_file as fox, connected_bus(args.cfg.bus, "record", connect=args.connect) as bus:
         taps = [bus.tap(pattern) for pattern in patterns]
         owners = _Owners(patterns)
         start = time.monotonic()
@@ -698,16 +724,18 @@ def _record(args: argparse.Namespace) -> int:
         with Recorder(out, bus.prefix, meta) as recorder, _Status(_progress_enabled(args)) as st:
             _say(f"record: recording {', '.join(map(bus.key, patterns))} to {out}")
             while not stop.is_set() and (end is None or time.monotonic() < end):
-                _drain(taps, owners, recorder)
+                _drain(taps, owners, recorder, fox)
                 st.show(_record_line(recorder, time.monotonic() - start, taps))
                 stop.wait(POLL_S)
-            _drain(taps, owners, recorder)
+            _drain(taps, owners, recorder, fox)
         elapsed = time.monotonic() - start
     summary = {
         **recorder.summary(),
         "elapsed_s": round(elapsed, 3),
         "drops": sum(tap.stats.drops for tap in taps),
     }
+    if fox is not None:
+        summary["foxglove"] = fox.summary()
     print(json.dumps(summary), flush=True)
     return 0
 
