@@ -40,6 +40,7 @@ LAZY_COMMANDS = {
     "report": ("aifpong.report", "figures of a recording (.mcap) and an index.html of them"),
     "export": ("aifpong.foxglove", "convert a recording (.mcap) for Foxglove: --foxglove OUT.mcap"),
     "foxglove": ("aifpong.foxglove", "serve the live bus to Foxglove on its WebSocket protocol"),
+    "view": ("aifpong.view", "the match in a web page, live from the bus or from a recording"),
 }
 # Set by `up` in its children: the supervisor's pid, so a child dies with its supervisor.
 SUPERVISOR_ENV = "AIFPONG_SUPERVISOR_PID"
@@ -293,6 +294,19 @@ def _add_up_arguments(p: argparse.ArgumentParser) -> None:
         action="store_true",
         help="user/password auth + access control (configs/zenoh/router-secure.json5): each "
         "service signs in as itself, with a password made for the run (or bus.credentials_file)",
+    )
+    p.add_argument(
+        "--view",
+        action="store_true",
+        help="also serve the live view (a web page of the match, as `aifpong view`) on "
+        "127.0.0.1, against up's own router; its address is logged",
+    )
+    p.add_argument(
+        "--view-port",
+        type=int,
+        default=8080,
+        metavar="PORT",
+        help="the view's port with --view (default 8080; 0: any free port)",
     )
 
 

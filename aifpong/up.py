@@ -303,6 +303,11 @@ class Run:
     def __init__(self, args: argparse.Namespace, cfg: Config) -> None:
         self.args, self.cfg = args, cfg
         self.names = _service_names(args, cfg)
+        self.view: Any = None  # --view: the live page's server (aifpong.view), once started
+        if getattr(args, "view", False):
+            from aifpong.view import check_up_view
+
+            check_up_view()  # a missing extra stops `up` before anything starts
         self.listen = args.listen or list(cfg.bus.router_listen)
         connect = [_connectable(ep) for ep in self.listen]
         self.log_dir = self._log_dir()
@@ -376,6 +381,8 @@ class Run:
         state = watcher.poll()
         if self.live is not None:
             footer = f"service logs: {self.log_dir}   Ctrl-C stops everything"
+            if self.view is not None:
+                footer += f"   view: {self.view.url}"
             self.live.update(
                 render(state.snapshot(), self.supervisor.notes(), footer), refresh=True
             )
@@ -403,6 +410,7 @@ class Run:
         bus = Bus(router, self.cfg.bus.prefix, "up")
         summary: dict[str, Any] = {}
         try:
+            self._start_view(router)
             watcher = Watcher(bus, self.cfg.bus.stats_period_s, tuple(self.names))
             log.info("router on %s; starting %s", ", ".join(self.listen), ", ".join(self.names))
             if secure is not None:
@@ -417,6 +425,8 @@ class Run:
             summary.update(self._services(watcher))
         finally:
             self.supervisor.stop_all()
+            if self.view is not None:
+                self.view.close()
             bus.close()
             router.close()
         wall = time.monotonic() - started
@@ -424,6 +434,16 @@ class Run:
         summary.update(wall_s=wall, cpu_seconds=cpu, cpu_cores=cpu / wall if wall > 0 else 0.0)
         summary["run_dir"] = str(self.run_dir)
         return summary
+
+    def _start_view(self, router: Any) -> None:
+        """--view: serve the live page against this router before any child starts, so a
+        port in use stops `up` at once (UsageError, exit 2)."""
+        if not getattr(self.args, "view", False):
+            return
+        from aifpong.view import serve_live
+
+        self.view = serve_live(self.cfg, router, self.args.view_port)
+        log.info("view on %s", self.view.url)
 
     def _supervise(self, watcher: Watcher) -> dict[str, Any]:
         missing = self.wait_alive(watcher)
