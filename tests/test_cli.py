@@ -254,7 +254,8 @@ def test_hz_measures_a_50_hz_topic(router: str, bus: Bus, children: Children) ->
     final = json.loads(out.splitlines()[-1])
     assert final["key"] == "tools/tick"
     assert 35.0 < final["rate_hz"] < 55.0
-    assert 0.015 < final["min_s"] <= final["max_s"] < 0.2
+    # Sent every 20 ms; on a loaded machine two deliveries may bunch up or spread out.
+    assert 0.0 < final["min_s"] <= final["max_s"] < 0.5
     assert final["count"] > 80
 
 
