@@ -14,6 +14,7 @@ import importlib
 import importlib.metadata
 import importlib.util
 import logging
+import math
 import os
 import signal
 import sys
@@ -235,10 +236,25 @@ def progress_option(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def _positive(text: str) -> float:
-    value = float(text)
-    if not value > 0:
-        raise argparse.ArgumentTypeError(f"{text} is not a positive number")
+def positive_number(text: str) -> float:
+    """An argument that must be a finite number above 0 (durations, rates)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"{text} is not a positive finite number")
+    return value
+
+
+def port_number(text: str) -> int:
+    """An argument that must be a TCP port, 0-65535 (0: any free port)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a port number") from None
+    if not 0 <= value <= 65535:
+        raise argparse.ArgumentTypeError(f"{text} is not a port number (0-65535)")
     return value
 
 
@@ -246,7 +262,7 @@ def _add_monitor_arguments(p: argparse.ArgumentParser) -> None:
     connect_option(p)
     p.add_argument("--once", action="store_true", help="print one snapshot and exit")
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")
-    p.add_argument("--duration", type=_positive, metavar="S", help="stop after S seconds")
+    p.add_argument("--duration", type=positive_number, metavar="S", help="stop after S seconds")
 
 
 def _add_echo_arguments(p: argparse.ArgumentParser) -> None:
@@ -254,16 +270,16 @@ def _add_echo_arguments(p: argparse.ArgumentParser) -> None:
     connect_option(p)
     p.add_argument("--count", type=int, metavar="N", help="exit after N valid messages")
     p.add_argument("--json", action="store_true", help="one JSON object per line")
-    p.add_argument("--duration", type=_positive, metavar="S", help="stop after S seconds")
+    p.add_argument("--duration", type=positive_number, metavar="S", help="stop after S seconds")
 
 
 def _add_hz_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("keyexpr", metavar="KEYEXPR", help="key relative to the prefix")
     connect_option(p)
     p.add_argument(
-        "--window", type=_positive, default=10.0, metavar="S", help="statistics window (s)"
+        "--window", type=positive_number, default=10.0, metavar="S", help="statistics window (s)"
     )
-    p.add_argument("--duration", type=_positive, metavar="S", help="stop after S seconds")
+    p.add_argument("--duration", type=positive_number, metavar="S", help="stop after S seconds")
     p.add_argument("--json", action="store_true", help="one JSON object per report")
 
 
@@ -272,7 +288,7 @@ def _add_up_arguments(p: argparse.ArgumentParser) -> None:
         "--services", metavar="A,B,C", help="comma-separated services (default: up.services)"
     )
     p.add_argument(
-        "--duration", type=_positive, metavar="S", help="run S seconds once all are alive"
+        "--duration", type=positive_number, metavar="S", help="run S seconds once all are alive"
     )
     p.add_argument("--no-monitor", action="store_true", help="no live table; logs to stderr")
     p.add_argument(
@@ -303,7 +319,7 @@ def _add_up_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--view-port",
-        type=int,
+        type=port_number,
         default=8080,
         metavar="PORT",
         help="the view's port with --view (default 8080; 0: any free port)",
@@ -337,7 +353,7 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     p = add("run", "run one service as a node on the bus", cmd_run)
     p.add_argument("service", metavar="SERVICE", help="one of: " + ", ".join(known_services()))
     connect_option(p)
-    p.add_argument("--duration", type=_positive, metavar="S", help="stop after S seconds")
+    p.add_argument("--duration", type=positive_number, metavar="S", help="stop after S seconds")
     _add_up_arguments(add("up", "router + services + live monitor, supervised", cmd_up))
     _add_monitor_arguments(add("monitor", "live table of every service on the bus", cmd_monitor))
     _add_echo_arguments(add("echo", "print decoded messages of a key expression", cmd_echo))

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import sys
 import time
@@ -22,12 +21,13 @@ from collections import Counter
 from pathlib import Path
 from typing import Any
 
-from aifpong.cli import connect_option
+from aifpong.cli import connect_option, port_number, positive_number
 from aifpong.recording import (
     METADATA_NAME,
     RecordingError,
     check_output,
     key_filter,
+    keys_option,
     read_metadata,
     read_records,
 )
@@ -278,37 +278,6 @@ def _serve(args: argparse.Namespace) -> int:
 # --- command line --------------------------------------------------------------------------
 
 
-def _port(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a port number") from None
-    if not 0 <= value <= 65535:
-        raise argparse.ArgumentTypeError(f"{text} is not a port number (0-65535)")
-    return value
-
-
-def _positive(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"{text} is not a positive finite number")
-    return value
-
-
-def _add_keys(parser: argparse.ArgumentParser, what: str) -> None:
-    parser.add_argument(
-        "--keys",
-        nargs="+",
-        action="extend",
-        metavar="KEYEXPR",
-        help=f"key expressions relative to the prefix ({what}), e.g. 'physics/**' "
-        "proprio/belief (default: **, everything)",
-    )
-
-
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The options of `aifpong export` or `aifpong foxglove`, whichever ``parser`` is for."""
     command = parser.prog.rsplit(" ", 1)[-1]
@@ -320,7 +289,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
             metavar="OUT.mcap",
             help="write an MCAP file Foxglove opens (JSON, protobuf images and 3D scenes)",
         )
-        _add_keys(parser, "what to export")
+        keys_option(parser, "what to export")
         parser.epilog = (
             "Every message keeps its recorded log time; one that does not decode is skipped "
             "and counted. A JSON summary goes to stdout. Needs the foxglove extra."
@@ -331,13 +300,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         )
         parser.add_argument(
             "--port",
-            type=_port,
+            type=port_number,
             default=DEFAULT_PORT,
             help=f"port to listen on (default {DEFAULT_PORT}; 0: any free one, printed)",
         )
-        _add_keys(parser, "what to serve")
+        keys_option(parser, "what to serve")
         connect_option(parser)
-        parser.add_argument("--duration", type=_positive, metavar="S", help="stop after S seconds")
+        parser.add_argument(
+            "--duration", type=positive_number, metavar="S", help="stop after S seconds"
+        )
         parser.epilog = (
             "Serves the bus's messages, converted as `export --foxglove` converts them, on "
             "Foxglove's WebSocket protocol, with their receive wall time as log time. Ctrl-C "

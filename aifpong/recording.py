@@ -39,7 +39,7 @@ from mcap.records import Message as McapMessage
 from mcap.stream_reader import StreamReader
 from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, IndexType, Writer
 
-from aifpong.cli import connect_option, progress_option
+from aifpong.cli import connect_option, positive_number, progress_option
 from shared.messages import REGISTRY, Message, MessageError, decode, layout
 
 log = logging.getLogger("aifpong.recording")
@@ -517,16 +517,6 @@ REPLAY_SETTLE_S = 0.5
 COMMANDS = ("record", "replay", "info")
 
 
-def _positive_finite(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"{text} is not a positive finite number")
-    return value
-
-
 def _command_of(parser: argparse.ArgumentParser) -> str:
     """Which of our subcommands a parser is for: the last word of its prog."""
     name = parser.prog.rsplit(" ", 1)[-1]
@@ -535,7 +525,7 @@ def _command_of(parser: argparse.ArgumentParser) -> str:
     return name
 
 
-def _add_keys(parser: argparse.ArgumentParser, what: str) -> None:
+def keys_option(parser: argparse.ArgumentParser, what: str) -> None:
     parser.add_argument(
         "--keys",
         nargs="+",
@@ -556,9 +546,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     command = _command_of(parser)
     if command == "record":
         parser.add_argument("out", metavar="OUT.mcap", help="the recording to write")
-        _add_keys(parser, "what to record")
+        keys_option(parser, "what to record")
         parser.add_argument(
-            "--duration", type=_positive_finite, metavar="S", help="stop after S seconds"
+            "--duration", type=positive_number, metavar="S", help="stop after S seconds"
         )
         _add_common(parser)
         parser.add_argument(
@@ -577,12 +567,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         parser.add_argument("inp", metavar="IN.mcap", help="the recording to play")
         parser.add_argument(
             "--rate",
-            type=_positive_finite,
+            type=positive_number,
             default=1.0,
             metavar="X",
             help="speed factor: 2 plays twice as fast (default: 1, the recorded timing)",
         )
-        _add_keys(parser, "what to replay")
+        keys_option(parser, "what to replay")
         _add_common(parser)
         parser.epilog = (
             "The raw payloads are put on the same keys under this bus's prefix "

@@ -90,7 +90,7 @@ class _Sighting:
 
 
 @dataclass
-class _Track:
+class Track:
     """One topic's values in sim-time order, with their times for bisection."""
 
     times: list[float] = field(default_factory=list)
@@ -116,7 +116,7 @@ class Timeline:
 
     def __init__(self, player_x: float = Context.player_x) -> None:
         self.player_x = player_x  # the paddle line until a physics/state says where it is
-        self.sensory, self.proprio, self.state = _Track(), _Track(), _Track()
+        self.sensory, self.proprio, self.state = Track(), Track(), Track()
 
     def add(self, key: str, msg: Message) -> None:
         """Keep what the overlay needs of a message; other keys and schemas are ignored."""

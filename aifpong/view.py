@@ -32,7 +32,7 @@ from collections import OrderedDict
 from pathlib import Path
 from typing import Any, Protocol
 
-from aifpong.cli import UsageError, connect_option, wait_for_signal
+from aifpong.cli import UsageError, connect_option, port_number, wait_for_signal
 from aifpong.monitor import Watcher
 from aifpong.view_core import (
     EVENT_KEY,
@@ -489,20 +489,10 @@ def check_up_view() -> None:
         raise UsageError(str(exc)) from None
 
 
-def _port(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a port number") from None
-    if not 0 <= value <= 65535:
-        raise argparse.ArgumentTypeError(f"{text} is not a port number (0..65535)")
-    return value
-
-
 def add_port_option(parser: argparse.ArgumentParser, flag: str = "--port") -> None:
     parser.add_argument(
         flag,
-        type=_port,
+        type=port_number,
         default=DEFAULT_PORT,
         metavar="PORT",
         help=f"serve the page on {HOST}:PORT (default {DEFAULT_PORT}; 0: any free port)",

@@ -19,11 +19,12 @@ import bisect
 import io
 import math
 from collections.abc import Iterable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
+from aifpong import video
 from aifpong.monitor import STALE_PERIODS, GameTally, game_from_stats
 from aifpong.video import HEAT_ALPHA, HEAT_DECADES, HEAT_HIGH, HEAT_LOW, heat_weights
 from services.baseline.core import crossing_y, player_line_x
@@ -217,26 +218,9 @@ def digest_stats(msg: Stats) -> dict[str, Any]:
 # --- tracks and the timeline ----------------------------------------------------------------
 
 
-@dataclass
-class Track:
-    """Values in sim-time order, looked up by bisection."""
-
-    times: list[float] = field(default_factory=list)
-    values: list[Any] = field(default_factory=list)
-
-    def add(self, t: float, value: Any) -> None:
-        if self.times and t < self.times[-1]:  # out of order (another sender): keep sorted
-            i = bisect.bisect_right(self.times, t)
-            self.times.insert(i, t)
-            self.values.insert(i, value)
-        else:
-            self.times.append(t)
-            self.values.append(value)
-
-    def at(self, t: float) -> Any:
-        """The newest value stamped at or before t, or None."""
-        i = bisect.bisect_right(self.times, t)
-        return self.values[i - 1] if i else None
+class Track(video.Track):
+    """Values in sim-time order, looked up by bisection (video's), with ranges and trimming
+    for the live window."""
 
     def index_at(self, t: float) -> int | None:
         i = bisect.bisect_right(self.times, t)
