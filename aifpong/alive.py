@@ -13,7 +13,7 @@ import argparse
 import sys
 import time
 
-from aifpong.cli import check_service, connect_option
+from aifpong.options import check_service, connect_option
 from shared.bus import Bus, BusError, connected_bus
 from shared.config import Config
 

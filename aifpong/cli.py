@@ -3,8 +3,11 @@
 Every subcommand that needs the configuration takes the global ``--config FILE`` and
 ``--set section.key=value`` options (before or after the subcommand name); a configuration
 that does not validate ends the command with its message on stderr and exit status 2,
-before anything starts. ``sim`` and ``bench`` live in their own modules, imported only when
-asked for, so the other subcommands never pay for what those import.
+before anything starts. Most subcommands live in their own modules (LAZY_COMMANDS),
+imported only when asked for, so no subcommand pays for what the others import.
+
+This is the only module that imports the command modules, and none of them imports it:
+what they share (options, argument types, the usage error) is in aifpong.options.
 """
 
 from __future__ import annotations
@@ -14,14 +17,21 @@ import importlib
 import importlib.metadata
 import importlib.util
 import logging
-import math
 import os
 import signal
 import sys
-import threading
 from collections.abc import Callable
-from pathlib import Path
 
+from aifpong.options import (
+    SUPERVISOR_ENV,
+    UsageError,
+    check_service,
+    connect_option,
+    known_services,
+    port_number,
+    positive_number,
+    wait_for_signal,
+)
 from shared.bus import BusError
 from shared.config import Config, ConfigError, load_config
 
@@ -30,50 +40,33 @@ log = logging.getLogger("aifpong.cli")
 # Subcommands whose arguments and code live in another module, imported on demand.
 LAZY_COMMANDS = {
     "sim": ("aifpong.sim", "run the services' cores in one process under a lockstep scheduler"),
-    "bench": ("aifpong.bench", "benchmark the hot paths (MuJoCo, camera, bus) and the agents"),
+    "bench": ("aifpong.bench.run", "benchmark the hot paths (MuJoCo, camera, bus) and the agents"),
     "vision": ("aifpong.vision", "train and test the weak generative models; draw their figures"),
     "fuzz": ("aifpong.fuzz", "publish corrupted copies of every topic (bad input is dropped)"),
     "alive": ("aifpong.alive", "exit 0 when the named services' liveliness tokens are on the bus"),
-    "record": ("aifpong.recording", "record key expressions of the bus to an MCAP file"),
-    "replay": ("aifpong.recording", "replay an MCAP recording onto the bus at its timing"),
-    "info": ("aifpong.recording", "what an MCAP recording holds: topics, counts, rates"),
-    "video": ("aifpong.video", "draw a recording (.mcap) as a film with the beliefs laid over it"),
-    "report": ("aifpong.report", "figures of a recording (.mcap) and an index.html of them"),
-    "export": ("aifpong.foxglove", "convert a recording (.mcap) for Foxglove: --foxglove OUT.mcap"),
-    "foxglove": ("aifpong.foxglove", "serve the live bus to Foxglove on its WebSocket protocol"),
+    "record": ("aifpong.recording.record", "record key expressions of the bus to an MCAP file"),
+    "replay": ("aifpong.recording.record", "replay an MCAP recording onto the bus at its timing"),
+    "info": ("aifpong.recording.record", "what an MCAP recording holds: topics, counts, rates"),
+    "video": (
+        "aifpong.recording.video",
+        "draw a recording (.mcap) as a film with the beliefs laid over it",
+    ),
+    "report": (
+        "aifpong.recording.report",
+        "figures of a recording (.mcap) and an index.html of them",
+    ),
+    "export": (
+        "aifpong.recording.foxglove",
+        "convert a recording (.mcap) for Foxglove: --foxglove OUT.mcap",
+    ),
+    "foxglove": (
+        "aifpong.recording.foxglove",
+        "serve the live bus to Foxglove on its WebSocket protocol",
+    ),
     "view": ("aifpong.view", "the match in a web page, live from the bus or from a recording"),
 }
-# Set by `up` in its children: the supervisor's pid, so a child dies with its supervisor.
-SUPERVISOR_ENV = "AIFPONG_SUPERVISOR_PID"
 # Global options that take a value: skipped when looking for the subcommand's name.
 _VALUED_OPTIONS = ("--config", "--set", "--log-level")
-
-
-class UsageError(Exception):
-    """A command line that names something that does not exist (exit status 2)."""
-
-
-# --- discovery -------------------------------------------------------------------------
-
-
-def known_services() -> list[str]:
-    """Services that can run as nodes: the folders of `services/` that hold a node.py."""
-    spec = importlib.util.find_spec("services")
-    if spec is None or not spec.submodule_search_locations:
-        return []
-    names = set()
-    for location in spec.submodule_search_locations:
-        names.update(p.parent.name for p in Path(location).glob("*/node.py"))
-    return sorted(names)
-
-
-def check_service(name: str) -> None:
-    """Refuse a service name that has no node, listing the ones there are."""
-    known = known_services()
-    if name not in known:
-        raise UsageError(
-            f"unknown service {name!r}; known services: {', '.join(known) or '(none yet)'}"
-        )
 
 
 # --- configuration ---------------------------------------------------------------------
@@ -125,14 +118,6 @@ def _add_config_options(parser: argparse.ArgumentParser, where: str) -> None:
 
 
 # --- subcommands -----------------------------------------------------------------------
-
-
-def wait_for_signal(stop: threading.Event | None = None) -> threading.Event:
-    """An event set by SIGINT or SIGTERM (handlers installed from the main thread)."""
-    stop = stop or threading.Event()
-    for signum in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(signum, lambda *_: stop.set())
-    return stop
 
 
 def cmd_router(args: argparse.Namespace) -> int:
@@ -213,49 +198,6 @@ def _lazy_runner(module_name: str) -> Callable[[argparse.Namespace], int]:
 
 
 # --- the parser ------------------------------------------------------------------------
-
-
-def connect_option(parser: argparse.ArgumentParser) -> None:
-    """--connect ENDPOINT (repeatable): the one definition every command uses."""
-    parser.add_argument(
-        "--connect",
-        action="append",
-        metavar="ENDPOINT",
-        help="router endpoint to connect to (default: bus.connect); repeatable",
-    )
-
-
-def progress_option(parser: argparse.ArgumentParser) -> None:
-    """--progress / --no-progress: progress on stderr, by default when it is a terminal
-    (args.progress None)."""
-    parser.add_argument(
-        "--progress",
-        action=argparse.BooleanOptionalAction,
-        default=None,
-        help="progress on stderr (default: when stderr is a terminal)",
-    )
-
-
-def positive_number(text: str) -> float:
-    """An argument that must be a finite number above 0 (durations, rates)."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"{text} is not a positive finite number")
-    return value
-
-
-def port_number(text: str) -> int:
-    """An argument that must be a TCP port, 0-65535 (0: any free port)."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a port number") from None
-    if not 0 <= value <= 65535:
-        raise argparse.ArgumentTypeError(f"{text} is not a port number (0-65535)")
-    return value
 
 
 def _add_monitor_arguments(p: argparse.ArgumentParser) -> None:
@@ -425,8 +367,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    # Run the imported module's main, not this __main__ copy's: `up`, `monitor` and the
-    # tools import aifpong.cli, and its exception classes must be the ones caught here.
-    from aifpong.cli import main as _main
-
-    sys.exit(_main())
+    sys.exit(main())

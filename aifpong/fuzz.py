@@ -30,7 +30,7 @@ from typing import Any
 import msgpack
 import numpy as np
 
-from aifpong.cli import connect_option, wait_for_signal
+from aifpong.options import connect_option, wait_for_signal
 from shared.bus import Bus, open_session
 from shared.config import Config
 from shared.messages import ARRAY_EXT, MAX_ARRAY_ELEMENTS, MessageError, decode

@@ -21,7 +21,7 @@ from rich.live import Live
 from rich.table import Table
 from rich.text import Text
 
-from aifpong.cli import wait_for_signal
+from aifpong.options import wait_for_signal
 from shared.bus import Bus, open_session
 from shared.config import Config
 from shared.messages import PhysicsEvent, Stats

@@ -39,7 +39,7 @@ from typing import Any
 
 import numpy as np
 
-from aifpong.cli import progress_option
+from aifpong.options import progress_option
 from shared.config import Config, ConfigError, load_config
 from shared.messages import (
     InteroBelief,
@@ -533,7 +533,7 @@ class RecordTap:
     recording's metadata holds the run and its whole configuration."""
 
     def __init__(self, path: str | os.PathLike, cfg: Config, run: dict[str, str]) -> None:
-        from aifpong.recording import Recorder
+        from aifpong.recording.files import Recorder
 
         meta = {"source": "sim", "clock": "sim", **run, "config": json.dumps(cfg.to_dict())}
         self.recorder = Recorder(path, cfg.bus.prefix, meta)
@@ -884,7 +884,7 @@ def _record_path(text: str | None) -> Any:
     """The recording's path, refused before the run when it cannot be written."""
     if text is None:
         return None
-    from aifpong.recording import RecordingError, check_output
+    from aifpong.recording.files import RecordingError, check_output
 
     try:
         return check_output(text)

@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from aifpong.cli import wait_for_signal
+from aifpong.options import wait_for_signal
 from shared.bus import Bus, Tap, open_session
 from shared.config import Config
 from shared.messages import Message, MessageError, decode, to_jsonable

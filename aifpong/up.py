@@ -43,8 +43,8 @@ import psutil
 from rich.console import Console
 from rich.live import Live
 
-from aifpong.cli import SUPERVISOR_ENV, UsageError, known_services
 from aifpong.monitor import Watcher, console_width, render
+from aifpong.options import SUPERVISOR_ENV, UsageError, known_services
 from shared.bus import Bus, open_router
 from shared.config import BusConfig, Config, ConfigError, repo_path
 from shared.credentials import (

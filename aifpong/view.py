@@ -32,8 +32,8 @@ from collections import OrderedDict
 from pathlib import Path
 from typing import Any, Protocol
 
-from aifpong.cli import UsageError, connect_option, port_number, wait_for_signal
 from aifpong.monitor import Watcher
+from aifpong.options import UsageError, connect_option, port_number, wait_for_signal
 from aifpong.view_core import (
     EVENT_KEY,
     FRAME_KEY,
@@ -246,7 +246,7 @@ class RecordedSource:
     def load(cls, path: str | Path) -> RecordedSource:
         """Read what the view draws of a recording (ViewError when it cannot be read or
         holds none of it)."""
-        from aifpong.recording import ReadStats, RecordingError, read_messages
+        from aifpong.recording.files import ReadStats, RecordingError, read_messages
 
         timeline = Timeline()
         stats = ReadStats()

@@ -24,9 +24,9 @@ from typing import Any
 
 import numpy as np
 
-from aifpong import video
 from aifpong.monitor import STALE_PERIODS, GameTally, game_from_stats
-from aifpong.video import HEAT_ALPHA, HEAT_DECADES, HEAT_HIGH, HEAT_LOW, heat_weights
+from aifpong.recording import video
+from aifpong.recording.video import HEAT_ALPHA, HEAT_DECADES, HEAT_HIGH, HEAT_LOW, heat_weights
 from services.baseline.core import crossing_y, player_line_x
 from shared import geometry as geo
 from shared import world

@@ -34,7 +34,7 @@ from typing import Any
 
 import numpy as np
 
-from aifpong.cli import progress_option
+from aifpong.options import progress_option
 from shared.config import Config, repo_path
 from shared.vision import labels as lab
 from shared.vision import model as vm

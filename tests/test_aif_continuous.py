@@ -310,7 +310,7 @@ def test_action_alone_reaches_the_prior_on_the_cause(target: float) -> None:
 
 
 def test_bench_reports_its_figures() -> None:
-    from aifpong.bench_continuous import bench_continuous
+    from aifpong.bench.continuous import bench_continuous
 
     figures = bench_continuous(quick=True)
     for key in ("gf_step_us", "gf_step_numeric_us", "gf_action_us", "bmr_us", "bmr_shifted_us"):

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from aifpong.bench_discrete import random_model
+from aifpong.bench.discrete import random_model
 from shared.aif import discrete as dm
 
 

@@ -24,7 +24,7 @@ import jax.numpy as jnp  # noqa: E402
 pymdp_algos = pytest.importorskip("pymdp.algos")
 pymdp_control = pytest.importorskip("pymdp.control")
 
-from aifpong.bench_discrete import Model, random_model  # noqa: E402
+from aifpong.bench.discrete import Model, random_model  # noqa: E402
 from shared.aif import discrete as dm  # noqa: E402
 
 # (num_states, num_obs, A_factor_list, num_controls)

@@ -62,7 +62,7 @@ def test_the_hierarchy_latency_pairs_messages_by_their_stamps() -> None:
     later sample of the same frame, are no new pairings; start-up messages are left out."""
     from types import SimpleNamespace as Msg
 
-    from aifpong.bench_hierarchy import SETTLE_S, TOPICS, Timeline, hop_latencies, summarise
+    from aifpong.bench.hierarchy import SETTLE_S, TOPICS, Timeline, hop_latencies, summarise
 
     base = 100.0
     states = [(base + 0.01 * k, Msg(t=0.01 * k, cmd_t=0.01 * (k - 1))) for k in range(15)]
@@ -108,7 +108,7 @@ def test_without_pymdp_the_discrete_bench_times_ours_and_says_what_to_install(
     engine alone and names the extra instead of failing on the import."""
     import importlib.util
 
-    from aifpong import bench_discrete
+    from aifpong.bench import discrete as bench_discrete
 
     real = importlib.util.find_spec
     monkeypatch.setattr(

@@ -29,8 +29,8 @@ from mcap.writer import Writer
 from websockets.sync.client import connect as ws_connect
 
 from aifpong import cli, sim
-from aifpong import foxglove_convert as fc
-from aifpong.recording import Recorder, read_messages, read_records
+from aifpong.recording import foxglove_convert as fc
+from aifpong.recording.files import Recorder, read_messages, read_records
 from shared import geometry as geo
 from shared import world
 from shared.config import load_config

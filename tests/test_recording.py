@@ -19,7 +19,7 @@ from conftest import Children, in_process_router, make_state, run_aifpong
 from mcap.reader import make_reader
 
 from aifpong import cli, sim
-from aifpong.recording import (
+from aifpong.recording.files import (
     MESSAGE_ENCODING,
     SCHEMA_ENCODING,
     ReadStats,

@@ -14,7 +14,8 @@ import numpy as np
 import pytest
 from conftest import make_state, run_aifpong
 
-from aifpong import cli, report
+from aifpong import cli
+from aifpong.recording import report
 from shared.config import Config, load_config
 from shared.messages import Message, PhysicsEvent
 
@@ -201,7 +202,7 @@ def test_the_recorded_config_gives_the_paddle_line_else_the_fallback():
 def test_the_command_refuses_what_it_cannot_use(make, extra, words, tmp_path, capsys):
     """A missing or non-MCAP input, an --out that is a file, --keys that select no report
     topic: exit 2 with one line saying so, no traceback."""
-    from aifpong.recording import Recorder
+    from aifpong.recording.files import Recorder
 
     (tmp_path / "bad.mcap").write_text("hello")
     with Recorder(tmp_path / "good.mcap", "aifpong"):

@@ -2,7 +2,7 @@
 
 The plant is services.camera.core.advance_eye (velocity command, norm speed limit
 camera.eye_speed = 20 normalised units/s, command timeout), one tick per 1 / 250 s, through
-aifpong.bench_sensory.camera_plant. Saccades go between level-3 cell centres, as level 2
+aifpong.bench.sensory.camera_plant. Saccades go between level-3 cell centres, as level 2
 chooses them; "landed" is within half a level-3 cell per axis (1/32 along x, 1/16 along y).
 
 Measured with the defaults (kappa 150/s, n = 2, Pi_z 1e8, Pi_w 1e4, Pi_v 1e10): 0.5 along
@@ -17,7 +17,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from aifpong.bench_sensory import (
+from aifpong.bench.sensory import (
     TYPICAL_SACCADES,
     bench_sensory,
     camera_plant,

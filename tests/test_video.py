@@ -14,7 +14,7 @@ import pytest
 from conftest import make_state, run_aifpong, small_vision_settings  # tests/ is on sys.path
 from PIL import Image
 
-from aifpong import video
+from aifpong.recording import video
 from aifpong.sim import Lockstep, agent_cores, with_seed
 from shared import geometry as geo
 from shared.config import load_config
@@ -242,8 +242,8 @@ def test_a_window_and_a_rate_are_honoured(recorded: Recorded, tmp_path) -> None:
 
 
 def write_mcap(path: Path, items: Recorded) -> Path:
-    """An MCAP recording of these messages (aifpong.recording's writer), log time = t."""
-    recording = pytest.importorskip("aifpong.recording")
+    """An MCAP recording of these messages (aifpong.recording.files's writer), log time = t."""
+    recording = pytest.importorskip("aifpong.recording.files")
     from shared.messages import encode
 
     with recording.Recorder(path, "aifpong") as recorder:
@@ -316,7 +316,8 @@ def test_the_command_refuses_bad_input_with_exit_2(
 
 
 @pytest.mark.skipif(
-    importlib.util.find_spec("aifpong.recording") is None, reason="aifpong.recording missing"
+    importlib.util.find_spec("aifpong.recording.files") is None,
+    reason="aifpong.recording.files missing",
 )
 def test_sim_record_then_video_end_to_end(small_vision_model, tmp_path) -> None:
     """`aifpong sim --record` one serve of the vision loop, then `aifpong video` of it: the
@@ -344,7 +345,7 @@ def test_sim_record_then_video_end_to_end(small_vision_model, tmp_path) -> None:
     made = run_aifpong("video", str(recording), "--out", str(film), timeout=120)
     assert made.returncode == 0, made.stderr
     summary = json.loads(made.stdout)
-    from aifpong.recording import read_messages
+    from aifpong.recording.files import read_messages
 
     n = sum(1 for _ in read_messages(recording, keys=[video.FRAME_KEY]))
     assert summary["frames"] == n > 0 and summary["fps"] == pytest.approx(25.0, rel=1e-2)

@@ -29,7 +29,7 @@ import pytest
 from conftest import ROOT, Children, free_port, make_state, run_aifpong, small_vision_settings
 
 from aifpong import cli
-from aifpong.recording import Recorder
+from aifpong.recording.files import Recorder
 from aifpong.view_core import (
     FRAME_KEY,
     INTERO_KEY,

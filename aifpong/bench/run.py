@@ -12,29 +12,25 @@
   router with physics and baseline as subprocesses, matched by the sim-time stamp t the
   command carries back; measured by the physics node (wall time from the state's put to the
   command's arrival).
-- the level sections' figures (their own modules: ``bench_vision``, ``bench_discrete``,
-  ``bench_continuous``, ``bench_proprio``, ``bench_sensory``, ``bench_intero``) and
-  ``latency_<hop>_ms_p50/p99`` along the whole hierarchy in real time
-  (``bench_hierarchy``: physics state -> camera -> sensory -> proprio -> the command in
-  force, and level 4's loop).
+- the level sections' figures (their own modules in aifpong.bench: ``vision``,
+  ``discrete``, ``continuous``, ``proprio``, ``sensory``, ``intero``) and
+  ``latency_<hop>_ms_p50/p99`` along the whole hierarchy in real time (``hierarchy``:
+  physics state -> camera -> sensory -> proprio -> the command in force, and level 4's
+  loop).
 """
 
 from __future__ import annotations
 
 import argparse
-import contextlib
-import dataclasses
 import importlib
 import json
-import os
-import subprocess
 import sys
 import time
-from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
 import numpy as np
 
+from aifpong.bench.common import running_services
 from shared.config import Config
 
 
@@ -130,34 +126,6 @@ def bench_camera(cfg: Config, frames: int, samples: int) -> dict[str, float]:
     return {"render_ms": render_ms, "wavedec_ms": wavedec_ms, "fovea_sample_us": fovea_us}
 
 
-@contextlib.contextmanager
-def running_services(cfg: Config, names: Sequence[str], config_args: list[str]) -> Iterator[Any]:
-    """A router in this process and ``names`` as ``aifpong run`` subprocesses connected to
-    it; yields this process's Bus on it. Everything is stopped at the end."""
-    from shared.bus import Bus, open_router, open_session
-
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
-    router = open_router(cfg.bus, listen=[endpoint])
-    session = open_session(cfg.bus, connect=[endpoint])
-    bus = Bus(session, cfg.bus.prefix, "bench")
-    procs = [
-        subprocess.Popen(
-            [sys.executable, "-m", "aifpong.cli", *config_args, "run", name, "--connect", endpoint],
-            stdout=subprocess.DEVNULL,
-            start_new_session=True,
-        )
-        for name in names
-    ]
-    try:
-        yield bus
-    finally:
-        for proc in procs:
-            _stop(proc)
-        bus.close()
-        session.close()
-        router.close()
-
-
 def bench_bus_loop(cfg: Config, seconds: float, config_args: list[str]) -> dict[str, Any]:
     """Loop latency physics -> baseline -> physics over a real router (subprocesses)."""
     from shared.messages import Stats
@@ -183,24 +151,6 @@ def bench_bus_loop(cfg: Config, seconds: float, config_args: list[str]) -> dict[
     }
 
 
-def _stop(proc: subprocess.Popen) -> None:
-    if proc.poll() is None:
-        os.killpg(proc.pid, 15)
-        try:
-            proc.wait(timeout=5)
-        except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, 9)
-            proc.wait()
-
-
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
-
-
 def run_bench(cfg: Config, quick: bool, config_args: list[str], progress: bool) -> dict[str, Any]:
     """Every figure of the benchmark, measured in one run."""
     steps = 20_000 if quick else 200_000
@@ -208,15 +158,36 @@ def run_bench(cfg: Config, quick: bool, config_args: list[str], progress: bool) 
         ("raw MuJoCo and the physics core", lambda: bench_physics(cfg, steps)),
         ("camera", lambda: bench_camera(cfg, 50 if quick else 500, 2000 if quick else 20000)),
         ("bus loop", lambda: bench_bus_loop(cfg, 3.0 if quick else 8.0, config_args)),
-        ("vision recognition", lambda: _section("bench_vision", "bench_vision")(cfg, quick)),
-        ("discrete engine vs pymdp", lambda: _section("bench_discrete", "bench_discrete")(quick)),
-        ("generalised filter", lambda: _section("bench_continuous", "bench_continuous")(quick)),
-        ("level 3 (proprio)", lambda: _section("bench_proprio", "bench_proprio")(cfg, quick)),
-        ("levels 1+2 (sensory)", lambda: _section("bench_sensory", "bench_sensory")(cfg, quick)),
-        ("level 4 (intero)", lambda: _section("bench_intero", "bench_intero")(cfg, quick)),
+        # Each section's module is imported when its turn comes (pymdp and jax are heavy).
+        (
+            "vision recognition",
+            lambda: importlib.import_module("aifpong.bench.vision").bench_vision(cfg, quick),
+        ),
+        (
+            "discrete engine vs pymdp",
+            lambda: importlib.import_module("aifpong.bench.discrete").bench_discrete(quick),
+        ),
+        (
+            "generalised filter",
+            lambda: importlib.import_module("aifpong.bench.continuous").bench_continuous(quick),
+        ),
+        (
+            "level 3 (proprio)",
+            lambda: importlib.import_module("aifpong.bench.proprio").bench_proprio(cfg, quick),
+        ),
+        (
+            "levels 1+2 (sensory)",
+            lambda: importlib.import_module("aifpong.bench.sensory").bench_sensory(cfg, quick),
+        ),
+        (
+            "level 4 (intero)",
+            lambda: importlib.import_module("aifpong.bench.intero").bench_intero(cfg, quick),
+        ),
         (
             "the hierarchy in real time (latency)",
-            lambda: _section("bench_hierarchy", "bench_hierarchy")(cfg, quick, config_args),
+            lambda: importlib.import_module("aifpong.bench.hierarchy").bench_hierarchy(
+                cfg, quick, config_args
+            ),
         ),
     ]
     out: dict[str, Any] = {}
@@ -226,31 +197,6 @@ def run_bench(cfg: Config, quick: bool, config_args: list[str], progress: bool) 
         out.update(fn())
     out["physics_vs_raw"] = out["physics_steps_per_s"] / out["raw_mujoco_steps_per_s"]
     return {key: _round(value) for key, value in out.items()}
-
-
-def oracle_evidence(cfg: Config) -> Config:
-    """cfg with level 3 on the true ball (proprio.evidence = oracle): the level benches
-    record real play without the camera and level 2."""
-    return dataclasses.replace(cfg, proprio=dataclasses.replace(cfg.proprio, evidence="oracle"))
-
-
-def replay_seconds(core: Any, topic: str, schema: type, payloads: list[bytes]) -> float:
-    """Mean wall seconds per payload for a core fed recorded messages: decode, handle,
-    tick at the message's t, encode what it returns (a level's whole step)."""
-    from shared.messages import decode, encode
-
-    start = time.perf_counter()
-    for payload in payloads:
-        msg = decode(payload, schema)
-        core.handle(topic, msg)
-        for _topic, out in core.tick(msg.t):
-            encode(out)
-    return (time.perf_counter() - start) / len(payloads)
-
-
-def _section(module: str, function: str) -> Callable[..., dict[str, Any]]:
-    """A bench section of its own module (imported late: pymdp and jax are heavy)."""
-    return getattr(importlib.import_module(f"aifpong.{module}"), function)
 
 
 def _round(value: Any) -> Any:

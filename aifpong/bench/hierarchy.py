@@ -154,7 +154,7 @@ def summarise(latencies: dict[str, list[float]]) -> dict[str, Any]:
 
 def bench_hierarchy(cfg: Config, quick: bool, config_args: list[str]) -> dict[str, Any]:
     """The whole hierarchy in real time for 10 s (quick) or 30 s, then the latencies."""
-    from aifpong.bench import running_services
+    from aifpong.bench.common import running_services
     from aifpong.vision import ensure_default_model
 
     ensure_default_model(cfg)  # the sensory service loads it; train it before the clock runs

@@ -1,5 +1,5 @@
 """Our bus messages as Foxglove messages: the pure core of `aifpong export --foxglove`,
-`aifpong record --foxglove` and `aifpong foxglove` (aifpong/foxglove.py is their shell).
+`aifpong record --foxglove` and `aifpong foxglove` (aifpong/recording/foxglove.py is their shell).
 
 Foxglove decodes no msgpack, so every message becomes one or more messages Foxglove reads:
 

@@ -35,14 +35,14 @@ def record_states(cfg: Config, seconds: float) -> list[bytes]:
 
 def replay_us(cfg: Config, payloads: list[bytes]) -> float:
     """Mean microseconds per state for a fresh core: decode, handle, tick, encode."""
-    from aifpong.bench import replay_seconds
+    from aifpong.bench.common import replay_seconds
     from services.proprio.core import STATE_TOPIC, ProprioCore
 
     return replay_seconds(ProprioCore(cfg), STATE_TOPIC, PhysicsState, payloads) * 1e6
 
 
 def bench_proprio(cfg: Config, quick: bool) -> dict[str, Any]:
-    from aifpong.bench import oracle_evidence
+    from aifpong.bench.common import oracle_evidence
 
     cfg = oracle_evidence(cfg)
     payloads = record_states(cfg, 2.0 if quick else 10.0)

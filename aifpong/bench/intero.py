@@ -38,14 +38,14 @@ def record_beliefs(cfg: Config, seconds: float) -> list[bytes]:
 
 def replay_ms(cfg: Config, payloads: list[bytes]) -> float:
     """Mean milliseconds per step for a fresh core: decode, handle, tick, encode."""
-    from aifpong.bench import replay_seconds
+    from aifpong.bench.common import replay_seconds
     from services.intero.core import PROPRIO_TOPIC, InteroCore
 
     return replay_seconds(InteroCore(cfg), PROPRIO_TOPIC, ProprioBelief, payloads) * 1e3
 
 
 def bench_intero(cfg: Config, quick: bool) -> dict[str, Any]:
-    from aifpong.bench import oracle_evidence
+    from aifpong.bench.common import oracle_evidence
 
     cfg = oracle_evidence(cfg)
     payloads = record_beliefs(cfg, 4.0 if quick else 20.0)

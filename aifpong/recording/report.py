@@ -1,7 +1,7 @@
 """`aifpong report IN.mcap --out DIR`: figures of a recorded match and an index.html.
 
 The pure core, :func:`build_report`, takes (key, log time, message) triples, as
-``aifpong.recording.read_messages`` yields them or a Lockstep tap collects them; it keeps
+``aifpong.recording.files.read_messages`` yields them or a Lockstep tap collects them; it keeps
 what the figures need, topic by topic (images and q(B) maps thinned in time, so a long
 recording fits in memory), then draws PNG figures with matplotlib (Agg) and writes an
 ``index.html`` that shows each with a caption (what it shows, the quantity, its units) and
@@ -1330,7 +1330,7 @@ def selected_topics(keys: Sequence[str] | None) -> list[str] | None:
     (ReportInputError) when an expression is invalid or they match none."""
     if keys is None:
         return None
-    from aifpong.recording import RecordingError, key_filter
+    from aifpong.recording.files import RecordingError, key_filter
 
     try:
         wanted = key_filter(list(keys))
@@ -1380,7 +1380,7 @@ def recorded_config(meta: Mapping[str, str], fallback: Config) -> Config:
 def open_recording(path: Path, topics: Sequence[str] | None) -> tuple[Iterator, dict, Any]:
     """(messages, the recording's aifpong metadata, its ReadStats) of a checked recording;
     ReportInputError for a missing or non-MCAP file."""
-    from aifpong.recording import (
+    from aifpong.recording.files import (
         METADATA_NAME,
         ReadStats,
         RecordingError,
@@ -1447,7 +1447,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """`python -m aifpong.report ...`: the same as `aifpong report ...`."""
+    """`python -m aifpong.recording.report ...`: the same as `aifpong report ...`."""
     parser = argparse.ArgumentParser(prog="aifpong report", description=__doc__.splitlines()[0])
     add_arguments(parser)
     return run(parser.parse_args(argv))

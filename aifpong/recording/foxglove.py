@@ -3,7 +3,7 @@
 protocol).
 
 Foxglove reads no msgpack, so all three convert our messages with the one converter,
-aifpong.foxglove_convert (the channels are listed there), and log them to a Foxglove SDK
+aifpong.recording.foxglove_convert (the channels are listed there), and log them to a Foxglove SDK
 context with the log time they were recorded or received at: the SDK's MCAP writer
 (chunked, zstd) or its WebSocket server is the context's sink. This module is the shell:
 files, the bus, the server; it imports the SDK only when a command runs, so without the
@@ -21,13 +21,18 @@ from collections import Counter
 from pathlib import Path
 from typing import Any
 
-from aifpong.cli import connect_option, port_number, positive_number
-from aifpong.recording import (
+from aifpong.options import (
+    connect_option,
+    keys_option,
+    port_number,
+    positive_number,
+    wait_for_signal,
+)
+from aifpong.recording.files import (
     METADATA_NAME,
     RecordingError,
     check_output,
     key_filter,
-    keys_option,
     read_metadata,
     read_records,
 )
@@ -66,13 +71,13 @@ def _sdk(what: str) -> Any:
 
 
 class FoxgloveSink:
-    """Converts our messages (aifpong.foxglove_convert.convert) and logs them on a Foxglove
-    context, one channel per Foxglove topic, made when its first message comes. Counts what
-    came in, what went out per topic, what did not decode, and what a topic's channel
-    refused (a key whose schema changed: its first schema keeps the channel)."""
+    """Converts our messages (aifpong.recording.foxglove_convert.convert) and logs them on a
+    Foxglove context, one channel per Foxglove topic, made when its first message comes.
+    Counts what came in, what went out per topic, what did not decode, and what a topic's
+    channel refused (a key whose schema changed: its first schema keeps the channel)."""
 
     def __init__(self, foxglove: Any, context: Any, table: Any) -> None:
-        from aifpong import foxglove_convert
+        from aifpong.recording import foxglove_convert
 
         self._fox = foxglove
         self._convert = foxglove_convert.convert
@@ -135,7 +140,7 @@ class FoxgloveSink:
 def table_of(metadata: dict[str, str], cfg: Config) -> Any:
     """The table a recording was played on: its own configuration's (sim --record keeps it
     in the metadata), else ``cfg``'s."""
-    from aifpong.foxglove_convert import Table
+    from aifpong.recording.foxglove_convert import Table
 
     text = metadata.get("config")
     if text:
@@ -236,11 +241,10 @@ def _export(args: argparse.Namespace) -> int:
 
 def _serve(args: argparse.Namespace) -> int:
     """`aifpong foxglove`: the bus, converted, on the SDK's WebSocket server until stopped."""
-    from aifpong.cli import wait_for_signal
     from shared.bus import connected_bus
 
     foxglove = _sdk("aifpong foxglove")
-    from aifpong.foxglove_convert import Table  # after the check: it needs the SDK
+    from aifpong.recording.foxglove_convert import Table  # after the check: it needs the SDK
 
     patterns = list(dict.fromkeys(args.keys or ["**"]))
     wanted = key_filter(patterns)  # a bad expression is refused before anything starts
@@ -315,7 +319,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
             "stops it. Needs the foxglove extra."
         )
     else:
-        raise ValueError(f"aifpong.foxglove serves {', '.join(COMMANDS)}, not {command!r}")
+        served = ", ".join(COMMANDS)
+        raise ValueError(f"aifpong.recording.foxglove serves {served}, not {command!r}")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -333,7 +338,7 @@ def run(args: argparse.Namespace) -> int:
     except (FoxgloveError, RecordingError) as exc:
         print(f"aifpong {command}: {exc}", file=sys.stderr)
         return 2
-    raise ValueError(f"aifpong.foxglove cannot run {command!r}")
+    raise ValueError(f"aifpong.recording.foxglove cannot run {command!r}")
 
 
 def _say(text: str) -> None:

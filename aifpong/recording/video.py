@@ -31,7 +31,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from aifpong.cli import progress_option
+from aifpong.options import progress_option
 from shared import geometry as geo
 from shared.messages import Frame, Message, PhysicsState, ProprioBelief, SensoryBelief
 
@@ -416,8 +416,8 @@ def render(
 
 
 def check_recording(path: Path) -> None:
-    """Refuse a path that is not an MCAP file (aifpong.recording's check, as a VideoError)."""
-    from aifpong.recording import RecordingError, check_input
+    """Refuse a path that is not an MCAP file (aifpong.recording.files's check, as a VideoError)."""
+    from aifpong.recording.files import RecordingError, check_input
 
     try:
         check_input(path)
@@ -430,9 +430,9 @@ Reader = Callable[[Path, Sequence[str]], Iterable[tuple[str, float, Message]]]
 
 
 def read_recording(path: Path, keys: Sequence[str]) -> Iterator[tuple[str, float, Message]]:
-    """The messages of an MCAP recording on these keys (aifpong.recording), a failure to
+    """The messages of an MCAP recording on these keys (aifpong.recording.files), a failure to
     read it as a VideoError."""
-    from aifpong.recording import RecordingError, read_messages
+    from aifpong.recording.files import RecordingError, read_messages
 
     try:
         yield from read_messages(path, keys=list(keys))
@@ -640,7 +640,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """`python -m aifpong.video ...`: the same as `aifpong video ...`."""
+    """`python -m aifpong.recording.video ...`: the same as `aifpong video ...`."""
     parser = argparse.ArgumentParser(prog="aifpong video", description=__doc__.splitlines()[0])
     add_arguments(parser)
     return run(parser.parse_args(argv))
