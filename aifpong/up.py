@@ -325,6 +325,8 @@ class Run:
         self.stop = threading.Event()
         self.live: Live | None = None
         self._next_refresh = 0.0
+        # When every service was first alive (monotonic): the start --duration counts from.
+        self.alive_since: float | None = None
 
     def _log_dir(self) -> Path | None:
         if self.args.log_dir:
@@ -452,7 +454,7 @@ class Run:
             log.error(error)
             return {"ok": False, "error": error, "duration_s": 0.0}
         log.info("all services alive")
-        run_start = time.monotonic()
+        run_start = self.alive_since = time.monotonic()
         end = None if self.args.duration is None else run_start + self.args.duration
         while not self.stop.is_set() and (end is None or time.monotonic() < end):
             self.tick(watcher)
