@@ -40,6 +40,7 @@ from typing import Any
 import numpy as np
 
 from aifpong.options import progress_option
+from shared.bus import true_state_read
 from shared.config import Config, ConfigError, load_config
 from shared.messages import (
     InteroBelief,
@@ -84,6 +85,25 @@ class Inbox:
         self.items.append(payload)
 
 
+class TruthLeak(ValueError):
+    """An agent core that would read the world's true state without taking the oracle's
+    evidence by design."""
+
+
+def refuse_truth(core: Core) -> None:
+    """Raise :class:`TruthLeak` when ``core`` is one of the agent's levels, does not take
+    oracle evidence (its ``evidence`` attribute, "fovea" when it has none) and subscribes
+    to a true-state topic: as on the secure bus, where the router denies it them, the agent
+    senses the world only through its senses."""
+    truth = true_state_read(core.name, core.subscriptions)
+    if truth and getattr(core, "evidence", "fovea") != "oracle":
+        raise TruthLeak(
+            f"core {core.name!r} subscribes to the world's true state ({', '.join(truth)}); "
+            "an agent level that sees through its fovea senses only physics/sense, "
+            "physics/score and its levels' messages"
+        )
+
+
 @dataclasses.dataclass
 class TopicCounts:
     """What the scheduler moved on one topic."""
@@ -102,6 +122,8 @@ class Lockstep:
         self.cores = list(cores)
         if len({c.name for c in self.cores}) != len(self.cores):
             raise ValueError("core names must be unique")
+        for core in self.cores:
+            refuse_truth(core)
         self.taps = list(taps)
         self.t = 0.0
         self.ticks = [0] * len(self.cores)  # periodic ticks done: next due = ticks / rate

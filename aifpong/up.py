@@ -357,6 +357,13 @@ class Run:
 
     def _credentials(self) -> Credentials | None:
         if self.args.secure:
+            if "proprio" in self.names and self.cfg.proprio.evidence == "oracle":
+                # The secure router denies the agent's levels the true state the oracle reads.
+                raise UsageError(
+                    "--secure denies the agent's levels the world's true state, which "
+                    "proprio.evidence='oracle' reads; play from vision (the default) or "
+                    "leave out --secure"
+                )
             return Credentials.for_run(self.cfg.bus, self.names)
         if self.cfg.bus.credentials_file:
             # The router would check clients that `up` does not sign in: none could join.

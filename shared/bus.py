@@ -15,7 +15,7 @@ import math
 import os
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -34,6 +34,13 @@ log = logging.getLogger("aifpong.bus")
 BusError = zenoh.ZError
 
 COMMAND_TOPICS = ("physics/cmd/paddle", "camera/cmd/eye")
+# The world's true state: for the world's own renderer (camera), the baselines (oracles by
+# design) and the observers (monitor, recordings, the view). The agent's levels sense the
+# world only through their senses (physics/sense, physics/score, camera/fovea): the secure
+# router denies the agent identities these (configs/zenoh/router-secure.json5), and the
+# lockstep runner refuses an agent core that subscribes to one (aifpong/sim.py).
+TRUE_STATE_TOPICS = ("physics/state", "physics/event")
+AGENT_SERVICES = ("sensory", "proprio", "intero")
 BAD_LOG_PERIOD_S = 5.0
 LATENCY_WINDOW = 2000
 # A rate loop this far behind (s) catches up by running its missed ticks back to back: on
@@ -50,6 +57,14 @@ LATEST_KEEP = 4
 # peers' time (services/physics/node.py), so real inputs stay within the window.
 STALE_S = 2.0
 FUTURE_S = 1.0
+
+
+def true_state_read(name: str, topics: Iterable[str]) -> list[str]:
+    """The true-state topics among ``topics`` when ``name`` is one of the agent's levels;
+    empty for the world's services, the baselines and the observers."""
+    if name not in AGENT_SERVICES:
+        return []
+    return [topic for topic in topics if topic in TRUE_STATE_TOPICS]
 
 
 def zenoh_config(

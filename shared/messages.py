@@ -200,6 +200,42 @@ class PhysicsEvent(Message):
 
 @schema
 @dataclass(kw_only=True)
+class PlayerSense(Message):
+    """What the player senses of itself at sim time t, published with each world state:
+    its own paddle (proprioception), the contacts its paddle felt, and the scoreboard.
+    Nothing of the ball or the opponent: those it must see."""
+
+    SCHEMA: ClassVar[str] = "physics.sense"
+    paddle: np.ndarray = spec(Array("f8", (4,), bound=WORLD_BOUND))  # x, y, vx, vy
+    # contacts its paddle felt in the current rally (hits, and meetings with its end edge
+    # that did not turn the ball)
+    rally_touches: int = spec(Int(0))
+    serve: int = spec(Int(0))  # the scoreboard: serve (rally) number, from 1
+    in_play: bool = spec(Bool())
+    score_player: int = spec(Int(0))
+    score_opponent: int = spec(Int(0))
+
+
+SCORE_KINDS = ("serve", "hit", "point", "timeout")
+
+
+@schema
+@dataclass(kw_only=True)
+class ScoreEvent(Message):
+    """The scoreboard's events as the player learns of them: a serve, its own hit (a felt
+    touch that returned the ball: side is always "player"), a point (won by side), a
+    timeout. No ball position and no wall bounces: where the ball goes it must see."""
+
+    SCHEMA: ClassVar[str] = "physics.score"
+    kind: str = spec(Str(SCORE_KINDS))
+    side: str = spec(Str(SIDES))
+    serve: int = spec(Int(0))
+    score_player: int = spec(Int(0))
+    score_opponent: int = spec(Int(0))
+
+
+@schema
+@dataclass(kw_only=True)
 class PaddleCmd(Message):
     """Player paddle velocity command (m/s); physics clips it to the speed limit."""
 

@@ -432,7 +432,7 @@ def test_fuzzing_every_topic_during_a_match_crashes_nothing_and_is_counted(
         service = summary["services"][name]
         assert service["restarts"] == 0 and service["alive"], (name, service)
         assert counts[name] and min(counts[name].values()) > 0, (name, counts[name])
-    assert set(counts["proprio"]) >= {"physics/state", "sensory/belief", "intero/belief"}
+    assert set(counts["proprio"]) >= {"physics/sense", "sensory/belief", "intero/belief"}
     assert hits, "the player hit nothing while the bus was fuzzed"
     assert sum(no_tracebacks(logs).values()) == 0, no_tracebacks(logs)
 

@@ -18,20 +18,16 @@ from services.physics.core import PhysicsCore
 from services.proprio.core import ProprioCore
 from shared import world
 from shared.config import load_config
-from shared.messages import InteroBelief, Message, PhysicsEvent, PhysicsState, ProprioBelief
+from shared.messages import InteroBelief, Message, PhysicsState, ProprioBelief, ScoreEvent
 
 
-def event(kind: str, side: str) -> PhysicsEvent:
-    return PhysicsEvent(
-        t=0.0, kind=kind, side=side, serve=1, score_player=0, score_opponent=0, ball=np.zeros(4)
-    )
+def event(kind: str, side: str) -> ScoreEvent:
+    return ScoreEvent(t=0.0, kind=kind, side=side, serve=1, score_player=0, score_opponent=0)
 
 
-def test_outcomes_from_the_world_events() -> None:
+def test_outcomes_from_the_scoreboard() -> None:
     assert outcome_of([]) == (m.NOTHING, False)
-    assert outcome_of([event("wall", "none")]) == (m.NOTHING, False)
     assert outcome_of([event("hit", "player")]) == (m.HIT, False)
-    assert outcome_of([event("hit", "opponent")]) == (m.NOTHING, False)
     assert outcome_of([event("point", "opponent")]) == (m.MISS, True)
     assert outcome_of([event("point", "player")]) == (m.NOTHING, True)
     assert outcome_of([event("hit", "player"), event("point", "opponent")]) == (m.MISS, True)

@@ -55,6 +55,18 @@ def sample_messages() -> list[m.Message]:
         m.PhysicsEvent(
             t=2.0, kind="hit", side="player", serve=1, score_player=0, score_opponent=0, ball=vec4
         ),
+        m.PlayerSense(
+            t=1.25,
+            paddle=vec4,
+            rally_touches=2,
+            serve=6,
+            in_play=True,
+            score_player=2,
+            score_opponent=3,
+        ),
+        m.ScoreEvent(
+            t=2.0, kind="point", side="opponent", serve=1, score_player=0, score_opponent=1
+        ),
         m.PaddleCmd(t=1.0, vy=0.5),
         m.EyeCmd(t=1.0, vx=1.0, vy=-2.0, acuity=3),
         m.Fovea(
@@ -325,7 +337,7 @@ def test_fuzz_mutated_fields(
 
 def test_huge_valid_looking_array_is_refused_cheaply() -> None:
     big = np.zeros((2000, 3), np.float32)
-    body = _body(sample_messages()[4])
+    body = _body(next(x for x in sample_messages() if isinstance(x, m.Fovea)))
     body["coeffs"] = msgpack.ExtType(
         m.ARRAY_EXT, msgpack.packb([big.dtype.str, list(big.shape), big.tobytes()])
     )

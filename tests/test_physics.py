@@ -18,7 +18,7 @@ from shared import geometry as geo
 from shared import world
 from shared.bus import connected_bus
 from shared.config import Config
-from shared.messages import PaddleCmd, PhysicsEvent, PhysicsState
+from shared.messages import PaddleCmd, PhysicsEvent, PhysicsState, PlayerSense, ScoreEvent, layout
 from shared.service import Subscription
 
 # --- helpers ---------------------------------------------------------------------------------
@@ -250,6 +250,40 @@ def test_wall_event(cfg):
     walls = events(out, "wall")
     assert walls
     assert all(abs(e.ball[1]) > geo.FIELD_HALF_Y - world.BALL_RADIUS - 0.06 for e in walls)
+
+
+def test_the_player_senses_its_paddle_touches_and_scoreboard_and_nothing_else(cfg):
+    """Each world state comes with the player's sense of it at the same t (its paddle, its
+    touches, the scoreboard; no ball, no opponent), and the scoreboard's events are the
+    world's serves, points, timeouts and the player's own hits, without the ball."""
+    core = PhysicsCore(with_keys(cfg, physics={"serve_speed_min": 2.0}))
+    out = run(core, 8.0, cmd_vy=0.3)
+    truth, senses = states(out), [m for topic, m in out if topic == "physics/sense"]
+    assert len(senses) == len(truth) > 700
+    for state, sense in zip(truth, senses, strict=True):
+        assert sense.t == state.t and np.array_equal(sense.paddle, state.player)
+        assert (sense.serve, sense.in_play, sense.rally_touches) == (
+            state.serve,
+            state.in_play,
+            state.rally_touches,
+        )
+        assert (sense.score_player, sense.score_opponent) == (
+            state.score_player,
+            state.score_opponent,
+        )
+    assert not {"ball", "opponent"} & set(layout(PlayerSense).names)
+    world_events = events(out)
+    assert {e.kind for e in world_events} >= {"serve", "wall", "point"}
+    scored = [m for topic, m in out if topic == "physics/score"]
+    told = [
+        e
+        for e in world_events
+        if e.kind in ("serve", "point", "timeout") or (e.kind, e.side) == ("hit", "player")
+    ]
+    assert [(e.t, e.kind, e.side, e.serve) for e in scored] == [
+        (e.t, e.kind, e.side, e.serve) for e in told
+    ]
+    assert "ball" not in layout(ScoreEvent).names
 
 
 # --- commands ----------------------------------------------------------------------------------

@@ -12,22 +12,26 @@ import pytest
 from conftest import make_state  # tests/ is on sys.path (rootdir conftest)
 
 from aifpong.sim import Lockstep, simulate
-from services.physics.core import PhysicsCore
+from services.physics.core import PhysicsCore, sense_of
 from services.proprio.core import (
     BELIEF_TOPIC,
     CMD_TOPIC,
     MAX_CATCHUP_STEPS,
     SANE_RANGE_M,
+    SENSE_TOPIC,
+    STATE_TOPIC,
     OracleEvidence,
     ProprioCore,
 )
 from services.proprio.model import OY, PY
 from shared import world
+from shared.bus import true_state_read
 from shared.config import Config, load_config
 from shared.messages import (
     Message,
     PaddleCmd,
     PhysicsState,
+    PlayerSense,
     ProprioBelief,
     SensoryBelief,
     decode,
@@ -83,8 +87,18 @@ def test_oracle_at_rate_zero_answers_every_call_exactly() -> None:
 
 
 def outputs_of(core: ProprioCore, state: PhysicsState) -> dict[str, Message]:
-    core.handle("physics/state", decode(encode(state), PhysicsState))
+    """Hand the core a world state as the bus would (the sense of it, and the true state
+    itself when its evidence is the oracle's) and tick it at the state's time."""
+    core.handle(SENSE_TOPIC, decode(encode(sense_of(state)), PlayerSense))
+    if STATE_TOPIC in core.subscriptions:
+        core.handle(STATE_TOPIC, decode(encode(state), PhysicsState))
     return {topic: decode(encode(msg)) for topic, msg in core.tick(state.t)}
+
+
+def test_it_reads_the_true_state_only_for_the_oracle_evidence(cfg: Config) -> None:
+    fovea, oracle = with_proprio(cfg, evidence="fovea"), with_proprio(cfg, evidence="oracle")
+    assert true_state_read("proprio", ProprioCore(fovea).subscriptions) == []
+    assert true_state_read("proprio", ProprioCore(oracle).subscriptions) == [STATE_TOPIC]
 
 
 def test_one_command_and_belief_per_new_state_stamped_with_its_time(cfg: Config) -> None:
@@ -381,19 +395,20 @@ class TargetPlayer:
         self.rate_hz = cfg.proprio.rate_hz
         self.subscriptions = ProprioCore(cfg).subscriptions
         self.belief, self.y_star = belief_from_config(cfg), y_star
-        self.state: PhysicsState | None = None
+        self.sense: PlayerSense | None = None
         self.trace: list[tuple[float, float, float]] = []  # t, y*, paddle y
 
     def handle(self, topic: str, msg: Message) -> None:
-        self.state = msg
+        if isinstance(msg, PlayerSense):
+            self.sense = msg
 
     def tick(self, t: float) -> list:
-        if self.state is None or (self.trace and self.state.t <= self.trace[-1][0]):
+        if self.sense is None or (self.trace and self.sense.t <= self.trace[-1][0]):
             return []
-        target, y = float(self.y_star(self.state.t)), float(self.state.player[1])
-        a = self.belief.step(y, np.zeros(4), np.eye(4), target, t=self.state.t).action
-        self.trace.append((self.state.t, target, y))
-        return [(CMD_TOPIC, PaddleCmd(t=self.state.t, vy=a))]
+        target, y = float(self.y_star(self.sense.t)), float(self.sense.paddle[1])
+        a = self.belief.step(y, np.zeros(4), np.eye(4), target, t=self.sense.t).action
+        self.trace.append((self.sense.t, target, y))
+        return [(CMD_TOPIC, PaddleCmd(t=self.sense.t, vy=a))]
 
     def extra_stats(self) -> dict:
         return {}

@@ -23,7 +23,16 @@ import pytest
 import zenoh
 from conftest import Children, free_port, make_state, run_aifpong  # tests/ is on sys.path
 
-from shared.bus import Bus, BusError, Tap, connected_bus, open_router, open_session
+from shared.bus import (
+    AGENT_SERVICES,
+    TRUE_STATE_TOPICS,
+    Bus,
+    BusError,
+    Tap,
+    connected_bus,
+    open_router,
+    open_session,
+)
 from shared.config import CONFIG_DIR, BusConfig, Config, ConfigError, load_config
 from shared.credentials import PASSWORD_ENV, new_passwords, write_credentials
 from shared.messages import PhysicsState, decode
@@ -225,6 +234,29 @@ def test_only_the_players_command_the_paddle_and_only_sensory_the_eye(
         assert senders(taps[EYE]) == {"sensory"}
 
 
+def test_the_agent_identities_never_receive_the_true_state(cfg: Config, tmp_path: Path) -> None:
+    """physics puts the true state and events and the player's senses; every identity
+    subscribes to all four. The agent's levels receive the senses only; the world's
+    renderer, the baselines and the monitor receive everything."""
+    topics = (*TRUE_STATE_TOPICS, "physics/sense", "physics/score")
+    with secure_router(cfg, tmp_path) as router, contextlib.ExitStack() as stack:
+        physics = signed_in(stack, cfg, router, "physics")
+        readers = {
+            user: signed_in(stack, cfg, router, user) for user in IDENTITIES if user != "physics"
+        }
+        taps = {(user, t): bus.tap(t) for user, bus in readers.items() for t in topics}
+        time.sleep(SETTLE_S)
+        for _ in range(10):
+            for topic in topics:
+                physics.put_raw(topic, b"physics")
+            time.sleep(0.01)
+        time.sleep(SETTLE_S)
+        heard = {key: len(tap.drain()) for key, tap in taps.items()}
+    for (user, topic), count in heard.items():
+        denied = user in AGENT_SERVICES and topic in TRUE_STATE_TOPICS
+        assert (count == 0) if denied else (count >= 8), (user, topic, count)
+
+
 # --- TLS -------------------------------------------------------------------------------
 
 
@@ -366,6 +398,47 @@ def test_up_secure_plays_with_per_service_identities(cfg: Config, children: Chil
     assert summary["services"]["physics"]["in_hz"][PADDLE] > 0.8 * cfg.baseline.rate_hz
     assert summary["hits"] >= 1
     assert not credentials.parent.exists()  # the run's secrets go with the run
+
+
+def test_under_up_secure_a_proprio_probe_hears_its_senses_but_no_true_state(
+    cfg: Config, children: Children, tmp_path: Path
+) -> None:
+    """While `up --secure` plays, a session signed in as proprio subscribes to the world's
+    true state and to the player's senses: the senses arrive, the truth never does (the
+    monitor, the control, hears both). And `--secure` refuses the oracle evidence, which
+    would need the truth."""
+    credentials = write_credentials(tmp_path / "credentials", new_passwords(IDENTITIES))
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    up = children.start(
+        "--set", f'bus.connect=["{endpoint}"]', "--set", f"bus.credentials_file='{credentials}'",
+        "up", "--secure", "--services", "physics,baseline", "--duration", "12",
+        "--no-monitor", "--listen", endpoint, stdout=subprocess.PIPE,
+    )  # fmt: skip
+    _service_procs(up, {"physics", "baseline"}, timeout=20)
+
+    def bus_of(user: str) -> BusConfig:
+        return dataclasses.replace(cfg.bus, user=user, credentials_file=str(credentials))
+
+    with (
+        connected_bus(bus_of("proprio"), "probe", connect=[endpoint]) as probe,
+        connected_bus(bus_of("monitor"), "monitor", connect=[endpoint]) as monitor,
+    ):
+        probed = {topic: probe.tap(topic) for topic in (*TRUE_STATE_TOPICS, "physics/sense")}
+        control = monitor.tap("physics/state")
+        time.sleep(5.0)
+        heard = {topic: len(tap.drain()) for topic, tap in probed.items()}
+        watched = len(control.drain())
+    out, err = up.communicate(timeout=60)
+    assert up.returncode == 0, err.decode(errors="replace")[-3000:]
+    assert json.loads(out.decode())["hits"] >= 1  # the match played meanwhile
+    assert watched > 100 and heard["physics/sense"] > 100, (watched, heard)
+    assert heard["physics/state"] == heard["physics/event"] == 0, heard
+
+    refused_oracle = run_aifpong(
+        "--set", "proprio.evidence='oracle'", "up", "--secure", "--services",
+        "physics,proprio", "--duration", "1", "--no-monitor",
+    )  # fmt: skip
+    assert refused_oracle.returncode == 2 and "proprio.evidence='oracle'" in refused_oracle.stderr
 
 
 def test_up_secure_refuses_missing_or_incomplete_credentials(tmp_path: Path) -> None:

@@ -12,7 +12,7 @@ import pytest
 from aifpong import sim
 from aifpong.sim import Lockstep, simulate
 from shared.config import load_config
-from shared.messages import Message, PaddleCmd
+from shared.messages import Message, PaddleCmd, PhysicsState
 from shared.service import Subscription
 
 # --- scheduler semantics, on small fake cores (cores are a protocol) --------------------------
@@ -109,6 +109,34 @@ def test_cores_tick_at_their_own_rates_and_wake_on_arrival():
 def test_core_names_must_be_unique():
     with pytest.raises(ValueError):
         Lockstep([Talker(), Talker()])
+
+
+@pytest.mark.parametrize("name", ["sensory", "proprio", "intero"])
+def test_an_agent_level_that_reads_the_true_state_is_refused(name: str) -> None:
+    """The lockstep runner refuses an agent level subscribed to physics/state or
+    physics/event unless it takes the oracle's evidence by design; the world's services
+    and the baselines may read them."""
+    for topic in ("physics/state", "physics/event"):
+        peeker = Listener(name, 10.0, latest=True)
+        peeker.subscriptions = {topic: Subscription(PhysicsState, latest=True)}
+        with pytest.raises(sim.TruthLeak, match=f"{name}.*{topic}"):
+            Lockstep([Talker(), peeker])
+        peeker.evidence = "oracle"
+        Lockstep([Talker(), peeker])  # taking the oracle's evidence, it may
+    for world_side in ("camera", "baseline"):
+        reader = Listener(world_side, 10.0, latest=True)
+        reader.subscriptions = {"physics/state": Subscription(PhysicsState, latest=True)}
+        Lockstep([Talker(), reader])
+
+
+def test_the_fovea_hierarchy_senses_only_through_its_senses(small_vision_model) -> None:
+    """The whole hierarchy from vision: no agent level subscribes to the true state (the
+    camera, the world's renderer, does)."""
+    cores = sim.agent_cores(load_config(), sim.AIF_AGENT, sim.LEVELS, small_vision_model[0])
+    assert [c.name for c in cores] == ["camera", *sim.LEVELS]
+    for core in cores[1:]:
+        assert not {"physics/state", "physics/event"} & set(core.subscriptions), core.name
+    Lockstep(cores)
 
 
 # --- real matches ----------------------------------------------------------------------------

@@ -4,8 +4,8 @@ Every 1 / rate_hz of sim time (one step of the model in :mod:`.model`):
 
 1. the step's outcomes: level 3's newest belief as soft outcomes over the coarse ball
    states, the crossing bins (its predicted crossing of the paddle line) and the paddle
-   bins (Bayesian model reduction), and the interoceptive outcome
-   from the world's events since the last step (a player's hit: hit; a point to the
+   bins (Bayesian model reduction), and the interoceptive outcome from the scoreboard's
+   events since the last step (``physics/score``: a player's hit: hit; a point to the
    opponent: miss; else nothing);
 2. state inference (exact: A = I for each), the prior being last step's posterior
    carried by B (flat for the ball and its crossing at a new rally: the serve puts it back
@@ -38,19 +38,19 @@ import numpy as np
 
 from shared.aif import discrete as dm
 from shared.config import Config, repo_path
-from shared.messages import InteroBelief, Message, PhysicsEvent, ProprioBelief
+from shared.messages import InteroBelief, Message, ProprioBelief, ScoreEvent
 from shared.service import Output, Subscription
 
 from . import model as m
 
 PROPRIO_TOPIC = "proprio/belief"
-EVENT_TOPIC = "physics/event"
+SCORE_TOPIC = "physics/score"
 BELIEF_TOPIC = "intero/belief"
 
 Array = np.ndarray
 
 
-def outcome_of(events: list[PhysicsEvent]) -> tuple[int, bool]:
+def outcome_of(events: list[ScoreEvent]) -> tuple[int, bool]:
     """(o_intero, whether a rally ended or began) from the events of one step: a hit by
     the player is a hit, a point to the opponent a miss (a miss outranks a hit in the
     same step: the rally ended)."""
@@ -80,7 +80,7 @@ class InteroCore:
         self.bins = m.Bins.of(cfg.physics, i)
         self.subscriptions = {
             PROPRIO_TOPIC: Subscription(ProprioBelief, latest=True),
-            EVENT_TOPIC: Subscription(PhysicsEvent, latest=False),
+            SCORE_TOPIC: Subscription(ScoreEvent, latest=False),
         }
         self.counts = counts if counts is not None else initial_counts(cfg, self.bins)
         self.B_paddle = m.paddle_transitions(self.bins, cfg.physics.paddle_speed)
@@ -94,7 +94,7 @@ class InteroCore:
         self.q_target = np.full(npad, 1.0 / npad)
         self.proprio: ProprioBelief | None = None
         self.belief_t = -math.inf  # sim time of the level 3 belief the last step used
-        self.events: list[PhysicsEvent] = []
+        self.events: list[ScoreEvent] = []
         self.steps = self.hits = self.misses = 0
         self.checkpoint_t = -math.inf  # sim time of the last checkpoint taken
         self.resumed: dict[str, Any] = {}  # where the counts came from, when resumed
@@ -102,7 +102,7 @@ class InteroCore:
     def handle(self, topic: str, msg: Message) -> None:
         if topic == PROPRIO_TOPIC and isinstance(msg, ProprioBelief):
             self.proprio = msg
-        elif topic == EVENT_TOPIC and isinstance(msg, PhysicsEvent):
+        elif topic == SCORE_TOPIC and isinstance(msg, ScoreEvent):
             self.events.append(msg)
 
     def tick(self, t: float) -> list[Output]:

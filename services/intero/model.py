@@ -30,7 +30,7 @@ Outcomes:
   (walls folded, its uncertainty carried) by model reduction against each bin
   (:func:`discretise_crossing`); flat when level 3 predicts none;
 - o_paddle, the paddle's bin, A = I, from level 3's paddle belief likewise;
-- o_intero in {nothing, hit, miss} (from the world's events), A[o, s, c, p] = E[Dir(a)]
+- o_intero in {nothing, hit, miss} (from the scoreboard's events), A[o, s, c, p] = E[Dir(a)]
   with one Dirichlet per tied cell k = (arrives(s), c - p): whether a ball in s meets the
   player's line soon (ix = 0, heading to the player) and the offset of the paddle's bin
   from the crossing's. The tie is the game's symmetry: a paddle face hits what comes within

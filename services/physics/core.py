@@ -1,7 +1,9 @@
 """Level 0, the world: MuJoCo Pong with Roboschool-like rules and a scripted opponent.
 
 The core owns one MjModel/MjData. ``tick(t)`` steps the simulation to sim time t in whole
-MuJoCo steps, checks the game rules once, and returns the state (and any events). The
+MuJoCo steps, checks the game rules once, and returns the true state and any events
+(``physics/state``, ``physics/event``) and what the player senses of them: its own paddle,
+its touches and the scoreboard (``physics/sense``, ``physics/score``). The
 player's paddle follows the newest :class:`PaddleCmd`; a command older than
 ``physics.command_timeout_s`` (in the core's own sim time) counts as zero velocity, so a
 dead agent never stalls the world. The opponent is a scripted controller inside the world.
@@ -24,12 +26,23 @@ import numpy as np
 from shared import geometry as geo
 from shared import world
 from shared.config import Config, OpponentConfig, PhysicsConfig
-from shared.messages import Message, PaddleCmd, PhysicsEvent, PhysicsState
+from shared.messages import (
+    SCORE_KINDS,
+    Message,
+    PaddleCmd,
+    PhysicsEvent,
+    PhysicsState,
+    PlayerSense,
+    ScoreEvent,
+)
 from shared.service import Output, Subscription
 
 CMD_TOPIC = "physics/cmd/paddle"
 STATE_TOPIC = "physics/state"
 EVENT_TOPIC = "physics/event"
+# What the player senses (its own paddle, its touches, the scoreboard): the agent's way in.
+SENSE_TOPIC = "physics/sense"
+SCORE_TOPIC = "physics/score"
 
 # A tick never steps more than this much sim time (or 5 state periods, if longer): when
 # the wall clock runs ahead (a pause, a slow machine) the lost time is dropped and counted
@@ -106,6 +119,37 @@ def touch_gap(ball: np.ndarray, paddle: np.ndarray) -> float:
     dx = max(abs(float(ball[0] - paddle[0])) - world.PADDLE_HALF_THICKNESS, 0.0)
     dy = max(abs(float(ball[1] - paddle[1])) - world.PADDLE_HALF_LENGTH, 0.0)
     return math.hypot(dx, dy) - world.BALL_RADIUS
+
+
+def sense_of(state: PhysicsState) -> PlayerSense:
+    """What the player senses of a world state: its own paddle, its touches, the scoreboard."""
+    return PlayerSense(
+        t=state.t,
+        paddle=state.player.copy(),
+        rally_touches=state.rally_touches,
+        serve=state.serve,
+        in_play=state.in_play,
+        score_player=state.score_player,
+        score_opponent=state.score_opponent,
+    )
+
+
+def scoreboard_event(event: Message) -> ScoreEvent | None:
+    """The scoreboard's copy of a world event (serves, points, timeouts, the player's own
+    hits), without the ball's position; None for what the player must see instead (wall
+    bounces, the opponent's hits)."""
+    if not isinstance(event, PhysicsEvent) or event.kind not in SCORE_KINDS:
+        return None
+    if event.kind == "hit" and event.side != "player":
+        return None
+    return ScoreEvent(
+        t=event.t,
+        kind=event.kind,
+        side=event.side,
+        serve=event.serve,
+        score_player=event.score_player,
+        score_opponent=event.score_opponent,
+    )
 
 
 def sign(v: float) -> int:
@@ -238,13 +282,14 @@ class PhysicsCore:
         t_before = self.time
         self._advance(t)
         state = self._state_rows()
-        out: list[Output] = []
+        events: list[Output] = []
         self._feel(state, t_before)
-        self._rules(state[0].tolist(), out)
-        if out:  # a rule may have moved the ball (point, timeout, serve)
+        self._rules(state[0].tolist(), events)
+        if events:  # a rule may have moved the ball (point, timeout, serve)
             state = self._state_rows()
-        out.insert(0, (STATE_TOPIC, self._state_message(state, fresh)))
-        return out
+        truth = self._state_message(state, fresh)
+        scores = [(SCORE_TOPIC, s) for _, e in events if (s := scoreboard_event(e)) is not None]
+        return [(STATE_TOPIC, truth), (SENSE_TOPIC, sense_of(truth)), *events, *scores]
 
     def extra_stats(self) -> dict[str, Any]:
         attempts = self.hits + self.misses

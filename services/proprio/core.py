@@ -1,15 +1,16 @@
-"""Level 3 as a core: believe the game from physics states, move the paddle, predict the ball.
+"""Level 3 as a core: believe the game from its senses, move the paddle, predict the ball.
 
-Each tick that finds a new ``physics/state``:
+Each tick that finds a new ``physics/sense`` (the paddle felt, its touches, the scoreboard):
 
 1. the scoreboard's rules first: a new rally puts the ball at rest at the centre, the serve
    launches it, and a hit of the player's is a touch the paddle felt, the ball at its face
    and leaving (:class:`.ball.BallEmbedding`, the ball's evidence embedding);
 2. the embedding and the filter (:class:`GameBelief`) advance by whole steps of dt =
-   1 / rate_hz of sim time up to the state's t (a state lost on the bus becomes a step
+   1 / rate_hz of sim time up to the sense's t (a sample lost on the bus becomes a step
    without evidence, so the belief's clock never drifts from the world's);
-3. the ball evidence, the oracle (:class:`OracleEvidence`: the true position degraded by
-   rate, noise and dropout to emulate vision) or level 2's finding (a sighting, or a
+3. the ball evidence, the oracle (:class:`OracleEvidence`: the true position of
+   ``physics/state``, degraded by rate, noise and dropout to emulate vision; the one
+   evidence that reads the world's true state) or level 2's finding (a sighting, or a
    negative finding: :class:`Miss`), updates the embedding, which the filter takes as the
    ball's generalised data, beside the paddle's y (proprioception);
 4. the target y*: level 3's own prediction of where the ball will cross the paddle line,
@@ -19,7 +20,7 @@ Each tick that finds a new ``physics/state``:
 5. it publishes the action a = -dF/da as ``physics/cmd/paddle`` and the belief with ball
    predictions for level 2 (the embedding's, :meth:`BallEmbedding.ahead`) as
    ``proprio/belief`` (with the predicted crossing, level 4's evidence of where the ball
-   will arrive), both stamped with the t of the state used.
+   will arrive), both stamped with the t of the sense used.
 
 The opponent's paddle, which no level feels, is believed from level 2's sightings of it
 (:class:`.opponent.OpponentTrack`); its published moments are the track's, as the ball's
@@ -41,6 +42,7 @@ from shared.messages import (
     Message,
     PaddleCmd,
     PhysicsState,
+    PlayerSense,
     ProprioBelief,
     SensoryBelief,
 )
@@ -54,7 +56,8 @@ from .opponent import OpponentTrack
 POSITIONS = (BX, BY, PY, OY)
 VELOCITIES = (BVX, BVY, PVY, OVY)
 
-STATE_TOPIC = "physics/state"
+SENSE_TOPIC = "physics/sense"
+STATE_TOPIC = "physics/state"  # the true state: read by the oracle evidence only
 CMD_TOPIC = "physics/cmd/paddle"
 BELIEF_TOPIC = "proprio/belief"
 SENSORY_TOPIC = "sensory/belief"
@@ -62,7 +65,7 @@ INTERO_TOPIC = "intero/belief"
 # Level 2's what posterior must give the ball at least this to count as having seen it.
 SEEN_BALL_P = 0.5
 # A gap of more steps than this (a restart, a paused world) is not replayed step by step:
-# the belief jumps its clock to the state and takes it as one step.
+# the belief jumps its clock to the sense and takes it as one step.
 MAX_CATCHUP_STEPS = 10
 # Beyond these the belief has diverged (the table is 3 m long; serves are 2 m/s at most).
 SANE_RANGE_M = 20.0
@@ -70,9 +73,9 @@ SANE_SPEED_M_S = 50.0
 # The paddle counts as against its stop this close to the end of its travel (MuJoCo's joint
 # limit is soft: the paddle presses a few mm past it).
 STOP_MARGIN_M = 0.002
-# A state this fraction of a filter step early still gets its step (see _steps_to).
+# A sense this fraction of a filter step early still gets its step (see _steps_to).
 EARLY_FRACTION = 0.25
-# Due times are k / rate; a state stamped a hair before one still counts as on time.
+# Due times are k / rate; a sense stamped a hair before one still counts as on time.
 TIME_EPS = 1e-9
 # Floor of a target source's variance (m^2; 1 mm sd): a source known exactly would silence
 # the other, and below a millimetre the paddle's servo cannot tell the difference.
@@ -211,14 +214,17 @@ class ProprioCore:
         self.cfg, self._full_cfg = p, cfg
         self.rate_hz = p.rate_hz
         self.dt = 1.0 / p.rate_hz
-        # wake: answer each state as it arrives (as the lockstep run does), not up to a
+        self.evidence = p.evidence  # "oracle": the one level that may read the true state
+        # wake: answer each sense as it arrives (as the lockstep run does), not up to a
         # period later.
         self.subscriptions = {
-            STATE_TOPIC: Subscription(PhysicsState, latest=True, wake=True),
+            SENSE_TOPIC: Subscription(PlayerSense, latest=True, wake=True),
             INTERO_TOPIC: Subscription(InteroBelief, latest=True),
         }
         if p.evidence == "fovea":
             self.subscriptions[SENSORY_TOPIC] = Subscription(SensoryBelief, latest=True)
+        else:
+            self.subscriptions[STATE_TOPIC] = Subscription(PhysicsState, latest=True)
         self.sensory: SensoryBelief | None = None
         self.intero: InteroBelief | None = None
         self.target_source = "tracking"  # where the newest y* came from
@@ -233,36 +239,41 @@ class ProprioCore:
             p.oracle_rate_hz, p.oracle_noise_m, p.oracle_dropout, p.ball_sd_m, p.oracle_seed
         )
         self.horizons = np.asarray(p.prediction_horizons_s, dtype=float)
-        self.state: PhysicsState | None = None
+        self.sense: PlayerSense | None = None
+        self.truth: PhysicsState | None = None  # the oracle's source (evidence = oracle)
         self.belief_t: float | None = None  # sim time the belief stands at
         self.last_evidence_t: float | None = None
         self.steps = self.blind_steps = self.clock_jumps = self.resets = 0
 
     def handle(self, topic: str, msg: Message) -> None:
-        if topic == STATE_TOPIC and isinstance(msg, PhysicsState):
-            self.state = msg
+        if topic == SENSE_TOPIC and isinstance(msg, PlayerSense):
+            self.sense = msg
+        elif topic == STATE_TOPIC and isinstance(msg, PhysicsState):
+            self.truth = msg
         elif topic == SENSORY_TOPIC and isinstance(msg, SensoryBelief):
             self.sensory = msg
         elif topic == INTERO_TOPIC and isinstance(msg, InteroBelief):
             self.intero = msg
 
-    def evidence(self, state: PhysicsState) -> tuple[Array, Array, float] | Miss | None:
+    def finding(self) -> tuple[Array, Array, float] | Miss | None:
         """This step's ball finding: a sighting (z, R, t_obs), a negative finding
         (:class:`Miss`), or None.
 
-        oracle: the true position, degraded (:class:`OracleEvidence`), R = I / precision,
-        at the state's time. fovea: level 2's newest belief, once: when its fixation saw the
-        ball, the sighting (``ball_mean``, ``ball_cov``: where level 2 located the ball in
-        its sample, the finding's own evidence, free of the prior level 3 gave it) at the
-        time of the frame it was seen in; when it looked and did not, the block it looked
-        at and the finding's likelihood ratio (a ball confidently believed there must be
-        elsewhere), when ``negative_findings`` is on (the default).
+        oracle: the true position (the newest ``physics/state``), degraded
+        (:class:`OracleEvidence`), R = I / precision, at that state's time. fovea: level
+        2's newest belief, once: when its fixation saw the ball, the sighting
+        (``ball_mean``, ``ball_cov``: where level 2 located the ball in its sample, the
+        finding's own evidence, free of the prior level 3 gave it) at the time of the frame
+        it was seen in; when it looked and did not, the block it looked at and the
+        finding's likelihood ratio (a ball confidently believed there must be elsewhere),
+        when ``negative_findings`` is on (the default).
         """
         if self.cfg.evidence == "oracle":
-            z = self.oracle(state.t, state.ball[:2])
+            truth = self.truth
+            z = None if truth is None else self.oracle(truth.t, truth.ball[:2])
             if z is None:
                 return None
-            return z, np.eye(2) / self.oracle.precision, state.t
+            return z, np.eye(2) / self.oracle.precision, truth.t
         s = self.sensory
         if s is None or s.t <= self.sensory_used_t:
             return None
@@ -273,38 +284,38 @@ class ProprioCore:
             return Miss(s.block_lo.copy(), s.block_hi.copy(), float(s.block_ratio), s.sample_t)
         return None
 
-    def _follow_rally(self, state: PhysicsState) -> None:
+    def _follow_rally(self, sense: PlayerSense) -> None:
         """The game's rules the scoreboard tells: a new rally puts the ball at rest at the
         centre; the serve (the rally coming into play) launches it. And what the paddle
         feels: a contact (rally_touches up by one: a hit, or a meeting with its end edge
         that did not turn the ball) is a touch (see :meth:`.ball.BallEmbedding.felt_touch`).
         A ball met by the paddle's end edge may leave without turning and with no hit on
         the scoreboard; only the touch tells it was met."""
-        now = (state.serve, state.in_play, state.rally_touches)
+        now = (sense.serve, sense.in_play, sense.rally_touches)
         before = self.rally
         if before is None or now[0] != before[0] or (not now[1] and before[1]):
-            self.ball.rest_at_centre(state.t)
+            self.ball.rest_at_centre(sense.t)
         if now[1] and (before is None or not before[1]):
-            self.ball.launch(state.t, state.serve)
+            self.ball.launch(sense.t, sense.serve)
         elif before is not None and now[:2] == before[:2] and now[1] and now[2] > before[2]:
-            self.ball.felt_touch(state.t, float(state.player[1]))
+            self.ball.felt_touch(sense.t, float(sense.paddle[1]))
         self.rally = now
 
     def tick(self, t: float) -> list[Output]:
-        """Step the belief up to the newest state; nothing new (or not yet dt on): nothing."""
-        state = self.state
-        if state is None:
+        """Step the belief up to the newest sense; nothing new (or not yet dt on): nothing."""
+        sense = self.sense
+        if sense is None:
             return []
-        steps = self._steps_to(state.t)
+        steps = self._steps_to(sense.t)
         if steps == 0:
             return []
-        paddle_y = float(state.player[1])
-        for _ in range(steps - 1):  # states lost on the way: steps without any evidence
+        paddle_y = float(sense.paddle[1])
+        for _ in range(steps - 1):  # samples lost on the way: steps without any evidence
             self._step(math.nan, paddle_y, None, self.belief_t + self.dt)
-        self._follow_rally(state)
+        self._follow_rally(sense)
         self._sense_opponent()
         try:
-            result = self._step(paddle_y, paddle_y, self.evidence(state), state.t)
+            result = self._step(paddle_y, paddle_y, self.finding(), sense.t)
         except np.linalg.LinAlgError:  # a singular curvature: treated as a diverged belief
             result = None
         if result is None or not _sane(result):
@@ -313,17 +324,17 @@ class ProprioCore:
             self.belief = belief_from_config(self._full_cfg)
             self.ball = embedding_from_config(self._full_cfg)
             self.rally = None
-            return [(CMD_TOPIC, PaddleCmd(t=state.t, vy=0.0))]
+            return [(CMD_TOPIC, PaddleCmd(t=sense.t, vy=0.0))]
         return [
-            (CMD_TOPIC, PaddleCmd(t=state.t, vy=result.action)),
-            (BELIEF_TOPIC, self._belief_message(state.t, result)),
+            (CMD_TOPIC, PaddleCmd(t=sense.t, vy=result.action)),
+            (BELIEF_TOPIC, self._belief_message(sense.t, result)),
         ]
 
     def _steps_to(self, t: float) -> int:
         """Whole filter steps from the belief's time to t (0: not yet one dt on).
 
-        A state up to EARLY_FRACTION of a step early counts as on time: over the bus the
-        physics publishes on its wall-clock schedule in whole 2 ms steps, so states come
+        A sense up to EARLY_FRACTION of a step early counts as on time: over the bus the
+        physics publishes on its wall-clock schedule in whole 2 ms steps, so senses come
         8 or 12 ms apart now and then, and a strict floor would skip every early one.
         """
         if self.belief_t is None:
@@ -418,7 +429,7 @@ class ProprioCore:
         return _within_travel(float(x[BY] + self.dt * x[BVY]))
 
     def _belief_message(self, t: float, result: BeliefState) -> ProprioBelief:
-        pred_mean, pred_cov = self.ball.ahead(self.horizons, float(self.state.player[1]))
+        pred_mean, pred_cov = self.ball.ahead(self.horizons, float(self.sense.paddle[1]))
         age = 0.0 if self.last_evidence_t is None else max(t - self.last_evidence_t, 0.0)
         mean, cov = result.mean.copy(), result.cov.copy()
         opponent = [OY, OVY]

@@ -1,4 +1,4 @@
-"""Level 3 as a Zenoh node: follows the sim time of the physics states it gets."""
+"""Level 3 as a Zenoh node: follows the sim time of the senses (physics/sense) it gets."""
 
 from __future__ import annotations
 
