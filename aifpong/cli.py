@@ -63,6 +63,10 @@ LAZY_COMMANDS = {
         "aifpong.recording.foxglove",
         "serve the live bus to Foxglove on its WebSocket protocol",
     ),
+    "soak": (
+        "aifpong.soak",
+        "up's stack run long, every process sampled each interval: RSS, CPU, rates, drops",
+    ),
     "view": ("aifpong.view", "the match in a web page, live from the bus or from a recording"),
 }
 # Global options that take a value: skipped when looking for the subcommand's name.

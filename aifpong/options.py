@@ -105,6 +105,17 @@ def positive_number(text: str) -> float:
     return value
 
 
+def non_negative_number(text: str) -> float:
+    """An argument that must be a finite number of at least 0 (a warm-up, a wait)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not (math.isfinite(value) and value >= 0):
+        raise argparse.ArgumentTypeError(f"{text} is not a non-negative finite number")
+    return value
+
+
 def port_number(text: str) -> int:
     """An argument that must be a TCP port, 0-65535 (0: any free port)."""
     try:
