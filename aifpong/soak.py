@@ -560,6 +560,7 @@ def run(args: argparse.Namespace) -> int:
         started=bool(result.get("ok")),
         error=result.get("error"),
         duration_s=round(result.get("duration_s", 0.0), 3),
+        interrupted=bool(result.get("ok")) and result.get("duration_s", 0.0) < soak_duration,
         interval_s=args.interval,
         score=result.get("score"),
         physics_realtime_ratio=_round(result.get("physics_realtime_ratio")),

@@ -212,7 +212,7 @@ def test_a_short_soak_samples_every_service_and_sees_no_leak(
     for name in services:
         p = summary["processes"][name]
         assert p["rate_hz_mean"] > 0.0 and p["rate_fraction_min"] > 0.3, (name, p)
-    assert summary["leaks"] == [] and summary["ok"] is True
+    assert summary["leaks"] == [] and summary["ok"] is True and summary["interrupted"] is False
     assert summary["hits"] + summary["misses"] >= 5
     assert summary["hit_rate_windows"]
 
