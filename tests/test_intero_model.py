@@ -308,3 +308,28 @@ def test_naive_counts_are_flat(cfg) -> None:
     counts = m.Counts.initial(bins, cfg.physics, naive)
     assert np.allclose(counts.transitions().dense(), 1.0 / bins.n_states)
     assert np.allclose(counts.hit_mapping(cfg.intero.horizon), 1.0 / 3)
+
+
+def test_a_step_learns_the_transition_its_beliefs_are_sure_of_and_at_most_a_bounded_share(
+    cfg,
+) -> None:
+    """A sharp pair of beliefs adds its count where the ball went; a lost ball's flat belief
+    adds nothing; whatever the beliefs, a step writes at most 1 / LEARN_CUTOFF entries (a
+    soft belief's outer product would fill all n^2 counts, and every step after would pay
+    for them)."""
+    bins = m.Bins.of(cfg.physics, cfg.intero)
+    n = bins.n_states
+    counts = m.Counts.initial(bins, cfg.physics, dataclasses.replace(cfg.intero, naive=True))
+    sharp_from, sharp_to = np.eye(n)[10], 0.9 * np.eye(n)[11] + 0.1 * np.eye(n)[12]
+    counts.learn(np.eye(3)[m.NOTHING], sharp_from, np.eye(8)[0], np.eye(8)[0], sharp_to, 1.0)
+    assert counts.b[11, 10] == pytest.approx(0.9) and counts.b[12, 10] == pytest.approx(0.1)
+    assert counts.b.nnz == 2
+    flat = np.full(n, 1.0 / n)
+    counts.learn(np.eye(3)[m.NOTHING], flat, np.eye(8)[0], np.eye(8)[0], flat, 1.0)
+    assert counts.b.nnz == 2  # a lost ball teaches no transition
+    rng = np.random.default_rng(0)
+    for _ in range(20):  # soft beliefs of every breadth
+        q1, q2 = (rng.dirichlet(np.full(n, rng.choice([0.01, 0.1, 1.0]))) for _ in range(2))
+        before = counts.b.nnz
+        counts.learn(np.eye(3)[m.NOTHING], q1, np.eye(8)[0], np.eye(8)[0], q2, 1.0)
+        assert counts.b.nnz - before <= 1 / m.LEARN_CUTOFF

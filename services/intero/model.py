@@ -438,16 +438,23 @@ def _fsync_folder(folder: Path) -> None:
         os.close(fd)
 
 
-# Entries of q(s) below this fraction of its largest are left out of a learned transition
-# (a soft belief has every state nonzero; its outer product would fill all n^2 counts).
+# A pair (s', s) holding less than this share of a step's one transition count is left
+# out of it. The pairs' shares q(s') q(s) sum to 1, so a step adds at most 1 / LEARN_CUTOFF
+# entries whatever the beliefs: a soft belief has every state nonzero, and its outer
+# product would fill all n^2 counts (and every later step's cost with them). A belief
+# spread over more than about 1 / LEARN_CUTOFF pairs (a lost ball) adds nothing: it says
+# nothing of where a ball in a given state goes.
 LEARN_CUTOFF = 1e-3
 
 
-def _support(q: Array) -> tuple[Array, Array]:
-    """(indices, weights) of q's entries above LEARN_CUTOFF of its peak, renormalised."""
-    keep = np.flatnonzero(q >= LEARN_CUTOFF * q.max())
-    w = q[keep]
-    return keep, w / w.sum()
+def transition_pairs(q_after: Array, q_before: Array) -> tuple[Array, Array, Array]:
+    """(rows s', columns s, shares q(s') q(s)) of the pairs whose share is at least
+    LEARN_CUTOFF; not renormalised, so a step counts only as much as its beliefs are sure."""
+    to = np.flatnonzero(q_after >= LEARN_CUTOFF)  # a share's factors are each >= it
+    frm = np.flatnonzero(q_before >= LEARN_CUTOFF)
+    share = np.outer(q_after[to], q_before[frm])
+    i, j = np.nonzero(share >= LEARN_CUTOFF)
+    return to[i], frm[j], share[i, j]
 
 
 @dataclass
@@ -525,7 +532,7 @@ class Counts:
         q(k) = sum over (s, c, p) in k of q(s) q(c) q(p) (the tied cells' share of the
         beliefs), o the outcome of the step (what happened during it); b += lr q(s') (x)
         q(s) when the step continued the same rally (q_ball_after = q(s'), its end's belief;
-        None: not), over the beliefs' supports (LEARN_CUTOFF)."""
+        None: not), over the pairs that hold a share of it (:func:`transition_pairs`)."""
         n_off = self.a.shape[1] // 2
         arrive = self.cells[:, 0, 0] >= n_off  # (c, p) = (0, 0) is offset index np - 1 < n_off
         q_arrive = float(q_ball[arrive].sum())
@@ -533,12 +540,10 @@ class Counts:
         q_cell = np.concatenate([(1.0 - q_arrive) * q_offset, q_arrive * q_offset])
         self.a += lr * np.outer(o, q_cell)
         if q_ball_after is not None:
-            (to, w_to), (frm, w_frm) = _support(q_ball_after), _support(q_ball)
-            rows, cols = np.repeat(to, len(frm)), np.tile(frm, len(to))
-            step = sparse.csc_matrix(
-                (lr * np.outer(w_to, w_frm).ravel(), (rows, cols)), shape=self.b.shape
-            )
-            self.b = self.b + step
+            rows, cols, share = transition_pairs(q_ball_after, q_ball)
+            if len(share):
+                step = sparse.csc_matrix((lr * share, (rows, cols)), shape=self.b.shape)
+                self.b = self.b + step
 
     def save(self, path: str | os.PathLike, t: float = 0.0, steps: int = 0) -> None:
         """Write the counts to ``path`` (npz) whole or not at all: into a temporary file
