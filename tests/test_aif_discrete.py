@@ -236,3 +236,173 @@ def test_readme_discrete_example_runs() -> None:
     exec(compile(code, "README.md", "exec"), scope)
     assert scope["G"].shape == (4,)
     assert abs(scope["q_pi"].sum() - 1.0) < 1e-12
+
+
+# The engine's outputs on the fixed models of _pinned_outputs as computed before the fast
+# paths of issue #23 (values to 17 digits): level 4 (intero) and every other user must see
+# the same numbers whichever path a call takes.
+PINNED = {
+    "1f_qs": (
+        "0.00468111280351043 0.6390014760983731 0.34577379794801566 0.00032027546433275255 "
+        "0.010223337685767985"
+    ),
+    "1f_F": "2.6656052683980405",
+    "1f_soft_qs": (
+        "0.04646465788016744 0.4136739708496691 0.2680254910408832 0.054725568447102226 "
+        "0.21711031178217804"
+    ),
+    "1f_risk": (
+        "2.0526621824222593 1.8439909153900744 1.6670929847873692 2.3666393273808684 "
+        "2.5942754270317394 2.3789065909875635 2.1871001980017715 2.208177233812496 "
+        "1.9620852536829143"
+    ),
+    "1f_G": (
+        "5.63709766117586 5.383457584371891 5.184726499475015 6.073750411632142 "
+        "6.3666911983059435 6.131090147977262 5.8776320621794 5.907460458103847 "
+        "5.634405495001725"
+    ),
+    "2f_qs": (
+        "0.05147595024151889 0.40171718465125544 0.033743555742095754 0.5130633093651299 "
+        "0.1183874627468577 0.3080122691462508 0.01692244017088815 0.44944742779155267 "
+        "0.10723040014445068"
+    ),
+    "2f_F": "4.619958842823916",
+    "2f_soft_marginal_qs": (
+        "0.07279678895679018 0.5342858408112201 0.026797495509612235 0.3661198747223775 "
+        "0.03978127168000615 0.45638718087521374 0.1857530691373454 0.07619189145601057 "
+        "0.2418865868514242"
+    ),
+    "2f_soft_expected_qs": (
+        "0.08125477335398748 0.5312894288410003 0.02963232120047016 0.35782347660454206 "
+        "0.05744438625677602 0.1512731077279757 0.20380127888387867 0.14269072178167272 "
+        "0.44479050534969683"
+    ),
+    "2f_sequential_qs": (
+        "0.05147592795879377 0.4017172456108232 0.033743552422575644 0.5130632740078074 "
+        "0.11838747020143142 0.30801227486099236 0.016922428349895585 0.4494474741164032 "
+        "0.10723035247127748"
+    ),
+    "2f_G": (
+        "10.130523504394395 10.113401815615788 10.130993903458549 10.116394453708569 "
+        "10.118816690174638 10.125603209100731 10.07014107293561 10.072544384712227 "
+        "10.076463860255124 10.075317814149123 10.071785454538547 10.080026476331 "
+        "10.157035458416011 10.139283692975624 10.130222599502805 10.118044690945233 "
+        "10.096686885453192 10.098034293218198 10.102271408839597 10.102806823685228 "
+        "10.0848245241842 10.082555358714952 10.055189715056121 10.060778203086212 "
+        "10.130558261584799 10.107972962884508 10.102464171225282 10.088345095779555 "
+        "10.09642659150268 10.097393358221767 10.081460489909787 10.079089135021203 "
+        "10.061759201288321 10.059750089148679 10.060339535082544 10.065171380431941"
+    ),
+    "2f_novelty_G": (
+        "7.767893622851075 7.902374653077708 7.840899687448689 7.9672627525156905 "
+        "7.798231327503895 7.928647656924847 7.874157975833863 8.065093007661893 "
+        "7.948588310261265 8.128423219864882 7.9049517389299 8.090453393253258 "
+        "7.743911785737726 7.878393998131465 7.862082817377883 7.992399310720628 "
+        "7.918907367504476 8.052658498861533 7.83770753601774 8.028717663685237 "
+        "7.957910197648906 8.142233184927086 8.01441188355951 8.203000402082779 "
+        "7.918791214448626 8.052364672808238 8.014499410512203 8.143716771872406 "
+        "7.995847936620105 8.126642926641313 8.021558129031877 8.211719653169546 "
+        "8.119372232012584 8.302609768165562 8.0997271598937 8.285614246488432"
+    ),
+    "3f_qs": (
+        "0.011636067628482129 0.31113625663702377 0.677227675734494 0.03440009557782677 "
+        "0.9441008684368026 0.0044551281870206134 0.017043907798350147 0.011527424497282735 "
+        "0.7555815998689676 0.21119813188016148 0.02029613253163042 0.0013967112219580502"
+    ),
+    "3f_F": "8.226388732844018",
+    "3f_G": (
+        "6.088062980997878 6.091883530586605 6.0806012913527345 6.364615138428492 "
+        "6.347314211487755 6.407947529091421 6.133136342252791 6.13806637826928 "
+        "6.113174360496159 6.408127615247746 6.39536755873777 6.433476898864326"
+    ),
+    "intero_G": "6.834270431546015 4.559744223676245 6.051793625743904 7.3110503263692115",
+}
+
+
+def _pinned_outputs() -> dict[str, list[np.ndarray]]:
+    """Engine outputs on fixed models, each computed every way the engine may take (first
+    use of a likelihood or Policies and later ones; soft outcomes; novelty; level 4's call)."""
+    out: dict[str, list[np.ndarray]] = {}
+
+    def soft(seed: int, n: int) -> np.ndarray:
+        x = np.random.default_rng(seed).gamma(0.5, size=n)
+        return x / x.sum()
+
+    m = random_model(np.random.default_rng(11), [5], [4, 3], [[0], [0]], [3], horizon=2)
+    lik, pol = dm.DenseLikelihood(m.A, m.A_factor_list), dm.Policies(m.policies)
+    posts = [dm.infer_states(lik, m.obs, m.D) for _ in range(2)]
+    out["1f_qs"] = [p.qs[0] for p in posts]
+    out["1f_F"] = [np.array([p.F]) for p in posts]
+    soft_obs = [soft(21 + i, a.shape[0]) for i, a in enumerate(m.A)]
+    out["1f_soft_qs"] = [dm.infer_states(lik, soft_obs, m.D).qs[0] for _ in range(2)]
+    G, parts = dm.expected_free_energy(lik, m.B, m.C, posts[0].qs, pol, terms=True)
+    out["1f_risk"] = [parts["risk"]]
+    out["1f_G"] = [G] + [dm.expected_free_energy(lik, m.B, m.C, posts[0].qs, pol) for _ in range(2)]
+
+    m = random_model(
+        np.random.default_rng(12), [4, 5], [6, 3, 4], [[0, 1], [1], [0]], [3, 2], horizon=2
+    )
+    lik, pol = dm.DenseLikelihood(m.A, m.A_factor_list), dm.Policies(m.policies)
+    posts = [dm.infer_states(lik, m.obs, m.D) for _ in range(2)]
+    out["2f_qs"] = [np.concatenate(p.qs) for p in posts]
+    out["2f_F"] = [np.array([p.F]) for p in posts]
+    soft_obs = [soft(22 + i, a.shape[0]) for i, a in enumerate(m.A)]
+    for rule in ("marginal", "expected"):
+        runs = [dm.infer_states(lik, soft_obs, m.D, soft=rule) for _ in range(2)]
+        out[f"2f_soft_{rule}_qs"] = [np.concatenate(p.qs) for p in runs]
+    seq = dm.infer_states(lik, m.obs, m.D, 30, schedule="sequential")
+    out["2f_sequential_qs"] = [np.concatenate(seq.qs)]
+    out["2f_G"] = [dm.expected_free_energy(lik, m.B, m.C, posts[0].qs, pol) for _ in range(3)]
+    rng = np.random.default_rng(32)
+    pA = [rng.gamma(2.0, size=a.shape) + 0.1 for a in m.A]
+    pB = [rng.gamma(2.0, size=b.shape) + 0.1 for b in m.B]
+    A, B = [dm.dirichlet_mean(x) for x in pA], [dm.dirichlet_mean(x) for x in pB]
+    out["2f_novelty_G"] = [
+        dm.expected_free_energy(
+            A, B, m.C, posts[0].qs, m.policies, A_factor_list=m.A_factor_list, a=pA, b=pB
+        )
+    ]
+
+    m = random_model(
+        np.random.default_rng(13),
+        [3, 4, 5],
+        [4, 6, 3, 5],
+        [[0, 1, 2], [2, 0], [1], [1, 2]],
+        [2, 2, 3],
+    )
+    lik, pol = dm.DenseLikelihood(m.A, m.A_factor_list), dm.Policies(m.policies)
+    posts = [dm.infer_states(lik, m.obs, m.D) for _ in range(2)]
+    out["3f_qs"] = [np.concatenate(p.qs) for p in posts]
+    out["3f_F"] = [np.array([p.F]) for p in posts]
+    out["3f_G"] = [dm.expected_free_energy(lik, m.B, m.C, posts[0].qs, pol) for _ in range(3)]
+
+    # Level 4's call: one modality on three factors, A novelty, the A list new each call.
+    rng = np.random.default_rng(14)
+    a = rng.gamma(1.5, size=(3, 6, 4, 4)) + 0.05
+    B = [
+        rng.dirichlet(np.ones(6), size=(6, 1)).transpose(2, 0, 1),
+        np.eye(4)[:, :, None],
+        np.stack([np.eye(4)[:, [j] * 4] for j in range(4)], axis=2),
+    ]
+    C = dm.normalise_C([np.array([0.0, 2.0, -3.0])])
+    qs = [rng.dirichlet(np.ones(n)) for n in (6, 4, 4)]
+    pol = dm.Policies(np.array([[[0, 0, j]] * 3 for j in range(4)]))
+    out["intero_G"] = [
+        dm.expected_free_energy(
+            [dm.dirichlet_mean(a)], B, C, qs, pol, A_factor_list=[[0, 1, 2]], a=[a]
+        )
+        for _ in range(2)
+    ]
+    return out
+
+
+def test_outputs_are_pinned_on_fixed_models() -> None:
+    """Posteriors, F and G on fixed models equal the pinned values to 1e-12 on every path
+    (the generic first call, the tabulated later ones)."""
+    got = _pinned_outputs()
+    assert set(got) == set(PINNED)
+    for key, runs in got.items():
+        want = np.array(PINNED[key].split(), dtype=np.float64)
+        for run in runs:
+            assert run.shape == want.shape, key
+            assert np.max(np.abs(run - want)) < 1e-12, key
