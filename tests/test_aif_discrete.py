@@ -406,3 +406,20 @@ def test_outputs_are_pinned_on_fixed_models() -> None:
         for run in runs:
             assert run.shape == want.shape, key
             assert np.max(np.abs(run - want)) < 1e-12, key
+
+
+def test_the_sizes_bench_has_one_row_per_model() -> None:
+    """bench's discrete_sizes: one row per model from one factor of 3 states to the
+    3-factor model, ours timed; pymdp's None without the peers extra (timings belong to the
+    bench, not to a test)."""
+    from aifpong.bench import discrete as bench
+
+    rows = bench.bench_sizes(repeats=1, number=1, peers=False)
+    assert len(rows) == len(bench.SMALL_SIZES) + 2
+    assert rows[0]["states"] == [3] and rows[-1]["states"] == [20, 20, 20]
+    for row, model in zip(rows, bench.size_models(), strict=True):
+        assert set(row) == {"states", "factors", "policies", "ours_us", "pymdp_us"}
+        assert row["factors"] == len(row["states"]) == len(model.D)
+        assert row["policies"] == len(model.policies)
+        assert isinstance(row["ours_us"], float) and row["ours_us"] > 0
+        assert row["pymdp_us"] is None

@@ -187,3 +187,15 @@ def test_unnormalised_C_shifts_G_by_a_constant() -> None:
     _, neg_efe = _pymdp_policies(m, qs, np.ones(len(m.policies)), 1.0, None)
     shift = G + neg_efe
     assert np.ptp(shift) < 1e-9
+
+
+def test_the_sizes_bench_times_pymdp_beside_ours() -> None:
+    """With the peers extra each discrete_sizes row holds pymdp's time beside ours (two
+    small rows here: the whole sweep is the bench's)."""
+    from aifpong.bench import discrete as bench
+
+    rows = bench.bench_sizes(repeats=1, number=1, models=bench.size_models()[:2])
+    assert [row["states"] for row in rows] == [[3], [4]]
+    for row in rows:
+        assert isinstance(row["pymdp_us"], float) and row["pymdp_us"] > 0
+        assert isinstance(row["ours_us"], float) and row["ours_us"] > 0

@@ -14,6 +14,13 @@ plus the policy posterior), ``pymdp_infer_us_<m>``, ``pymdp_efe_us_<m>`` (the sa
 ``discrete_speedup_<m>`` = pymdp / ours for inference plus EFE. The headline keys without a
 suffix are the 3-factor model's (the larger one). Without the ``peers`` extra (pymdp and
 JAX) only ours are timed, and ``pymdp`` says how to install it.
+
+``discrete_sizes`` sweeps model sizes from one factor of 3 states to the 3-factor model
+(:data:`SMALL_SIZES`, then "2f" and "3f"): one row per model, {states (per factor), factors,
+policies, ours_us, pymdp_us}, microseconds of one state inference followed by the EFE of
+every policy and q(pi) on its posterior (ours: the likelihood and Policies built once;
+pymdp: the same two calls jitted, warm, float64, each waited for). Without the peers extra
+the rows hold ours alone (``pymdp_us`` None) and ``discrete_sizes_note`` says why.
 """
 
 from __future__ import annotations
@@ -79,6 +86,27 @@ def bench_models(rng: np.random.Generator) -> dict[str, Model]:
             rng, [20, 20, 20], [6, 8, 8, 10], [[0, 1, 2], [0, 1], [1, 2], [2]], [5, 5, 5]
         ),
     }
+
+
+#: The size sweep below the benchmark's two models: (num_states, num_obs, A_factor_list,
+#: num_controls, horizon), from one factor of 3 states and 4 policies up.
+SMALL_SIZES: tuple[tuple[list[int], list[int], list[list[int]], list[int], int], ...] = (
+    ([3], [3], [[0]], [4], 1),
+    ([4], [4, 3], [[0], [0]], [2], 2),
+    ([6], [5, 4], [[0], [0]], [3], 2),
+    ([3, 3], [3, 3], [[0, 1], [1]], [3, 3], 1),
+    ([4, 4], [4, 3], [[0, 1], [0]], [2, 2], 2),
+    ([6, 5], [5, 4, 3], [[0, 1], [1], [0]], [3, 3], 2),
+    ([4, 4, 4], [4, 4, 3], [[0, 1, 2], [1, 2], [0]], [2, 2, 2], 1),
+)
+
+
+def size_models() -> list[Model]:
+    """The sweep's models: one seeded random model per row of :data:`SMALL_SIZES`, then the
+    benchmark's "2f" and "3f" (the same models as the per-model figures)."""
+    rng = np.random.default_rng(1)
+    small = [random_model(rng, ns, no, deps, nu, h) for ns, no, deps, nu, h in SMALL_SIZES]
+    return small + list(bench_models(np.random.default_rng(0)).values())
 
 
 def ours(model: Model) -> tuple[Callable[[], Any], Callable[[Any], Any]]:
@@ -167,6 +195,35 @@ def peers_installed() -> bool:
     return all(importlib.util.find_spec(name) is not None for name in ("pymdp", "jax", "equinox"))
 
 
+def bench_sizes(
+    repeats: int,
+    number: int,
+    peers: bool | None = None,
+    models: Sequence[Model] | None = None,
+) -> list[dict[str, Any]]:
+    """Per model (:func:`size_models` by default): microseconds of one state inference plus
+    the EFE and q(pi) of every policy, ours and pymdp's (None without the peers extra), best
+    of ``repeats`` interleaved rounds of ``number`` calls."""
+    peers = peers_installed() if peers is None else peers
+    rows = []
+    for model in size_models() if models is None else models:
+        fns: dict[str, Callable[[], Any]] = {}
+        calls = [("ours", ours(model))] + ([("pymdp", pymdp_calls(model))] if peers else [])
+        for label, (infer, efe) in calls:
+            fns[label] = lambda i=infer, e=efe: e(i())
+        times = _interleaved_us(fns, repeats, number)
+        rows.append(
+            {
+                "states": [int(d.size) for d in model.D],
+                "factors": len(model.D),
+                "policies": len(model.policies),
+                "ours_us": round(times["ours"], 1),
+                "pymdp_us": round(times["pymdp"], 1) if peers else None,
+            }
+        )
+    return rows
+
+
 def bench_discrete(quick: bool) -> dict[str, Any]:
     """Per-model and headline timings of ours and pymdp's inference and EFE; without the
     peers extra, ours alone and ``pymdp`` saying how to install it."""
@@ -190,9 +247,34 @@ def bench_discrete(quick: bool) -> dict[str, Any]:
     )
     for key in headline:
         out[key] = out[f"{key}_3f"]
+    out["discrete_sizes"] = bench_sizes(*((7, 20) if quick else (21, 100)), peers=peers)
     if not peers:
         out["pymdp"] = PEERS_MISSING
+        out["discrete_sizes_note"] = "pymdp_us: " + PEERS_MISSING
     return out
+
+
+def sizes_table(result: dict[str, Any]) -> Any:
+    """``discrete_sizes`` of a bench result as a rich Table (one row per model), for the
+    printed report."""
+    from rich.table import Table
+
+    table = Table(title="discrete engine by size: infer_states + EFE, us per call")
+    for column in ("states", "factors", "policies", "ours us", "pymdp us", "pymdp / ours"):
+        table.add_column(column, justify="right")
+    for row in result.get("discrete_sizes", []):
+        ours_us, pymdp_us = row["ours_us"], row["pymdp_us"]
+        table.add_row(
+            " x ".join(str(n) for n in row["states"]),
+            str(row["factors"]),
+            str(row["policies"]),
+            f"{ours_us:,.1f}",
+            "-" if pymdp_us is None else f"{pymdp_us:,.1f}",
+            "-" if pymdp_us is None else f"{pymdp_us / ours_us:.2f}",
+        )
+    if "discrete_sizes_note" in result:
+        table.caption = result["discrete_sizes_note"]
+    return table
 
 
 if __name__ == "__main__":

@@ -224,7 +224,9 @@ def run(args: argparse.Namespace) -> int:
         table = Table(title="aifpong bench")
         table.add_column("figure")
         table.add_column("value", justify="right")
-        for key, value in result.items():
+        for key, value in ((k, v) for k, v in result.items() if not isinstance(v, list)):
             table.add_row(key, f"{value:,.4g}" if isinstance(value, float) else str(value))
-        Console().print(table)
+        Console().print(
+            table, importlib.import_module("aifpong.bench.discrete").sizes_table(result)
+        )
     return 0
