@@ -1,6 +1,9 @@
 # aif-pong in containers: a zenohd router and one container per service.
 #   docker compose -f docker/compose.yaml up --build
 # Watch from the host:  aifpong monitor --connect tcp/127.0.0.1:7447
+# (AIFPONG_PORT=N publishes the router on host port N instead.) Where eclipse/zenoh cannot
+# be pulled, the router runs from our own image: add -f docker/compose.router.yaml.
+# scripts/docker-check.sh builds, runs, checks and tears down all of it (docs/usage.md).
 # The player is the whole active inference hierarchy: levels 1+2 (sensory: where to look,
 # how the eye gets there) feed level 3 (proprio: the paddle), steered by level 4 (intero).
 # Levels 1+2 read the vision model the host trained (`aifpong vision train` writes
@@ -42,7 +45,7 @@ services:
     volumes:
       - ../configs/zenoh/router.json5:/etc/zenoh/router.json5:ro
     ports:
-      - "7447:7447/tcp"
+      - "${AIFPONG_PORT:-7447}:7447/tcp"
     restart: unless-stopped
     init: true
 

@@ -4,16 +4,25 @@ docker/compose.yaml is read as compose reads it (YAML with merge keys, `${VAR:-d
 interpolation), and every command it gives a container is parsed by the real `aifpong`
 argument parser and its configuration validated, so a renamed option, subcommand or
 config key breaks this test instead of a deployment. The health checks are run for real:
-`aifpong alive` against a real router.
+`aifpong alive` against a real router, and so is the router docker/compose.router.yaml
+runs from our image. The engine itself runs in scripts/docker-check.sh (.ci/run, after
+the tests): what is checked here is that script's agreement with the files.
 """
 
 from __future__ import annotations
 
 import argparse
 import fnmatch
+import importlib.util
 import json
+import os
 import re
 import shlex
+import shutil
+import socket
+import subprocess
+import sys
+import time
 import tomllib
 from pathlib import Path
 from typing import Any
@@ -26,16 +35,25 @@ from packaging.requirements import Requirement
 from packaging.version import Version
 
 from aifpong import cli
+from services.physics.core import SCORE_TOPIC
 from shared.config import load_config
+from shared.messages import SCORE_KINDS, SIDES
 
 ROOT = Path(__file__).resolve().parent.parent
 DOCKER = ROOT / "docker"
 COMPOSE = DOCKER / "compose.yaml"
+ROUTER_OVERRIDE = DOCKER / "compose.router.yaml"  # the router from our image
+CHECK = ROOT / "scripts" / "docker-check.sh"
 ROUTER = "router"  # the compose service the others connect to, by this host name
 # What compose mounts that git does not hold: the command that makes it (README documents it).
 PRODUCED = {".cache": "aifpong vision train"}
 # Values the compose file's header documents for its variables; {} means every default.
-ENVIRONMENTS = [{}, {"AIFPONG_EVIDENCE": "oracle"}, {"AIFPONG_EVIDENCE": "fovea"}]
+ENVIRONMENTS = [
+    {},
+    {"AIFPONG_EVIDENCE": "oracle"},
+    {"AIFPONG_EVIDENCE": "fovea"},
+    {"AIFPONG_PORT": "17447"},
+]
 _VARIABLE = re.compile(r"\$\{(\w+)(:?-)?([^}]*)\}")
 _DURATION = re.compile(r"(\d+(?:\.\d+)?)(us|ms|s|m|h)")
 _UNIT_S = {"us": 1e-6, "ms": 1e-3, "s": 1.0, "m": 60.0, "h": 3600.0}
@@ -159,7 +177,9 @@ def test_the_image_runs_the_aifpong_console_script() -> None:
 
 def test_the_router_service_is_the_endpoint_and_publishes_its_port() -> None:
     router = compose()["services"][ROUTER]
-    assert "7447:7447/tcp" in router["ports"]
+    (port,) = router["ports"]
+    assert interpolate(port, {}) == "7447:7447/tcp"  # the default a user gets
+    assert interpolate(port, {"AIFPONG_PORT": "17447"}) == "17447:7447/tcp"
     (mount,) = router["volumes"]
     config = zenoh.Config.from_file(str(DOCKER / mount.split(":")[0]))
     assert json.loads(config.get_json("listen/endpoints")) == ["tcp/0.0.0.0:7447"]
@@ -292,3 +312,218 @@ def test_alive_says_whether_a_service_holds_its_token(router: str, children: Chi
     assert run_aifpong("alive", "nosuch", "--connect", router).returncode == 2
     nobody = run_aifpong("alive", "baseline", "--connect", "tcp/127.0.0.1:1")
     assert nobody.returncode == 1 and "aifpong: zenoh:" in nobody.stderr
+
+
+# --- the base image and the build ------------------------------------------------------
+
+
+def test_the_base_image_is_a_build_argument_defaulting_to_the_official_python() -> None:
+    """`--build-arg BASE=...` (docker-check.sh gives the debootstrapped Debian); users get
+    python:3.11-slim, the Python pyproject.toml requires."""
+    instructions = dockerfile_instructions()
+    (first_from,) = [i for i, (word, _) in enumerate(instructions) if word == "FROM"]
+    assert instructions[first_from] == ("FROM", "${BASE}")
+    args = [rest for word, rest in instructions[:first_from] if word == "ARG"]
+    assert args == ["BASE=python:3.11-slim"]
+    requires = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["requires-python"]
+    assert "<3.12" in requires and ">=3.11" in requires
+
+
+def test_the_image_installs_into_a_venv_of_its_own() -> None:
+    """The same steps on the official image and on a Debian one (PEP 668 refuses a system
+    `pip install` there): a venv, first on PATH, where every pip runs."""
+    instructions = dockerfile_instructions()
+    runs = [rest for word, rest in instructions if word == "RUN"]
+    envs = " ".join(rest for word, rest in instructions if word == "ENV")
+    assert "python3 -m venv /opt/venv" in runs
+    assert re.search(r"\bPATH=/opt/venv/bin:\$PATH\b", envs)
+    pips = [run for run in runs if re.search(r"\bpip\b", run)]
+    assert pips and all("pip install" in run for run in pips)
+    assert not any("python -m" in run for run in runs)  # `python` may not exist on Debian
+
+
+def test_the_ca_bundle_reaches_pip_as_a_secret_and_nothing_else() -> None:
+    """The proxy's CA is mounted for the one step that downloads, never copied into a layer
+    or given as a build argument (both would stay in the image and its history)."""
+    instructions = dockerfile_instructions()
+    (download,) = [rest for word, rest in instructions if word == "RUN" and "-r /tmp/req" in rest]
+    assert download.startswith("--mount=type=secret,id=ca_bundle ")
+    assert "PIP_CERT=/run/secrets/ca_bundle" in download
+    later = " ".join(rest for word, rest in instructions if word in ("COPY", "ARG", "ENV"))
+    assert not re.search(r"cert|\.crt|\.pem|ca_bundle", later, re.I)
+    # The install of the project itself downloads nothing: no isolation, no dependencies.
+    (project,) = [rest for word, rest in instructions if word == "RUN" and "-e ." in rest]
+    assert "--no-build-isolation" in project and "--no-deps" in project
+    assert '(--secret "id=ca_bundle,src=$ca_bundle")' in CHECK.read_text()
+
+
+def test_the_dependency_layer_installs_what_pyproject_asks_for() -> None:
+    out = subprocess.run(
+        [sys.executable, str(DOCKER / "requirements.py")],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout.splitlines()
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())
+    assert out == project["build-system"]["requires"] + project["project"]["dependencies"]
+
+
+def test_the_base_script_makes_a_python_3_11_debian() -> None:
+    text = (DOCKER / "base.sh").read_text()
+    assert os.access(DOCKER / "base.sh", os.X_OK)
+    subprocess.run(["bash", "-n", str(DOCKER / "base.sh")], check=True)
+    assert "debootstrap --variant=minbase" in text and " bookworm " in text  # Python 3.11
+    (include,) = re.findall(r'^include="([^"]+)"', text, re.M)
+    assert set(include.split(",")) >= {"python3", "python3-venv"}
+    assert "ENV PATH=" in text  # an imported image has no PATH for the Dockerfile to extend
+
+
+# --- the router from our image -----------------------------------------------------------
+
+
+def router_override() -> dict[str, Any]:
+    (name,) = (spec := yaml.safe_load(ROUTER_OVERRIDE.read_text()))["services"]
+    assert name == ROUTER  # the same service: the others reach it as tcp/router:7447
+    return spec["services"][ROUTER]
+
+
+def test_the_router_override_runs_aifpong_router_on_the_mounted_config() -> None:
+    override = router_override()
+    assert set(override) == {"image", "command"}  # port, mount, restart from the main file
+    assert override["image"] == compose()["x-service"]["image"]
+    args = parse(override["command"])
+    assert args.func is cli.cmd_router
+    (mount,) = compose()["services"][ROUTER]["volumes"]
+    source, target, _ = mount.split(":")
+    assert args.cfg.bus.router_config == target  # zenohd's --config file, read the same
+    config = zenoh.Config.from_file(str(DOCKER / source))
+    assert args.listen == json.loads(config.get_json("listen/endpoints"))
+
+
+@pytest.mark.e2e
+def test_the_router_override_serves_the_bus(children: Children) -> None:
+    """Its command for real, on the host: the mounted file where it lies here and a free
+    loopback port for 0.0.0.0:7447; a service connects and holds its token there."""
+    from conftest import free_port
+
+    (mount,) = compose()["services"][ROUTER]["volumes"]
+    source, target, _ = mount.split(":")
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    argv = [
+        word.replace(target, str((DOCKER / source).resolve())).replace("tcp/0.0.0.0:7447", endpoint)
+        for word in router_override()["command"]
+    ]
+    router = children.start(*argv)
+    # A service that finds no router exits (compose restarts it): start it once it listens.
+    port = int(endpoint.rsplit(":", 1)[1])
+    deadline = time.monotonic() + 60
+    while True:
+        assert router.poll() is None, router.stderr.read().decode()
+        with socket.socket() as probe:
+            if probe.connect_ex(("127.0.0.1", port)) == 0:
+                break
+        assert time.monotonic() < deadline, "the router never listened"
+        time.sleep(0.2)
+    children.start("run", "baseline", "--connect", endpoint)
+    up = run_aifpong("alive", "baseline", "--connect", endpoint, "--wait", "60", timeout=90)
+    assert up.returncode == 0, up.stderr
+    assert router.poll() is None
+
+
+# --- Debian's docker-compose 1.29 ---------------------------------------------------------
+
+
+def _compose_v1() -> Any:
+    spec = importlib.util.spec_from_file_location("compose_v1", DOCKER / "compose_v1.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_the_v1_file_drops_only_what_compose_1_29_refuses() -> None:
+    module = _compose_v1()
+    original = compose()
+    out = subprocess.run(
+        [sys.executable, str(DOCKER / "compose_v1.py"), str(COMPOSE)],
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout
+    assert "&" not in out.replace("&&", "") and "*id" not in out  # no anchors left
+    v1 = yaml.safe_load(out)
+    assert v1 == module.for_v1(original)
+    assert set(v1) == {key for key in original if key != "name" and not key.startswith("x-")}
+    assert v1["services"].keys() == original["services"].keys()
+    for name, service in original["services"].items():
+        expected = dict(service)
+        if "healthcheck" in expected:
+            expected["healthcheck"] = {
+                k: v for k, v in service["healthcheck"].items() if k != "start_interval"
+            }
+        assert v1["services"][name] == expected, name
+
+
+@pytest.mark.skipif(not shutil.which("docker-compose"), reason="Debian's docker-compose absent")
+def test_docker_compose_1_29_accepts_the_v1_file_with_the_router_override(tmp_path) -> None:
+    v1 = tmp_path / "compose.v1.yaml"
+    v1.write_text(yaml.dump(_compose_v1().for_v1(compose())))
+    for files in ([v1], [v1, ROUTER_OVERRIDE]):
+        command = ["docker-compose", "-p", "aifpong-test", "--project-directory", str(DOCKER)]
+        for file in files:
+            command += ["-f", str(file)]
+        done = subprocess.run([*command, "config"], capture_output=True, text=True)
+        assert done.returncode == 0, done.stderr
+        router = yaml.safe_load(done.stdout)["services"][ROUTER]
+        assert router["image"] == (
+            "aifpong:latest" if ROUTER_OVERRIDE in files else compose()["services"][ROUTER]["image"]
+        )
+
+
+# --- scripts/docker-check.sh and CI ---------------------------------------------------------
+
+
+def test_the_check_is_an_executable_bash_script() -> None:
+    assert os.access(CHECK, os.X_OK)
+    subprocess.run(["bash", "-n", str(CHECK)], check=True)
+    if shutil.which("shellcheck"):
+        done = subprocess.run(["shellcheck", str(CHECK)], capture_output=True, text=True)
+        assert done.returncode == 0, done.stdout
+
+
+def _check_array(name: str) -> list[str]:
+    (array,) = re.findall(rf"^{name}=\(([^)]*)\)", CHECK.read_text(), re.M)
+    return array.split()
+
+
+def test_the_check_waits_for_every_service_compose_starts_with_a_health_check() -> None:
+    default = {
+        name
+        for name, spec in compose()["services"].items()
+        if "healthcheck" in spec and not spec.get("profiles")
+    }
+    services = _check_array("services")
+    assert sorted(services) == sorted(default) and len(services) == len(default) == 5
+    (victim,) = re.findall(r"^victim=(\w+)$", CHECK.read_text(), re.M)
+    assert victim in services
+    assert compose()["services"][victim]["restart"] in ("always", "unless-stopped", "on-failure")
+
+
+def test_the_check_looks_for_the_player_hit_where_physics_publishes_it() -> None:
+    text = CHECK.read_text()
+    assert f"aifpong echo {SCORE_TOPIC}" in text  # the player's scoreboard
+    assert '"kind") == "hit"' in text and '"side") == "player"' in text
+    assert "hit" in SCORE_KINDS and "player" in SIDES
+
+
+def test_ci_runs_the_check_from_nothing_after_the_tests() -> None:
+    lines = [
+        line.strip()
+        for line in (ROOT / ".ci" / "run").read_text().splitlines()
+        if line.strip() and not line.strip().startswith("#")
+    ]
+    (tests,) = [i for i, line in enumerate(lines) if "scripts/test.sh" in line]
+    (check,) = [i for i, line in enumerate(lines) if "scripts/docker-check.sh" in line]
+    assert tests < check
+    assert "--fresh" in lines[check]
+    assert not lines[tests].startswith("exec ")  # the check must still run after it
