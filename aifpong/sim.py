@@ -40,6 +40,7 @@ from typing import Any
 import numpy as np
 
 from aifpong.options import progress_option
+from shared import world
 from shared.bus import true_state_read
 from shared.config import Config, ConfigError, load_config
 from shared.messages import (
@@ -376,10 +377,13 @@ class TargetTap:
     """A tap: the paddle targets against where the ball crossed the paddle line
     (:func:`line_crossings` of physics/state): level 3's target in force (proprio/belief's
     y_star) and level 4's own (intero/belief's y_star), each judged TARGET_LEAD_S before
-    every crossing (:func:`errors_before`)."""
+    every crossing (:func:`errors_before`), against the crossing y_c and against the
+    reachable crossing clip(y_c, -travel, travel): a target is a place for the paddle's
+    centre, which stops at +-travel, so a ball crossing beyond it (met by the paddle's end)
+    leaves |y_c| - travel of error that no target can remove."""
 
-    def __init__(self, line: float) -> None:
-        self.line = line
+    def __init__(self, line: float, travel: float) -> None:
+        self.line, self.travel = line, travel
         self.ball: list[tuple[float, float, float]] = []  # (t, x, y)
         self.targets: dict[str, list[tuple[float, float]]] = {"proprio": [], "intero": []}
 
@@ -393,16 +397,24 @@ class TargetTap:
 
     def summary(self) -> dict[str, float | int | None]:
         """target_error_m_p50 / _p90 (level 3's), l4_target_error_m_p50 / _p90 (level 4's),
-        over the crossings where each had a target in force; crossings counted."""
+        and the same against the reachable crossing (target_reach_error_m_*,
+        l4_target_reach_error_m_*), over the crossings where each had a target in force;
+        crossings counted, and those beyond the paddle centre's travel."""
         b = np.asarray(self.ball, dtype=float).reshape(-1, 3)
         t_c, y_c = line_crossings(b[:, 0], b[:, 1], b[:, 2], self.line)
-        out: dict[str, float | int | None] = {"crossings": len(t_c)}
-        for prefix, key in (("target_error_m", "proprio"), ("l4_target_error_m", "intero")):
+        reach = np.clip(y_c, -self.travel, self.travel)
+        out: dict[str, float | int | None] = {
+            "crossings": len(t_c),
+            "crossings_beyond_travel": int(np.count_nonzero(reach != y_c)),
+        }
+        for level, key in (("", "proprio"), ("l4_", "intero")):
             y = np.asarray(self.targets[key], dtype=float).reshape(-1, 2)
-            err = errors_before(t_c, y_c, y[:, 0], y[:, 1])
-            err = err[np.isfinite(err)]
-            for q in (50, 90):
-                out[f"{prefix}_p{q}"] = float(np.percentile(err, q)) if len(err) else None
+            for name, truth in (("target_error_m", y_c), ("target_reach_error_m", reach)):
+                err = errors_before(t_c, truth, y[:, 0], y[:, 1])
+                err = err[np.isfinite(err)]
+                for q in (50, 90):
+                    value = float(np.percentile(err, q)) if len(err) else None
+                    out[f"{level}{name}_p{q}"] = value
         return out
 
 
@@ -496,7 +508,7 @@ def simulate(
     physics = PhysicsCore(cfg)
     players = agent_cores(cfg, agent, levels, vision_model)
     ball_error, gaze, rallies = BallError(), GazeTap(), RallyTap()
-    targets = TargetTap(player_line(cfg))
+    targets = TargetTap(player_line(cfg), world.PADDLE_HALF_Y)
     taps: list[Callable[[str, Message], None]] = [rallies]
     taps += [ball_error, gaze, targets] if agent == AIF_AGENT else []
     recording = None

@@ -3,16 +3,19 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 from typing import Any
 
 import numpy as np
 import pytest
+from conftest import make_state  # tests/ is on sys.path (rootdir conftest)
+from test_messages import sample_messages
 
 from aifpong import sim
 from aifpong.sim import Lockstep, simulate
 from shared.config import load_config
-from shared.messages import Message, PaddleCmd, PhysicsState
+from shared.messages import InteroBelief, Message, PaddleCmd, PhysicsState, ProprioBelief
 from shared.service import Subscription
 
 # --- scheduler semantics, on small fake cores (cores are a protocol) --------------------------
@@ -383,3 +386,25 @@ def test_the_gaze_tap_counts_a_ball_in_its_block_edges_included() -> None:
     for h in range(1, 6):
         for L in (7 * 32 + 15, 7 * 32 + 16, 8 * 32 + 15, 8 * 32 + 16):
             assert tap.holds(L, h, centre)
+
+
+def test_the_target_tap_judges_targets_against_the_crossing_and_the_reachable_crossing():
+    """Two crossings of the line x = -1 (at y = 0.2 and at y = 0.75, beyond the centre's
+    travel 0.6), level 3's target 0.6 throughout and level 4's 0.0: errors 0.4 and 0.15
+    against y_c; 0.4 and 0.0 against the reachable crossing; level 4's 0.2 / 0.75 and
+    0.2 / 0.6."""
+    samples = {type(msg): msg for msg in sample_messages()}
+    level3, level4 = samples[ProprioBelief], samples[InteroBelief]
+    tap = sim.TargetTap(line=-1.0, travel=0.6)
+    for t0, y in ((0.0, 0.2), (10.0, 0.75)):
+        for k in range(200):  # the ball from x = 0 toward the player at 1 m/s
+            t = t0 + 0.01 * k
+            tap("physics/state", make_state(t, (-0.01 * k, y, -1.0, 0.0)))
+            tap("proprio/belief", dataclasses.replace(level3, t=t, y_star=0.6))
+            tap("intero/belief", dataclasses.replace(level4, t=t, y_star=0.0))
+    out = tap.summary()
+    assert out["crossings"] == 2 and out["crossings_beyond_travel"] == 1
+    assert out["target_error_m_p50"] == pytest.approx(np.percentile([0.4, 0.15], 50))
+    assert out["target_reach_error_m_p90"] == pytest.approx(np.percentile([0.4, 0.0], 90))
+    assert out["l4_target_error_m_p90"] == pytest.approx(np.percentile([0.2, 0.75], 90))
+    assert out["l4_target_reach_error_m_p50"] == pytest.approx(0.4)
