@@ -269,6 +269,7 @@ build() {
         "${build_args[@]}" -f docker/Dockerfile -t "$image" . >>"$run/build.log" 2>&1
 }
 log "docker build on $base -> $image (log: $run/build.log)"
+previous=$(docker image inspect -f '{{.Id}}' "$image" 2>/dev/null || true)
 if ! build; then
     # Once more for a download cut short: the layers built already are cached.
     tail -n 5 "$run/build.log" | sed 's/^/  /' >&2
@@ -279,6 +280,12 @@ if ! build; then
     fi
 fi
 log "built $image: $(docker image inspect -f '{{.Id}} {{.Size}}' "$image" | awk '{printf "%s, %.0f MB", substr($1, 8, 12), $2 / 1e6}')"
+# The image this one replaced, untagged now: removed unless something still uses it.
+if [[ -n $previous && $previous != "$(docker image inspect -f '{{.Id}}' "$image")" ]]; then
+    if docker rmi "$previous" >/dev/null 2>&1; then
+        log "removed the previous $image (${previous:7:12})"
+    fi
+fi
 
 # --- the stack -------------------------------------------------------------------------------
 
