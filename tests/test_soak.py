@@ -165,9 +165,8 @@ DURATION_S, INTERVAL_S, WARMUP_S = 150, 15, 45
 # physics <= 0.3, proprio <= 6.5, the soak process (the router) <= 5.2, sensory <= 55 (its
 # allocator holds 15 MB for tens of seconds at a time), camera up to 140 in its first two
 # minutes (then flat, 3 MB above its start). 400 MB/h, near three times the highest, is a
-# leak of 12 MB in the 105 s measured. Level 4's measured 275-1600 MB/h from 90 s on:
-# its ball-transition counts fill in while the ball is lost (dense, 2048 x 2048, by 5
-# minutes), and the test fails, naming intero, when that shows within its 150 s.
+# leak of 12 MB in the 105 s measured: level 4's ball-transition counts filling in (a step
+# may add at most 1 / LEARN_CUTOFF entries; all n^2 of them are 50 MB) would show as one.
 MAX_RSS_SLOPE_MB_PER_H = 400.0
 
 
