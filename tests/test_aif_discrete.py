@@ -423,3 +423,49 @@ def test_the_sizes_bench_has_one_row_per_model() -> None:
         assert row["policies"] == len(model.policies)
         assert isinstance(row["ours_us"], float) and row["ours_us"] > 0
         assert row["pymdp_us"] is None
+
+
+@pytest.mark.parametrize(
+    "num_states",
+    [[3, 4], [3, 4, 2], [2, 3, 2, 2], [30, 40], [8, 9, 10], [5, 4, 6, 3]],
+)
+@pytest.mark.parametrize("extreme", [False, True])
+def test_fused_sweeps_equal_the_generic_loop(num_states: list[int], extreme: bool) -> None:
+    """The fused sweeps (one table for small models, one block per factor for larger ones)
+    give the generic loop's posterior and F, for index and soft outcomes. ``extreme``: 40
+    modalities whose ln-likelihoods span ~1400 nats, so the unnormalised sweeps overflow
+    and the normalised ones take over."""
+    rng = np.random.default_rng(sum(num_states))
+    nm = 40 if extreme else 3
+    A, deps = [], []
+    for _ in range(nm):
+        if extreme:
+            a = np.full((2, *num_states), 1e-300)
+            a[0][(slice(None), 0)] = 1.0
+            a[1] = 1.0 - a[0]
+        else:
+            a = _rand_dist(rng, (3, *num_states))
+        A.append(a)
+        deps.append(list(range(len(num_states))))
+    A.append(_rand_dist(rng, (3, num_states[0])))
+    deps.append([0])
+    obs = [0] * nm + [1]
+    D = [_rand_dist(rng, (n,)) for n in num_states]
+    lik = dm.DenseLikelihood(A, deps)
+    ref = dm.infer_states(lik, obs, D, trace=True)  # trace: the generic loop
+    with np.errstate(over="ignore", invalid="ignore"):
+        for _ in range(3):
+            got = dm.infer_states(lik, obs, D)
+        soft = [_rand_dist(rng, (a.shape[0],)) for a in A]
+        pairs = [(ref, got)] + [
+            (
+                dm.infer_states(lik, soft, D, trace=True, soft=rule),
+                dm.infer_states(lik, soft, D, soft=rule),
+            )
+            for rule in ("marginal", "expected")
+        ]
+    assert lik._fused not in (None, False)
+    for a, b in pairs:
+        for x, y in zip(a.qs, b.qs, strict=True):
+            assert np.allclose(x, y, atol=1e-10)
+        assert abs(a.F - b.F) < 1e-8

@@ -206,10 +206,11 @@ class DenseLikelihood:
         return np.log(np.maximum(np.tensordot(o_vec, np.exp(self.log_A[m]), axes=1), EPS))
 
     def fused_infer(
-        self, obs: Sequence[Outcome], log_prior: Sequence[np.ndarray], num_iter: int, soft: SoftRule
-    ) -> tuple[list[np.ndarray], Callable[[], float]] | None:
-        """Parallel fixed-point sweeps fused over factors: (q(s_f) list, accuracy) or None;
-        the accuracy E_q[ln P(o | s)] as a function, evaluated when F is asked for.
+        self, obs: Sequence[Outcome], prior: Sequence[np.ndarray], num_iter: int, soft: SoftRule
+    ) -> tuple[list[np.ndarray], Callable[[], float], list[np.ndarray]] | None:
+        """Parallel fixed-point sweeps fused over factors from the priors D_f: (q(s_f) list,
+        accuracy, ln max(D_f, EPS) list) or None; the accuracy E_q[ln P(o | s)] as a
+        function, evaluated when F is asked for.
 
         See :mod:`.fused`; None when the joint state space is too big for it, and on the
         first call (a likelihood used once is not worth tabulating).
@@ -221,7 +222,7 @@ class DenseLikelihood:
             self._fused = FusedTables.build(self) or False
         if self._fused is False:
             return None
-        return self._fused.infer(self, obs, log_prior, num_iter, soft)
+        return self._fused.infer(self, obs, prior, num_iter, soft)
 
     def evidence(self, obs: Sequence[Outcome], soft: SoftRule = "marginal") -> _DenseEvidence:
         if len(obs) != len(self.A):
