@@ -469,3 +469,54 @@ def test_fused_sweeps_equal_the_generic_loop(num_states: list[int], extreme: boo
         for x, y in zip(a.qs, b.qs, strict=True):
             assert np.allclose(x, y, atol=1e-10)
         assert abs(a.F - b.F) < 1e-8
+
+
+@pytest.mark.parametrize(
+    "shape",
+    [
+        ([4], [3, 5], [[0], [0]], [3], 3),
+        ([4, 5], [6, 3, 4], [[1, 0], [1], [0]], [3, 2], 2),
+        ([3, 4, 2], [3, 2, 4], [[0, 2], [1], [0, 1, 2]], [2, 3, 2], 2),
+        ([20, 20, 20], [6, 8, 8, 10], [[0, 1, 2], [0, 1], [1, 2], [2]], [5, 5, 5], 1),
+    ],
+)
+def test_tabulated_G_equals_the_generic_path(shape: tuple) -> None:
+    """Policies used again with one dense likelihood take the tables (:mod:`.tables`): the
+    same G as the generic path, with C per step, policies using few of many actions (one
+    product per action), float32 B; transitions as operators still take the generic path."""
+    ns, no, deps, nu, horizon = shape
+    m = random_model(np.random.default_rng(9), ns, no, deps, nu, horizon)
+    qs = dm.infer_states(m.A, m.obs, m.D, A_factor_list=m.A_factor_list).qs
+    lik = dm.DenseLikelihood(m.A, m.A_factor_list)
+    rng = np.random.default_rng(10)
+    C_steps = [dm.normalise_C([rng.normal(size=(horizon, n)) for n in no])]
+    # Policies on the first and last of 40 actions of factor 0: all successors would be
+    # mostly wasted, so that factor rolls out one action at a time.
+    few = m.policies.copy()
+    few[:, :, 0] = np.where(few[:, :, 0] % 2 == 0, 0, 39)
+    B_many = [np.concatenate([m.B[0]] * 40, axis=2)[:, :, :40], *m.B[1:]]
+    cases = [
+        (m.policies, m.B, m.C),
+        (m.policies, m.B, C_steps[0]),
+        (m.policies, [b.astype(np.float32) for b in m.B], m.C),
+        (few, B_many, m.C),
+    ]
+    for policies, B, C in cases:
+        pol = dm.Policies(policies)
+        # The generic path (terms) on its second call, which predicts as the tables do (one
+        # joint table while small: a float32 B's columns sum to 1 only to ~1e-8, and the
+        # joint table then differs from per-modality tables by that much).
+        fresh = dm.DenseLikelihood(m.A, m.A_factor_list)
+        for _ in range(2):
+            ref, _ = dm.expected_free_energy(fresh, B, C, qs, pol, terms=True)
+        for _ in range(2):  # the second use of the pair builds the tables
+            G = dm.expected_free_energy(lik, B, C, qs, pol)
+        assert pol.tables(lik) is not None
+        assert np.max(np.abs(G - ref)) < 1e-12
+    from scipy import sparse
+
+    ops = [[sparse.csr_matrix(b[:, :, u]) for u in range(b.shape[2])] for b in m.B]
+    pol = dm.Policies(m.policies)
+    ref = dm.expected_free_energy(lik, m.B, m.C, qs, pol)
+    G = dm.expected_free_energy(lik, ops, m.C, qs, pol)
+    assert np.max(np.abs(G - ref)) < 1e-12

@@ -61,7 +61,7 @@ def index_key(obs: Sequence[Outcome]) -> tuple[int, ...] | None:
     """The outcomes as a tuple of indices, or None if any is a categorical vector."""
     key = []
     for o in obs:
-        if np.ndim(o) != 0:
+        if not isinstance(o, int | np.integer) and np.ndim(o) != 0:
             return None
         key.append(int(o))
     return tuple(key)
@@ -165,10 +165,9 @@ class FusedTables:
             e = self._sweeps_folded(tables, lp, num_iter)
         else:
             e = self._sweeps_blocks(tables, lp, num_iter)
-        total = self.blocks_sum.dot(e)
-        if np.all(np.isfinite(total)) and np.all(total > 0):
-            q = e / total
-        else:
+        q = e / self.blocks_sum.dot(e)
+        # A block sum 0 or inf (under- or overflow) leaves NaN in q, and so in its sum.
+        if not math.isfinite(q.sum()):
             q = self._safe_sweeps(self._L(tables, shifted), lp + shifted, num_iter)
         blocks = [slice(o, o + n) for o, n in zip(self.offsets, self.sizes, strict=True)]
         qs = [q[b] for b in blocks]

@@ -21,10 +21,13 @@ normaliser of C per step, the same for every policy, so q(pi) does not change.
 
 Policies are an int array (n_policies, horizon, n_factors); all of them roll out together
 (one batched matmul per factor and step), and each distinct prefix is computed once.
+Policies used again with the same dense likelihood compute G from tables built once for
+the pair (:mod:`.tables`): the same G, fewer calls.
 """
 
 from __future__ import annotations
 
+import weakref
 from collections.abc import Sequence
 from itertools import product
 from typing import Any
@@ -32,8 +35,9 @@ from typing import Any
 import numpy as np
 
 from .inference import as_likelihood
-from .likelihood import Likelihood, _contract_rows, _unique_rows
+from .likelihood import DenseLikelihood, Likelihood, _contract_rows, _unique_rows
 from .maths import EPS, log_stable, novelty_weights, softmax
+from .tables import PolicyTables
 
 
 def construct_policies(num_controls: Sequence[int], horizon: int = 1) -> np.ndarray:
@@ -64,9 +68,27 @@ class Policies:
                 steps.append((self.array[first, t, f], inv_prev[first], inv))
                 inv_prev = inv
             self.plan.append(steps)
+        # Per likelihood (by identity, held weakly): its PolicyTables, or None once seen.
+        self._tables: dict[int, tuple[weakref.ref, PolicyTables | None]] = {}
 
     def __len__(self) -> int:
         return self.array.shape[0]
+
+    def tables(self, lik: DenseLikelihood) -> PolicyTables | None:
+        """The tabulated G of these policies under ``lik``, built on its second use with
+        them (a likelihood used once is not worth tabulating); None before."""
+        entry = self._tables.get(id(lik))
+        if entry is not None and entry[0]() is lik:
+            if entry[1] is None:
+                entry = (entry[0], PolicyTables(lik, self))
+                self._tables[id(lik)] = entry
+            return entry[1]
+        if len(self._tables) >= 8:
+            self._tables = {k: v for k, v in self._tables.items() if v[0]() is not None}
+            if len(self._tables) >= 8:
+                self._tables.clear()
+        self._tables[id(lik)] = (weakref.ref(lik), None)
+        return None
 
 
 def rollout(
@@ -144,6 +166,12 @@ def expected_free_energy(
     lik = as_likelihood(A, A_factor_list)
     if not isinstance(policies, Policies):
         policies = Policies(policies)
+    if a is None and b is None and not terms and isinstance(lik, DenseLikelihood):
+        tables = policies.tables(lik)
+        if tables is not None:
+            G = tables.expected_free_energy(B, C, qs)
+            if G is not None:
+                return G
     P, T, _ = policies.array.shape
     steps, novelty = rollout(B, qs, policies, b)
     W = None if a is None else [novelty_weights(np.asarray(x, dtype=np.float64)) for x in a]
