@@ -101,6 +101,7 @@ class FusedTables:
             self.perm = None
         self.S = S
         self.e0 = np.concatenate([np.full(n, 1.0 / n) for n in sizes])
+        self.ones = np.ones(N)
         same = np.repeat(np.arange(nf), sizes)
         self.blocks_sum = (same[:, None] == same[None, :]).astype(np.float64)
         # Per modality: the constant rows (n_o, N) of one-factor modalities, or ln A
@@ -167,7 +168,7 @@ class FusedTables:
             e = self._sweeps_blocks(tables, lp, num_iter)
         q = e / self.blocks_sum.dot(e)
         # A block sum 0 or inf (under- or overflow) leaves NaN in q, and so in its sum.
-        if not math.isfinite(q.sum()):
+        if not math.isfinite(q.dot(self.ones)):
             q = self._safe_sweeps(self._L(tables, shifted), lp + shifted, num_iter)
         blocks = [slice(o, o + n) for o, n in zip(self.offsets, self.sizes, strict=True)]
         qs = [q[b] for b in blocks]

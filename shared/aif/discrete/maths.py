@@ -27,7 +27,7 @@ def softmax(x: np.ndarray, axis: int = -1) -> np.ndarray:
     """
     if x.ndim == 1:
         e = np.exp(x - x[0])
-        total = e.sum()
+        total = np.add.reduce(e)
         if math.isfinite(total):
             e /= total
             return e
