@@ -13,18 +13,11 @@ import argparse
 import sys
 import time
 
-from aifpong.options import check_service, connect_option
+from aifpong.options import check_service, connect_option, non_negative_number
 from shared.bus import Bus, BusError, connected_bus
 from shared.config import Config
 
 RETRY_S = 0.5  # pause between two asks while --wait allows
-
-
-def _non_negative(text: str) -> float:
-    value = float(text)
-    if not value >= 0:
-        raise argparse.ArgumentTypeError(f"{text} is not a non-negative number")
-    return value
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -33,7 +26,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     connect_option(parser)
     parser.add_argument(
         "--wait",
-        type=_non_negative,
+        type=non_negative_number,
         default=0.0,
         metavar="S",
         help="ask again for up to S seconds until all are alive (default: ask once)",
