@@ -317,7 +317,8 @@ class FusedTables:
             rows = slice(self.offsets[f], self.offsets[f] + n)
             Lf = np.moveaxis(J, f, 0).reshape(n, -1)
             shifted[rows] -= np.max(crow[rows] + Lf.min(axis=1))
-            blocks.append(np.concatenate([Lf + shifted[rows, None], np.ones((1, Lf.shape[1]))]))
+            block = np.concatenate([Lf + shifted[rows, None], np.ones((1, Lf.shape[1]))])
+            blocks.append(np.ascontiguousarray(block))  # moveaxis may leave it F-ordered
         if not self.fold:
             return blocks, crow, shifted
         K = np.zeros((2 * N, self.C))
