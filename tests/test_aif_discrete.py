@@ -418,9 +418,9 @@ def test_the_sizes_bench_has_one_row_per_model() -> None:
     assert len(rows) == len(bench.SMALL_SIZES) + 2
     assert rows[0]["states"] == [3] and rows[-1]["states"] == [20, 20, 20]
     for row, model in zip(rows, bench.size_models(), strict=True):
-        assert set(row) == {"states", "factors", "policies", "ours_us", "pymdp_us"}
+        assert set(row) == {"states", "factors", "policies", "horizon", "ours_us", "pymdp_us"}
         assert row["factors"] == len(row["states"]) == len(model.D)
-        assert row["policies"] == len(model.policies)
+        assert (row["policies"], row["horizon"]) == model.policies.shape[:2]
         assert isinstance(row["ours_us"], float) and row["ours_us"] > 0
         assert row["pymdp_us"] is None
 

@@ -17,7 +17,7 @@ JAX) only ours are timed, and ``pymdp`` says how to install it.
 
 ``discrete_sizes`` sweeps model sizes from one factor of 3 states to the 3-factor model
 (:data:`SMALL_SIZES`, then "2f" and "3f"): one row per model, {states (per factor), factors,
-policies, ours_us, pymdp_us}, microseconds of one state inference followed by the EFE of
+policies, horizon, ours_us, pymdp_us}, microseconds of one state inference followed by the EFE of
 every policy and q(pi) on its posterior (ours: the likelihood and Policies built once;
 pymdp: the same two calls jitted, warm, float64, each waited for). Without the peers extra
 the rows hold ours alone (``pymdp_us`` None) and ``discrete_sizes_note`` says why.
@@ -94,8 +94,10 @@ SMALL_SIZES: tuple[tuple[list[int], list[int], list[list[int]], list[int], int],
     ([3], [3], [[0]], [4], 1),
     ([4], [4, 3], [[0], [0]], [2], 2),
     ([6], [5, 4], [[0], [0]], [3], 2),
+    ([6], [5, 4], [[0], [0]], [3], 4),
     ([3, 3], [3, 3], [[0, 1], [1]], [3, 3], 1),
     ([4, 4], [4, 3], [[0, 1], [0]], [2, 2], 2),
+    ([5, 4], [4, 3], [[0, 1], [0]], [2, 2], 3),
     ([6, 5], [5, 4, 3], [[0, 1], [1], [0]], [3, 3], 2),
     ([4, 4, 4], [4, 4, 3], [[0, 1, 2], [1, 2], [0]], [2, 2, 2], 1),
 )
@@ -217,6 +219,7 @@ def bench_sizes(
                 "states": [int(d.size) for d in model.D],
                 "factors": len(model.D),
                 "policies": len(model.policies),
+                "horizon": int(model.policies.shape[1]),
                 "ours_us": round(times["ours"], 1),
                 "pymdp_us": round(times["pymdp"], 1) if peers else None,
             }
@@ -260,7 +263,8 @@ def sizes_table(result: dict[str, Any]) -> Any:
     from rich.table import Table
 
     table = Table(title="discrete engine by size: infer_states + EFE, us per call")
-    for column in ("states", "factors", "policies", "ours us", "pymdp us", "pymdp / ours"):
+    columns = ("states", "factors", "policies", "horizon", "ours us", "pymdp us", "pymdp / ours")
+    for column in columns:
         table.add_column(column, justify="right")
     for row in result.get("discrete_sizes", []):
         ours_us, pymdp_us = row["ours_us"], row["pymdp_us"]
@@ -268,6 +272,7 @@ def sizes_table(result: dict[str, Any]) -> Any:
             " x ".join(str(n) for n in row["states"]),
             str(row["factors"]),
             str(row["policies"]),
+            str(row["horizon"]),
             f"{ours_us:,.1f}",
             "-" if pymdp_us is None else f"{pymdp_us:,.1f}",
             "-" if pymdp_us is None else f"{pymdp_us / ours_us:.2f}",
