@@ -33,9 +33,18 @@ import numpy as np
 from aifpong.options import connect_option, wait_for_signal
 from shared.bus import Bus, open_session
 from shared.config import Config
-from shared.messages import ARRAY_EXT, MAX_ARRAY_ELEMENTS, MessageError, decode
+from shared.messages import (
+    ARRAY_EXT,
+    MAX_ARRAY_ELEMENTS,
+    REGISTRY,
+    MessageError,
+    Num,
+    decode,
+    layout,
+)
 
 LEARN_S = 1.5  # how long the fuzzer listens for real payloads before it starts
+LEARN_POLL_S = 0.5  # how often it looks for topics heard for the first time while attacking
 FUTURE_SHIFT_S = 1000.0
 HUGE = 1e300
 Body = dict[str, Any]
@@ -69,6 +78,16 @@ def _floats(body: Body) -> list[str]:
 
 def _numbers(body: Body) -> list[str]:
     return [k for k, v in body.items() if isinstance(v, int | float) and not isinstance(v, bool)]
+
+
+def _below_bounds(body: Body) -> list[str]:
+    """The number fields that -HUGE (or -2^63) puts out of their schema's range: all but a
+    float field bounded by nothing below (a free energy may be any finite number)."""
+    cls = REGISTRY.get(body.get("schema"))
+    specs = dict(layout(cls).specs) if cls is not None else {}
+    return [
+        k for k in _numbers(body) if not (isinstance(specs.get(k), Num) and specs[k].lo <= -HUGE)
+    ]
 
 
 def _decoded_array(ext: msgpack.ExtType) -> tuple[str, list[int], np.ndarray]:
@@ -135,7 +154,7 @@ def out_of_range(payload: bytes, rng: Rng, others: list[bytes]) -> bytes:
     body = unpack(payload)
     if rng.random() < 0.5 and _set_element(body, rng, HUGE):
         return pack(body)
-    numbers = _numbers(body)
+    numbers = _below_bounds(body)
     name = numbers[int(rng.integers(len(numbers)))] if numbers else "t"
     body[name] = -(2**63) if isinstance(body.get(name), int) else -HUGE
     return pack(body)
@@ -185,37 +204,56 @@ UNTIMELY_KINDS = ("stale", "future")
 # --- the command -----------------------------------------------------------------------
 
 
-def learn(bus: Bus, keys: list[str], seconds: float) -> dict[str, bytes]:
-    """One valid payload per key heard on the given key expressions within ``seconds``."""
-    taps = [bus.tap(k, queue_size=256) for k in keys]
-    found: dict[str, bytes] = {}
-    end = time.monotonic() + seconds
-    while time.monotonic() < end:
-        for tap in taps:
+class Learner:
+    """One valid payload per key heard on the given key expressions, kept listening: a
+    topic that speaks rarely (the scoreboard's events) joins when it first does."""
+
+    def __init__(self, bus: Bus, keys: list[str]) -> None:
+        self.taps = [bus.tap(k, queue_size=256) for k in keys]
+        self.found: dict[str, bytes] = {}
+
+    def poll(self) -> bool:
+        """Take what the taps heard; True when a new key was found."""
+        new = False
+        for tap in self.taps:
             for key, payload, _, _ in tap.drain():
-                if key.startswith("alive/") or key in found:
+                if key.startswith("alive/") or key in self.found:
                     continue
                 try:
                     decode(payload)
                 except MessageError:
                     continue
-                found[key] = payload
-        time.sleep(0.01)
-    return found
+                self.found[key] = payload
+                new = True
+        return new
+
+    def listen(self, seconds: float) -> dict[str, bytes]:
+        """Poll for ``seconds``; the keys found so far."""
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            self.poll()
+            time.sleep(0.01)
+        return self.found
 
 
 def attack(
-    bus: Bus, real: dict[str, bytes], rate_hz: float, duration_s: float, seed: int, stop
+    bus: Bus, learner: Learner, rate_hz: float, duration_s: float, seed: int, stop
 ) -> dict[str, Any]:
-    """Send corrupted copies round-robin over keys and kinds; return the counts."""
+    """Send corrupted copies round-robin over keys and kinds, taking in keys heard for the
+    first time on the way (checked every LEARN_POLL_S); return the counts."""
     rng = np.random.default_rng(seed)
-    keys, kinds = sorted(real), list(MUTATIONS)
-    others = list(real.values())
+    real, kinds = learner.found, list(MUTATIONS)
+    keys, others = sorted(real), list(real.values())
     sent = {kind: 0 for kind in kinds}
     per_key = {key: 0 for key in keys}
     period, n = 1.0 / rate_hz, 0
-    start = time.monotonic()
+    start = polled = time.monotonic()
     while not stop.is_set() and time.monotonic() - start < duration_s:
+        if time.monotonic() - polled >= LEARN_POLL_S:
+            polled = time.monotonic()
+            if learner.poll():
+                keys, others = sorted(real), list(real.values())
+                per_key.update({key: 0 for key in keys if key not in per_key})
         key, kind = keys[n % len(keys)], kinds[(n // len(keys)) % len(kinds)]
         bus.put_raw(key, MUTATIONS[kind](real[key], rng, others))
         sent[kind] += 1
@@ -247,12 +285,13 @@ def run(args: argparse.Namespace) -> int:
     session = open_session(cfg.bus, connect=args.connect)
     bus = Bus(session, cfg.bus.prefix, "fuzz")
     try:
-        real = learn(bus, args.keys, args.learn)
+        learner = Learner(bus, args.keys)
+        real = learner.listen(args.learn)
         if not real:
             print(f"fuzz: heard nothing on {args.keys} in {args.learn} s", file=sys.stderr)
             return 1
         print(f"fuzz: attacking {len(real)} topics: {', '.join(sorted(real))}", file=sys.stderr)
-        summary = attack(bus, real, args.rate, args.duration, args.seed, stop)
+        summary = attack(bus, learner, args.rate, args.duration, args.seed, stop)
     finally:
         bus.close()
         session.close()

@@ -40,6 +40,8 @@ SUBPROTOCOL = "foxglove.sdk.v1"  # what foxglove-sdk 0.30's server speaks
 EXPECTED_TOPICS = {
     "/physics/state",
     "/physics/event",
+    "/physics/sense",
+    "/physics/score",
     "/physics/cmd/paddle",
     "/camera/frame",
     "/camera/fovea",

@@ -161,25 +161,32 @@ def _debian_packages(text: str) -> set[str]:
 
 def test_dockerfile_installs_what_ci_installs_and_runs_aifpong() -> None:
     dockerfile = (DOCKER / "Dockerfile").read_text()
-    assert re.search(r"^FROM python:3\.11-slim\b", dockerfile, re.M)
+    # The base is a build argument: python:3.11-slim by default, a debootstrapped Debian
+    # where no registry image can be pulled (scripts/docker-check.sh).
+    assert re.search(r"^ARG BASE=python:3\.11-slim$", dockerfile, re.M)
+    assert re.search(r"^FROM \$\{BASE\}$", dockerfile, re.M)
     ci = (ROOT / ".ci" / "run").read_text()
     ci_packages = _debian_packages(ci.split("packages=(", 1)[1].split(")", 1)[0])
     assert ci_packages, "no package list found in .ci/run"
     assert _debian_packages(dockerfile) >= ci_packages
     assert 'ENTRYPOINT ["aifpong"]' in dockerfile
-    assert re.search(r"^ENV MUJOCO_GL=egl", dockerfile, re.M)
+    assert re.search(r"^\s*MUJOCO_GL=egl\b", dockerfile, re.M)  # in the ENV block
 
 
 def test_dockerfile_copies_only_what_exists() -> None:
     dockerfile = (DOCKER / "Dockerfile").read_text()
-    sources = re.findall(r"^COPY (\S+)", dockerfile, re.M)
+    sources = [
+        word
+        for line in re.findall(r"^COPY (.+)$", dockerfile, re.M)
+        for word in line.split()[:-1]  # every word but the destination
+    ]
     # The packages, and configs/ beside them: the config loader finds default.toml relative
     # to shared/, which only an editable install keeps (a wheel carries no configs/).
     assert {"pyproject.toml", "aifpong", "shared", "services", "configs"} <= set(sources)
     # pip reads the readme named in pyproject.toml while installing: it must be copied too.
     readme = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["readme"]
     assert readme in sources
-    assert re.search(r"^RUN pip install -e \.$", dockerfile, re.M)
+    assert re.search(r"^RUN pip install .*-e \.$", dockerfile, re.M)
     for source in sources:
         assert (ROOT / source).exists(), source
 

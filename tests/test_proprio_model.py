@@ -17,6 +17,7 @@ from services.proprio.model import BVY, BY, NV, NX, GameModel
 from shared import world
 from shared.aif.continuous import numerical_jacobian
 from shared.config import load_config
+from shared.messages import PhysicsEvent
 
 DT = 0.01  # level 3's rate, 100 Hz, as physics/state
 SPEED = 0.8  # m/s, the paddle speed limit of configs/default.toml
@@ -76,7 +77,7 @@ def trajectory() -> tuple[np.ndarray, list[tuple[float, str]]]:
         out = core.tick(k * DT)
         st = out[0][1]
         rows.append([st.t, *st.ball, st.player[1], float(st.in_play)])
-        events += [(float(msg.t), msg.kind) for _, msg in out[1:]]
+        events += [(float(m.t), m.kind) for _, m in out if isinstance(m, PhysicsEvent)]
     return np.array(rows), events
 
 
