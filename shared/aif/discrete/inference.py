@@ -89,28 +89,24 @@ def infer_states(
     moves by more than ``tol`` > 0. ``trace`` records F after each sweep. A
     :class:`DenseLikelihood` used again (keep the object) whose joint state space is small
     runs the parallel sweeps fused (one product, one division and one exp per sweep on
-    tables of the likelihood, :mod:`.fused`); the result is the same, faster. F is
-    evaluated when first read.
+    tables of the likelihood, :mod:`.fused`); one factor takes its exact posterior in one
+    step. The results are the same, faster. F is evaluated when first read.
     """
     lik = as_likelihood(A, A_factor_list)
     nf = len(prior)
-    fused = getattr(lik, "fused_infer", None)
-    if nf > 1 and schedule == "parallel" and not trace and tol <= 0 and fused is not None:
-        out = fused(obs, prior, num_iter, soft)
+    if nf == 1 and not trace:
+        exact = getattr(lik, "exact_posterior", None)
+        if exact is not None:
+            # Exact Bayes from the summed rows of ln A (see DenseLikelihood.exact_posterior).
+            q, L, floored = exact(obs, prior[0], soft)
+            return Posterior([q], lambda: free_energy([q], [np.log(floored)], float(q @ L)), 1)
+    elif schedule == "parallel" and not trace and tol <= 0:
+        fused = getattr(lik, "fused_infer", None)
+        out = None if fused is None else fused(obs, prior, num_iter, soft)
         if out is not None:
-            qs_f, accuracy, lp = out
-            return Posterior(qs_f, lambda: free_energy(qs_f, lp, accuracy()), num_iter)
+            qs_f, accuracy, lp_f = out
+            return Posterior(qs_f, lambda: free_energy(qs_f, lp_f, accuracy()), num_iter)
     log_prior = _log_prior(prior)
-    if nf == 1 and not trace and isinstance(lik, DenseLikelihood):
-        # Exact Bayes, the evidence summed straight from ln A's rows: q = softmax(ln D + L),
-        # F = q . (ln q - ln D) - q . L, evaluated when asked for.
-        if len(obs) != len(lik.A):
-            raise ValueError(f"{len(obs)} outcomes for {len(lik.A)} modalities")
-        L = lik.log_likelihood(0, obs[0], soft)
-        for m in range(1, len(obs)):
-            L = L + lik.log_likelihood(m, obs[m], soft)
-        q = softmax(log_prior[0] + L)
-        return Posterior([q], lambda: free_energy([q], log_prior, float(q @ L)), 1)
     ev = lik.evidence(obs, soft)
     if nf == 1:
         # Exact Bayes: the message does not depend on q.

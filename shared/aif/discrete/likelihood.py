@@ -23,12 +23,13 @@ likelihood O . ln A instead: ``soft="expected"``. Both equal ln A[o] for a one-h
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
 from typing import Literal, NamedTuple, Protocol
 
 import numpy as np
 
-from .fused import FusedTables
+from .fused import FusedTables, index_key
 from .maths import (
     EPS,
     contract_except,
@@ -37,6 +38,7 @@ from .maths import (
     entropy_xlogx,
     log_stable,
     outcome_vector,
+    softmax,
 )
 
 Outcome = int | np.ndarray
@@ -176,6 +178,8 @@ class DenseLikelihood:
         self.H = [entropy_xlogx(a, axis=0) for a in self.A]
         self._stacked: list[tuple[tuple[int, ...], tuple[int, ...], np.ndarray]] | None = None
         self._fused: FusedTables | bool | None = None
+        # One factor: L and exp(L) per outcome.
+        self._rows: dict[tuple[int, ...], tuple[np.ndarray, np.ndarray]] = {}
         # Tables pay off on reuse: build them from a second call on (see fused_infer).
         self._inferences = 0
         self._predictions = 0
@@ -204,6 +208,38 @@ class DenseLikelihood:
             return np.tensordot(o_vec, self.log_A[m], axes=1)
         # ln(O . A) with A = exp(log_A), which is A itself unless learning.
         return np.log(np.maximum(np.tensordot(o_vec, np.exp(self.log_A[m]), axes=1), EPS))
+
+    def exact_posterior(
+        self, obs: Sequence[Outcome], prior: np.ndarray, soft: SoftRule
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """One factor, exact Bayes: q = max(D, EPS) l / sum(max(D, EPS) l) with
+        l = exp(L), L = sum_m ln P(o_m | s), i.e. softmax(ln max(D, EPS) + L); returns
+        (q, L, max(D, EPS)). L and l of index outcomes are cached per outcome (the same rows
+        of ln A summed again otherwise). Should l or the product underflow (a sum not
+        positive and finite), q is taken in the log domain."""
+        key = index_key(obs)
+        rows = None if key is None else self._rows.get(key)
+        if rows is None:
+            if len(obs) != len(self.A):
+                raise ValueError(f"{len(obs)} outcomes for {len(self.A)} modalities")
+            if len(self.num_states) != 1:
+                raise ValueError(f"one prior for {len(self.num_states)} factors")
+            L = self.log_likelihood(0, obs[0], soft)
+            for m in range(1, len(obs)):
+                L = L + self.log_likelihood(m, obs[m], soft)
+            rows = (L, np.exp(L))
+            if key is not None:
+                if len(self._rows) >= 1024:
+                    self._rows.clear()
+                self._rows[key] = rows
+        L, lik = rows
+        floored = np.maximum(prior, EPS)
+        joint = floored * lik
+        total = np.add.reduce(joint)
+        if 0.0 < total < math.inf:
+            joint /= total
+            return joint, L, floored
+        return softmax(np.log(floored) + L), L, floored
 
     def fused_infer(
         self, obs: Sequence[Outcome], prior: Sequence[np.ndarray], num_iter: int, soft: SoftRule

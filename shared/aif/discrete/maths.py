@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 
 import numpy as np
@@ -19,20 +18,11 @@ def log_stable(x: np.ndarray) -> np.ndarray:
 
 
 def softmax(x: np.ndarray, axis: int = -1) -> np.ndarray:
-    """softmax(x) = exp(x - k) / sum exp(x - k) along ``axis``, any shift k giving the same.
-
-    A vector is shifted by k = x_0: then exp(x_0 - k) = 1 bounds the sum below, so only an
-    overflow (some x_i - x_0 > ~709) can fail, and that case takes k = max x. One reduction
-    fewer than k = max x on the hot path (state inference, q(pi)).
-    """
+    """softmax(x) = exp(x - max x) / sum exp(x - max x) along ``axis``."""
     if x.ndim == 1:
-        e = np.exp(x - x[0])
-        total = np.add.reduce(e)
-        if math.isfinite(total):
-            e /= total
-            return e
-        e = np.exp(x - x.max())
-        e /= e.sum()
+        # The hot path (state inference, q(pi)): the ufuncs' own reductions, no wrappers.
+        e = np.exp(x - np.maximum.reduce(x))
+        e /= np.add.reduce(e)
         return e
     e = np.exp(x - np.max(x, axis=axis, keepdims=True))
     return e / np.sum(e, axis=axis, keepdims=True)

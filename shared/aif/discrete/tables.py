@@ -7,15 +7,17 @@ prediction tables) is worked out once, so a call does only the arithmetic:
 
 - roll-out, per factor f and step t: with B~_f[j, u n + i] = B_f[i, j, u] (n states),
   X = Q_(t-1) B~_f holds B_f[:, :, u] q for every distinct prefix q of step t - 1 and every
-  action u in one product; the rows of the prefixes of step t are taken from it
-  (Q_(-1) = q(s_f), the current posterior);
+  action u in one product; the rows of the prefixes of step t are taken from it (at t = 0,
+  from q(s_f), the current posterior, B_f's axes are only permuted: no copy);
 - prediction, per group of modalities over factors d_1..d_k (all of them in one group
   while the joint table is small), Y[o, c] = sum_s T[o, s] prod_i Q_(d_i)[c_i, s_i] for
   every combination c of distinct rows, T = [A_m of the group; sum_m H[A_m]] side by side
   over the outcome axis (the last row the ambiguity), one factor at a time;
 - per case, risk + ambiguity = sum_o Y_o ln Y_o - c . Y_o + Y_H, i.e.
   KL[q(o) || exp C] + E_q(s)[H[P(o | s)]] with c the group's C (its row t when C is per
-  step); then G(pi) adds the case of each policy at each step.
+  step); then G(pi) adds the case of each policy at each step (for several steps, all
+  steps' cases scored at once and summed per policy by one product with an incidence
+  matrix).
 
 The result is the generic path's to rounding (~1e-15); calls with novelty, ``terms``,
 transitions given as operators or a likelihood object other than dense A take the
@@ -24,6 +26,7 @@ generic path.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from typing import TYPE_CHECKING
 
@@ -33,6 +36,13 @@ from scipy.special import xlogy
 if TYPE_CHECKING:
     from .likelihood import DenseLikelihood
     from .planning import Policies
+
+_F64 = np.dtype(np.float64)
+
+#: Policies of several steps score every step's cases at once and sum them per policy with
+#: one product by a (policies x cases) incidence matrix while it has at most this many
+#: entries (else per step, gathered and added).
+INCIDENCE_MAX = 1 << 16
 
 #: Roll out all successors of every prefix at once while that computes at most this many
 #: times the rows the policies use (else one product per distinct action).
@@ -54,6 +64,7 @@ class _Group:
         self.n_out = T.shape[0]
         # (n_out * n_(d_1) .. n_(d_k-1), n_(d_k)): the last factor contracts first.
         self.T2 = np.ascontiguousarray(T).reshape(-1, T.shape[-1])
+        self.ones = np.ones(self.n_out)
         self.mask = np.ones(self.n_out)
         self.mask[-1] = 0.0  # sum_o Y_o ln Y_o over outcomes, not over the ambiguity row
         self.slices = []
@@ -62,15 +73,7 @@ class _Group:
             self.slices.append(slice(start, start + num_obs[m]))
             start += num_obs[m]
         self.cases = cases  # per step: (P,) case of each policy, None when it is the identity
-
-    def weights(self, C: Sequence[np.ndarray], t: int) -> np.ndarray:
-        """w = [c, -1] so that w . Y = c . q(o) - E_q(s)[H]."""
-        w = np.empty(self.n_out)
-        for m, sl in zip(self.modalities, self.slices, strict=True):
-            c = C[m]
-            w[sl] = c[t] if c.ndim > 1 else c
-        w[-1] = -1.0
-        return w
+        self.incidence: np.ndarray | None = None  # (P, sum_t cases_t) for several steps
 
     def contract(self, rows: Sequence[np.ndarray]) -> np.ndarray:
         """Y (n_out, K_1 .. K_k) flattened over the cases, c_1 most significant."""
@@ -99,16 +102,28 @@ class PolicyTables:
         self.prefixes = [[(u, parent) for u, parent, _ in plan] for plan in policies.plan]
         self.counts = [[len(u) for u, _, _ in plan] for plan in policies.plan]
         self._takes: dict[tuple[int, ...], list[list[np.ndarray | None]]] = {}
+        self._weights_key: tuple | None = None
+        self._weights_value: list[tuple[list[np.ndarray], np.ndarray]] = []
         self.groups = []
         identity = np.arange(P)
         for mods, deps, Tab in lik._groups():
             cases: list[np.ndarray | None] = []
+            flats, sizes = [], []
             for t in range(T):
                 flat = policies.plan[deps[0]][t][2]
                 for f in deps[1:]:
                     flat = flat * self.counts[f][t] + policies.plan[f][t][2]
                 cases.append(None if np.array_equal(flat, identity) else flat)
-            self.groups.append(_Group(mods, deps, Tab, lik.num_obs, cases))
+                flats.append(flat)
+                sizes.append(math.prod(self.counts[f][t] for f in deps))
+            group = _Group(mods, deps, Tab, lik.num_obs, cases)
+            if T > 1 and P * sum(sizes) <= INCIDENCE_MAX:
+                group.incidence = np.zeros((P, sum(sizes)))
+                start = 0
+                for flat, size in zip(flats, sizes, strict=True):
+                    group.incidence[identity, start + flat] = 1.0
+                    start += size
+            self.groups.append(group)
 
     def _gathers(self, num_controls: tuple[int, ...]) -> list[list[np.ndarray | None]]:
         """Per factor and step: the rows of X = Q_(t-1) B~ that the prefixes of step t are
@@ -143,47 +158,98 @@ class PolicyTables:
         nf, T = self.nf, self.T
         if not self.usable or len(B) != nf or len(qs) != nf:
             return None
-        flat_B, num_controls = [], []
+        dense, num_controls = [], []
         for f, n in enumerate(self.num_states):
             Bf = B[f]
-            if not isinstance(Bf, np.ndarray) or Bf.ndim != 3 or Bf.shape[:2] != (n, n):
+            if type(Bf) is not np.ndarray or Bf.ndim != 3:
                 return None
-            if Bf.shape[2] <= self.max_action[f]:
+            n_i, n_j, n_u = Bf.shape
+            if n_i != n or n_j != n or n_u <= self.max_action[f]:
                 return None
-            if Bf.dtype != np.float64:
-                Bf = Bf.astype(np.float64)
-            flat_B.append(Bf.transpose(1, 2, 0).reshape(n, -1))
-            num_controls.append(Bf.shape[2])
+            dense.append(Bf if Bf.dtype is _F64 else Bf.astype(np.float64))
+            num_controls.append(n_u)
         gathers = self._gathers(tuple(num_controls))
         rows: list[list[np.ndarray]] = [[] for _ in range(T)]
         for f, n in enumerate(self.num_states):
+            Bf = dense[f]
             Q = np.asarray(qs[f], dtype=np.float64)
+            flat = None
             for t in range(T):
                 take = gathers[f][t]
                 if take is not None and take.size == 0:
-                    Q = self._by_action(B[f], f, t, Q)
+                    Q = self._by_action(Bf, f, t, Q)
+                elif t == 0:
+                    # B_f[:, :, u] q for every u, one column per action (no copy of B).
+                    Q = Bf.transpose(0, 2, 1).dot(Q).T
+                    if take is not None:
+                        Q = Q.take(take, axis=0)
                 else:
-                    X = Q.dot(flat_B[f]).reshape(-1, n)
+                    if flat is None:
+                        flat = Bf.transpose(1, 2, 0).reshape(n, -1)  # B~[j, u n + i]
+                    X = Q.dot(flat).reshape(-1, n)
                     Q = X if take is None else X.take(take, axis=0)
                 rows[t].append(Q)
-        C = [np.asarray(c, dtype=np.float64) for c in C]
-        fixed = None if any(c.ndim > 1 for c in C) else [g.weights(C, 0) for g in self.groups]
+        weights = self._weights(C)
         G = None
-        for t in range(T):
-            for k, g in enumerate(self.groups):
-                Y = g.contract(rows[t])
-                w = g.weights(C, t) if fixed is None else fixed[k]
-                # sum_o Y_o ln Y_o - c . Y_o + Y_H per case (0 ln 0 = 0).
-                score = g.mask.dot(xlogy(Y, Y)) - w.dot(Y)
-                case = g.cases[t]
-                if case is not None:
-                    score = score.take(case)
-                if G is None:
-                    G = score
+        for g, (per_step, stacked) in zip(self.groups, weights, strict=True):
+            if g.incidence is not None:
+                # Every step's cases side by side, scored at once, summed per policy.
+                if len(g.deps) == 1:
+                    f = g.deps[0]
+                    Y = g.T2.dot(np.concatenate([rows[t][f] for t in range(T)]).T)
                 else:
-                    G += score
+                    Y = np.concatenate([g.contract(rows[t]) for t in range(T)], axis=1)
+                if stacked.ndim == 1:
+                    score = g.mask.dot(xlogy(Y, Y)) - stacked.dot(Y)
+                else:
+                    score = g.mask.dot(xlogy(Y, Y)) - g.ones.dot(stacked * Y)
+                part = g.incidence.dot(score)
+            else:
+                part = None
+                for t in range(T):
+                    Y = g.contract(rows[t])
+                    # sum_o Y_o ln Y_o - c . Y_o + Y_H per case (0 ln 0 = 0).
+                    score = g.mask.dot(xlogy(Y, Y)) - per_step[t].dot(Y)
+                    case = g.cases[t]
+                    if case is not None:
+                        score = score.take(case)
+                    if part is None:
+                        part = score
+                    else:
+                        part += score
+            if G is None:
+                G = part
+            else:
+                G += part
         assert G is not None
         return G
+
+    def _weights(self, C: Sequence[np.ndarray]) -> list[tuple[list[np.ndarray], np.ndarray]]:
+        """Per group: w_t = [c_t, -1] per step (so that w_t . Y = c_t . q(o) - E_q(s)[H])
+        and, for the groups scored at once, w itself when C has no steps, else the w_t as
+        columns repeated over each step's cases; kept while C's contents stay the same
+        (preferences seldom change between calls)."""
+        C = [np.asarray(c, dtype=np.float64) for c in C]
+        key = tuple((c.shape, c.tobytes()) for c in C)
+        if key == self._weights_key:
+            return self._weights_value
+        per_step_C = any(c.ndim > 1 for c in C)
+        out = []
+        for g in self.groups:
+            steps = []
+            for t in range(self.T):
+                w = np.empty(g.n_out)
+                for m, sl in zip(g.modalities, g.slices, strict=True):
+                    w[sl] = C[m][t] if C[m].ndim > 1 else C[m]
+                w[-1] = -1.0
+                steps.append(w)
+            stacked = steps[0]
+            if g.incidence is not None and per_step_C:
+                counts = [math.prod(self.counts[f][t] for f in g.deps) for t in range(self.T)]
+                stacked = np.repeat(np.stack(steps, axis=1), counts, axis=1)
+            out.append((steps, stacked))
+        self._weights_key, self._weights_value = key, out
+        return out
 
     def _by_action(self, Bf: np.ndarray, f: int, t: int, Q: np.ndarray) -> np.ndarray:
         """Rows B_f[:, :, u_k] q_k of the step's prefixes, one product per distinct action."""
