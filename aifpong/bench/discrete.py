@@ -10,7 +10,7 @@ Two models, as issue #4 names them:
 Keys (microseconds per call, best of interleaved rounds): ``discrete_infer_us_<m>`` and
 ``discrete_efe_us_<m>`` (state inference with 16 fixed-point iterations; G of all policies
 plus the policy posterior), ``pymdp_infer_us_<m>``, ``pymdp_efe_us_<m>`` (the same calls,
-``run_factorized_fpi`` and ``update_posterior_policies`` under ``equinox.filter_jit``), and
+``run_factorized_fpi`` and ``update_posterior_policies``, each under ``jax.jit``), and
 ``discrete_speedup_<m>`` = pymdp / ours for inference plus EFE. The headline keys without a
 suffix are the 3-factor model's (the larger one). Without the ``peers`` extra (pymdp and
 JAX) only ours are timed, and ``pymdp`` says how to install it.
@@ -127,11 +127,13 @@ def ours(model: Model) -> tuple[Callable[[], Any], Callable[[Any], Any]]:
 
 
 def pymdp_calls(model: Model) -> tuple[Callable[[], Any], Callable[[Any], Any]]:
-    """pymdp's FPI and policy inference, float64, under equinox.filter_jit."""
+    """pymdp's FPI and policy inference, float64, each under jax.jit with the model's
+    structure (dependencies, iterations) closed over, as pymdp's own jitted calls and
+    tests/test_aif_pymdp.py run them (equinox.filter_jit would add ~150 us of Python per
+    call to pymdp's figures)."""
     import jax
 
     jax.config.update("jax_enable_x64", True)
-    import equinox as eqx
     import jax.numpy as jnp
     from pymdp.algos import run_factorized_fpi
     from pymdp.control import update_posterior_policies
@@ -148,11 +150,11 @@ def pymdp_calls(model: Model) -> tuple[Callable[[], Any], Callable[[Any], Any]]:
     deps = model.A_factor_list
     b_deps = [[f] for f in range(len(B))]
 
-    @eqx.filter_jit
+    @jax.jit
     def infer(A, obs, D):
         return run_factorized_fpi(A, obs, D, deps, num_iter=16)
 
-    @eqx.filter_jit
+    @jax.jit
     def efe(qs, A, B, C, E, pol):
         return update_posterior_policies(pol, qs, A, B, C, E, None, None, deps, b_deps, gamma=1.0)
 
