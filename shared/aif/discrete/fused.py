@@ -93,6 +93,7 @@ class FusedTables:
                 self.gathers[k][cols] = self.offsets[g] + grid[k]
             if self.fold:
                 S[self.offsets[f] : self.offsets[f] + sizes[f], cols] = 1.0
+        self.stacked_gathers = np.stack(self.gathers)  # (nf - 1, C): one take per sweep
         if nf == 2 and self.fold:
             # E = e[gathers[0]] is a permutation of e: fold it into K's columns.
             self.perm: np.ndarray | None = np.argsort(self.gathers[0])
@@ -197,12 +198,21 @@ class FusedTables:
                 divide(top, bottom, x)
                 exp(x, e)
             return e
-        first, rest = self.gathers[0], self.gathers[1:]
+        stacked = self.stacked_gathers
         E = np.empty(self.C)
+        if self.nf == 3:
+            for _ in range(num_iter):
+                r = e.take(stacked)
+                multiply(r[0], r[1], E)
+                dot(E, z)
+                divide(top, bottom, x)
+                exp(x, e)
+            return e
         for _ in range(num_iter):
-            e.take(first, out=E)
-            for g in rest:
-                multiply(E, e.take(g), E)
+            r = e.take(stacked)
+            multiply(r[0], r[1], E)
+            for k in range(2, self.nf - 1):
+                multiply(E, r[k], E)
             dot(E, z)
             divide(top, bottom, x)
             exp(x, e)
@@ -220,14 +230,15 @@ class FusedTables:
         else:
             E = np.empty(self.C)
             Es = [E[c : c + k] for c, k in zip(self.col_off, self.cols, strict=True)]
-            first, rest = self.gathers[0], self.gathers[1:]
+            stacked = self.stacked_gathers
         sizes = self.sizes
         divide, exp, multiply = np.divide, np.exp, np.multiply
         for _ in range(num_iter):
             if nf > 2:
-                e.take(first, out=E)
-                for g in rest:
-                    multiply(E, e.take(g), E)
+                r = e.take(stacked)
+                multiply(r[0], r[1], E)
+                for k in range(2, nf - 1):
+                    multiply(E, r[k], E)
             for K_f, E_f, x_f, n in zip(blocks, Es, xs, sizes, strict=True):
                 z = K_f.dot(E_f)
                 divide(z[:n], z[n], x_f)
