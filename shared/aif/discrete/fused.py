@@ -102,6 +102,7 @@ class FusedTables:
             self.perm = None
         self.S = S
         self.e0 = np.concatenate([np.full(n, 1.0 / n) for n in sizes])
+        self.blocks = [slice(o, o + n) for o, n in zip(self.offsets, sizes, strict=True)]
         self.ones = np.ones(N)
         same = np.repeat(np.arange(nf), sizes)
         self.blocks_sum = (same[:, None] == same[None, :]).astype(np.float64)
@@ -120,7 +121,7 @@ class FusedTables:
             else:
                 self.const.append(None)
                 self.joint.append(self._broadcastable(deps, LA, lead=1))
-        self._cache: dict[tuple[int, ...], tuple[Any, np.ndarray, np.ndarray]] = {}
+        self._cache: dict[tuple[int, ...], tuple[Any, np.ndarray, np.ndarray, np.ndarray]] = {}
         entry = 8 * ((2 * N if self.fold else 1) * self.C + 3 * N)
         self._cache_max = int(min(1024, max(8, CACHE_BYTES // entry)))
 
@@ -159,20 +160,22 @@ class FusedTables:
         if tuple(len(p) for p in prior) != self.sizes:
             raise ValueError(f"priors of {[len(p) for p in prior]} states, not {self.sizes}")
         key = index_key(obs)
-        tables, crow, shifted = (
+        tables, crow, shifted, first = (
             self._outcome(key) if key is not None else self._soft(lik, obs, soft)
         )
         lp = np.log(np.maximum(np.concatenate(prior), EPS))
-        if self.fold:
-            e = self._sweeps_folded(tables, lp, num_iter)
+        if num_iter < 1:
+            e = self.e0.copy()
+        elif self.fold:
+            e = self._sweeps_folded(tables, first, lp, num_iter)
         else:
-            e = self._sweeps_blocks(tables, lp, num_iter)
-        q = e / self.blocks_sum.dot(e)
+            e = self._sweeps_blocks(tables, first, lp, num_iter)
+        total = self.blocks_sum.dot(e)
+        q = e / total
         # A block sum 0 or inf (under- or overflow) leaves NaN in q, and so in its sum.
         if not math.isfinite(q.dot(self.ones)):
             q = self._safe_sweeps(self._L(tables, shifted), lp + shifted, num_iter)
-        blocks = [slice(o, o + n) for o, n in zip(self.offsets, self.sizes, strict=True)]
-        qs = [q[b] for b in blocks]
+        blocks = self.blocks
 
         # E_q[ln P(o | s)]: the joint term once (through factor 0) plus the constant rows.
         def acc() -> float:
@@ -180,20 +183,24 @@ class FusedTables:
             L0 = self._L(tables, shifted)[0]
             return float(q[:n0] @ (L0 @ self._others(q)[:c0])) + float(q @ crow)
 
-        return qs, acc, [lp[b] for b in blocks]
+        return [q[b] for b in blocks], acc, [lp[b] for b in blocks]
 
-    def _sweeps_folded(self, Kc: np.ndarray, lp: np.ndarray, num_iter: int) -> np.ndarray:
-        """e after ``num_iter`` sweeps through one table K = K_c + [ln D S; 0]."""
+    def _sweeps_folded(
+        self, Kc: np.ndarray, first: np.ndarray, lp: np.ndarray, num_iter: int
+    ) -> np.ndarray:
+        """e after ``num_iter`` sweeps through one table K = K_c + [ln D S; 0]; the first
+        sweep, from uniform q, is ln D plus its cached messages."""
         N = self.N
         K = Kc.copy()
         K[:N] += lp[:, None] * self.S
-        e = self.e0.copy()
+        e = np.exp(first + lp)
         z = np.empty(2 * N)
         top, bottom = z[:N], z[N:]
         x = np.empty(N)
         dot, divide, exp, multiply = K.dot, np.divide, np.exp, np.multiply
+        rest = num_iter - 1
         if self.perm is not None:
-            for _ in range(num_iter):
+            for _ in range(rest):
                 dot(e, z)
                 divide(top, bottom, x)
                 exp(x, e)
@@ -201,14 +208,14 @@ class FusedTables:
         stacked = self.stacked_gathers
         E = np.empty(self.C)
         if self.nf == 3:
-            for _ in range(num_iter):
+            for _ in range(rest):
                 r = e.take(stacked)
                 multiply(r[0], r[1], E)
                 dot(E, z)
                 divide(top, bottom, x)
                 exp(x, e)
             return e
-        for _ in range(num_iter):
+        for _ in range(rest):
             r = e.take(stacked)
             multiply(r[0], r[1], E)
             for k in range(2, self.nf - 1):
@@ -218,10 +225,13 @@ class FusedTables:
             exp(x, e)
         return e
 
-    def _sweeps_blocks(self, blocks: list[np.ndarray], lp: np.ndarray, num_iter: int) -> np.ndarray:
-        """e after ``num_iter`` sweeps through one block K_f per factor, ln D added."""
+    def _sweeps_blocks(
+        self, blocks: list[np.ndarray], first: np.ndarray, lp: np.ndarray, num_iter: int
+    ) -> np.ndarray:
+        """e after ``num_iter`` sweeps through one block K_f per factor, ln D added; the
+        first sweep, from uniform q, is ln D plus its cached messages."""
         N, nf = self.N, self.nf
-        e = self.e0.copy()
+        e = np.exp(first + lp)
         x = np.empty(N)
         rows = [slice(o, o + n) for o, n in zip(self.offsets, self.sizes, strict=True)]
         xs = [x[r] for r in rows]
@@ -233,7 +243,7 @@ class FusedTables:
             stacked = self.stacked_gathers
         sizes = self.sizes
         divide, exp, multiply = np.divide, np.exp, np.multiply
-        for _ in range(num_iter):
+        for _ in range(num_iter - 1):
             if nf > 2:
                 r = e.take(stacked)
                 multiply(r[0], r[1], E)
@@ -268,8 +278,9 @@ class FusedTables:
 
     def _outcome(
         self, key: tuple[int, ...]
-    ) -> tuple[np.ndarray | list[np.ndarray], np.ndarray, np.ndarray]:
-        """The tables, c and c - sigma for index outcomes ``key``, cached."""
+    ) -> tuple[np.ndarray | list[np.ndarray], np.ndarray, np.ndarray, np.ndarray]:
+        """The tables, c, c - sigma and the first sweep's messages for index outcomes
+        ``key``, cached."""
         hit = self._cache.get(key)
         if hit is not None:
             return hit
@@ -288,7 +299,7 @@ class FusedTables:
 
     def _soft(
         self, lik: DenseLikelihood, obs: Sequence[Outcome], soft: SoftRule
-    ) -> tuple[np.ndarray | list[np.ndarray], np.ndarray, np.ndarray]:
+    ) -> tuple[np.ndarray | list[np.ndarray], np.ndarray, np.ndarray, np.ndarray]:
         """As :meth:`_outcome` for outcomes with categorical vectors among them (not cached)."""
         crow = np.zeros(self.N)
         J = np.zeros(self.sizes)
@@ -318,9 +329,10 @@ class FusedTables:
 
     def _tables(
         self, J: np.ndarray, crow: np.ndarray
-    ) -> tuple[np.ndarray | list[np.ndarray], np.ndarray, np.ndarray]:
-        """The tables (K_c, or the blocks K_f), c and c - sigma from the joint multi-factor
-        term J and the constant rows c."""
+    ) -> tuple[np.ndarray | list[np.ndarray], np.ndarray, np.ndarray, np.ndarray]:
+        """The tables (K_c, or the blocks K_f), c, c - sigma and the first sweep's messages
+        (c - sigma + L . E(uniform q)) from the joint multi-factor term J and the constant
+        rows c."""
         N = self.N
         shifted = crow.copy()
         blocks = []
@@ -330,8 +342,16 @@ class FusedTables:
             shifted[rows] -= np.max(crow[rows] + Lf.min(axis=1))
             block = np.concatenate([Lf + shifted[rows, None], np.ones((1, Lf.shape[1]))])
             blocks.append(np.ascontiguousarray(block))  # moveaxis may leave it F-ordered
+        # The first sweep's messages, from uniform q (whose outer products sum to 1).
+        E0 = self._others(self.e0)
+        first = np.concatenate(
+            [
+                blocks[f][:n] @ E0[self.col_off[f] : self.col_off[f] + self.cols[f]]
+                for f, n in enumerate(self.sizes)
+            ]
+        )
         if not self.fold:
-            return blocks, crow, shifted
+            return blocks, crow, shifted, first
         K = np.zeros((2 * N, self.C))
         for f, n in enumerate(self.sizes):
             rows = slice(self.offsets[f], self.offsets[f] + n)
@@ -340,7 +360,7 @@ class FusedTables:
             K[N + self.offsets[f] : N + self.offsets[f] + n, cols] = 1.0
         if self.perm is not None:
             K = np.ascontiguousarray(K[:, self.perm])
-        return K, crow, shifted
+        return K, crow, shifted, first
 
     def _safe_sweeps(self, L: list[np.ndarray], x0: np.ndarray, num_iter: int) -> np.ndarray:
         """``num_iter`` updates q <- softmax(x0 + L_(f) . E_f(q)) from uniform q, normalised

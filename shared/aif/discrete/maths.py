@@ -20,12 +20,29 @@ def log_stable(x: np.ndarray) -> np.ndarray:
 def softmax(x: np.ndarray, axis: int = -1) -> np.ndarray:
     """softmax(x) = exp(x - max x) / sum exp(x - max x) along ``axis``."""
     if x.ndim == 1:
-        # The hot path (state inference, q(pi)): the ufuncs' own reductions, no wrappers.
-        e = np.exp(x - np.maximum.reduce(x))
-        e /= np.add.reduce(e)
+        # The hot path (state inference, q(pi)): a short vector's max from Python floats,
+        # the sum as a dot with ones (both cheaper than a ufunc reduction).
+        n = x.shape[0]
+        top = max(x.tolist()) if n <= 16 else np.maximum.reduce(x)
+        e = np.exp(x - top)
+        e /= e.dot(_ones(n))
         return e
     e = np.exp(x - np.max(x, axis=axis, keepdims=True))
     return e / np.sum(e, axis=axis, keepdims=True)
+
+
+_ONES: dict[int, np.ndarray] = {}
+
+
+def _ones(n: int) -> np.ndarray:
+    """A read-only vector of n ones, kept per length."""
+    v = _ONES.get(n)
+    if v is None:
+        if len(_ONES) > 256:
+            _ONES.clear()
+        v = _ONES[n] = np.ones(n)
+        v.flags.writeable = False
+    return v
 
 
 def log_softmax(x: np.ndarray, axis: int = -1) -> np.ndarray:

@@ -7,12 +7,13 @@ prediction tables) is worked out once, so a call does only the arithmetic:
 
 - roll-out, per factor f and step t: with B~_f[j, u n + i] = B_f[i, j, u] (n states),
   X = Q_(t-1) B~_f holds B_f[:, :, u] q for every distinct prefix q of step t - 1 and every
-  action u in one product; the rows of the prefixes of step t are taken from it (at t = 0,
-  from q(s_f), the current posterior, B_f's axes are only permuted: no copy);
+  action u in one product (Q_(-1) = q(s_f), the current posterior); the rows of the
+  prefixes of step t are taken from it. B~_f is kept while B_f's contents stay the same;
 - prediction, per group of modalities over factors d_1..d_k (all of them in one group
   while the joint table is small), Y[o, c] = sum_s T[o, s] prod_i Q_(d_i)[c_i, s_i] for
   every combination c of distinct rows, T = [A_m of the group; sum_m H[A_m]] side by side
-  over the outcome axis (the last row the ambiguity), one factor at a time;
+  over the outcome axis (the last row the ambiguity): one product with the joint beliefs
+  prod_i Q_(d_i)[c_i, s_i] while they are few, else one factor at a time;
 - per case, risk + ambiguity = sum_o Y_o ln Y_o - c . Y_o + Y_H, i.e.
   KL[q(o) || exp C] + E_q(s)[H[P(o | s)]] with c the group's C (its row t when C is per
   step); then G(pi) adds the case of each policy at each step (for several steps, all
@@ -33,6 +34,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 from scipy.special import xlogy
 
+from .maths import EPS
+
 if TYPE_CHECKING:
     from .likelihood import DenseLikelihood
     from .planning import Policies
@@ -44,13 +47,25 @@ _F64 = np.dtype(np.float64)
 #: entries (else per step, gathered and added).
 INCIDENCE_MAX = 1 << 16
 
+#: A group over several factors predicts from the joint beliefs of its cases (one product)
+#: while they have at most this many entries (cases x joint states); else factor by factor.
+JOINT_BELIEFS_MAX = 1 << 14
+
 #: Roll out all successors of every prefix at once while that computes at most this many
 #: times the rows the policies use (else one product per distinct action).
 SUCCESSORS_MAX_RATIO = 4
 
 
+def _ylogy(Y: np.ndarray) -> np.ndarray:
+    """Y ln Y elementwise (0 ln 0 = 0): xlogy for small arrays, the vectorised ln of
+    max(Y, EPS) times Y for larger ones (faster per entry, the same to 1e-14)."""
+    if Y.size <= 512:
+        return xlogy(Y, Y)
+    return Y * np.log(np.maximum(Y, EPS))
+
+
 class _Group:
-    """One prediction group: its table, outcome layout and the case of each policy."""
+    """One prediction group: its tables, outcome layout and the case of each policy."""
 
     def __init__(
         self,
@@ -59,11 +74,15 @@ class _Group:
         T: np.ndarray,
         num_obs: Sequence[int],
         cases: list[np.ndarray | None],
+        case_counts: list[list[int]],
     ):
         self.modalities, self.deps = modalities, deps
         self.n_out = T.shape[0]
-        # (n_out * n_(d_1) .. n_(d_k-1), n_(d_k)): the last factor contracts first.
-        self.T2 = np.ascontiguousarray(T).reshape(-1, T.shape[-1])
+        T = np.ascontiguousarray(T)
+        # (n_out, prod n_(d_i)) for one product with the joint beliefs; (n_out * n_(d_1) ..
+        # n_(d_k-1), n_(d_k)) for the factor-by-factor contraction (the last factor first).
+        self.T_joint = T.reshape(self.n_out, -1)
+        self.T_last = T.reshape(-1, T.shape[-1])
         self.ones = np.ones(self.n_out)
         self.mask = np.ones(self.n_out)
         self.mask[-1] = 0.0  # sum_o Y_o ln Y_o over outcomes, not over the ambiguity row
@@ -73,14 +92,45 @@ class _Group:
             self.slices.append(slice(start, start + num_obs[m]))
             start += num_obs[m]
         self.cases = cases  # per step: (P,) case of each policy, None when it is the identity
+        self.case_counts = case_counts  # per step: the distinct rows of each factor in deps
+        joint_states = self.T_joint.shape[1]
+        self.joint = [
+            len(deps) > 1 and math.prod(counts) * joint_states <= JOINT_BELIEFS_MAX
+            for counts in case_counts
+        ]
         self.incidence: np.ndarray | None = None  # (P, sum_t cases_t) for several steps
+        # One step over two factors: T with d_1's axis first, (n_(d_1), n_out n_(d_2)), so
+        # both contractions are plain products and Y comes as (K_1 n_out, K_2); then
+        # M[c_1, c_1 n_out + o] = mask_o sums over the outcomes per case.
+        self.pair: np.ndarray | None = None
+        self.pair_mask: np.ndarray | None = None
+        if len(deps) == 2:
+            self.pair = np.ascontiguousarray(T.transpose(1, 0, 2)).reshape(T.shape[1], -1)
+            if len(case_counts) == 1:
+                self.pair_mask = np.kron(np.eye(case_counts[0][0]), self.mask[None, :])
 
-    def contract(self, rows: Sequence[np.ndarray]) -> np.ndarray:
-        """Y (n_out, K_1 .. K_k) flattened over the cases, c_1 most significant."""
-        last = rows[self.deps[-1]]
-        X = self.T2.dot(last.T)
+    def predict(self, rows: Sequence[np.ndarray], t: int) -> np.ndarray:
+        """Y (n_out, K_1 .. K_k) over the cases of step t, flattened, c_1 most significant."""
+        deps = self.deps
+        if len(deps) == 1:
+            return self.T_joint.dot(rows[deps[0]].T)
+        if self.pair is not None:
+            R1, R2 = rows[deps[0]], rows[deps[1]]
+            Y = R1.dot(self.pair).reshape(-1, R2.shape[1]).dot(R2.T)  # (K_1 n_out, K_2)
+            k1, k2 = R1.shape[0], R2.shape[0]
+            return Y.reshape(k1, self.n_out, k2).transpose(1, 0, 2).reshape(self.n_out, k1 * k2)
+        if self.joint[t]:
+            Q = rows[deps[0]]
+            for f in deps[1:]:
+                R = rows[f]
+                Q = (Q[:, None, :, None] * R[None, :, None, :]).reshape(
+                    Q.shape[0] * R.shape[0], Q.shape[1] * R.shape[1]
+                )
+            return self.T_joint.dot(Q.T)
+        last = rows[deps[-1]]
+        X = self.T_last.dot(last.T)
         rest = last.shape[0]
-        for f in reversed(self.deps[:-1]):
+        for f in reversed(deps[:-1]):
             R = rows[f]
             X = np.matmul(R, X.reshape(-1, R.shape[1], rest))
             rest *= R.shape[0]
@@ -104,19 +154,23 @@ class PolicyTables:
         self._takes: dict[tuple[int, ...], list[list[np.ndarray | None]]] = {}
         self._weights_key: tuple | None = None
         self._weights_value: list[tuple[list[np.ndarray], np.ndarray]] = []
+        # B~_f and the (shape, bytes) of the B_f it was made from.
+        self._flat: list[np.ndarray | None] = [None] * nf
+        self._flat_key: list[tuple | None] = [None] * nf
         self.groups = []
         identity = np.arange(P)
         for mods, deps, Tab in lik._groups():
             cases: list[np.ndarray | None] = []
-            flats, sizes = [], []
+            flats, counts = [], []
             for t in range(T):
                 flat = policies.plan[deps[0]][t][2]
                 for f in deps[1:]:
                     flat = flat * self.counts[f][t] + policies.plan[f][t][2]
                 cases.append(None if np.array_equal(flat, identity) else flat)
                 flats.append(flat)
-                sizes.append(math.prod(self.counts[f][t] for f in deps))
-            group = _Group(mods, deps, Tab, lik.num_obs, cases)
+                counts.append([self.counts[f][t] for f in deps])
+            group = _Group(mods, deps, Tab, lik.num_obs, cases, counts)
+            sizes = [math.prod(c) for c in counts]
             if T > 1 and P * sum(sizes) <= INCIDENCE_MAX:
                 group.incidence = np.zeros((P, sum(sizes)))
                 start = 0
@@ -137,11 +191,11 @@ class PolicyTables:
         for f, n_u in enumerate(num_controls):
             steps: list[np.ndarray | None] = []
             previous = 1
-            for t, (u, parent) in enumerate(self.prefixes[f]):
+            for u, parent in self.prefixes[f]:
                 take = parent * n_u + u
                 if previous * n_u > SUCCESSORS_MAX_RATIO * len(u) + 8:
                     steps.append(np.empty(0, dtype=np.int64))
-                elif t == 0 and np.array_equal(take, np.arange(n_u)):
+                elif np.array_equal(take, np.arange(previous * n_u)):
                     steps.append(None)
                 else:
                     steps.append(take)
@@ -150,66 +204,84 @@ class PolicyTables:
         self._takes[num_controls] = out
         return out
 
+    def _transitions(self, B: Sequence[np.ndarray]) -> tuple[list[np.ndarray], tuple] | None:
+        """(B~_f per factor, the numbers of actions), or None unless every B_f is a dense
+        (n, n, n_u) array with enough actions for the policies."""
+        if len(B) != self.nf:
+            return None
+        flats, num_controls = [], []
+        for f, n in enumerate(self.num_states):
+            Bf = B[f]
+            if type(Bf) is not np.ndarray or Bf.ndim != 3:
+                return None
+            if Bf.dtype is not _F64:
+                Bf = Bf.astype(np.float64)
+            shape = Bf.shape
+            if shape[0] != n or shape[1] != n or shape[2] <= self.max_action[f]:
+                return None
+            key = (shape, Bf.tobytes())
+            if key != self._flat_key[f]:
+                self._flat[f] = Bf.transpose(1, 2, 0).reshape(n, -1)  # B~[j, u n + i]
+                self._flat_key[f] = key
+            flats.append(self._flat[f])
+            num_controls.append(shape[2])
+        return flats, tuple(num_controls)
+
     def expected_free_energy(
         self, B: Sequence[np.ndarray], C: Sequence[np.ndarray], qs: Sequence[np.ndarray]
     ) -> np.ndarray | None:
         """G (n_policies,), or None when B is not a dense (n, n, n_u) array per factor (the
         generic path then takes the call, and its checks)."""
-        nf, T = self.nf, self.T
-        if not self.usable or len(B) != nf or len(qs) != nf:
+        T = self.T
+        if not self.usable or len(qs) != self.nf:
             return None
-        dense, num_controls = [], []
-        for f, n in enumerate(self.num_states):
-            Bf = B[f]
-            if type(Bf) is not np.ndarray or Bf.ndim != 3:
-                return None
-            n_i, n_j, n_u = Bf.shape
-            if n_i != n or n_j != n or n_u <= self.max_action[f]:
-                return None
-            dense.append(Bf if Bf.dtype is _F64 else Bf.astype(np.float64))
-            num_controls.append(n_u)
-        gathers = self._gathers(tuple(num_controls))
+        transitions = self._transitions(B)
+        if transitions is None:
+            return None
+        flats, num_controls = transitions
+        gathers = self._gathers(num_controls)
         rows: list[list[np.ndarray]] = [[] for _ in range(T)]
         for f, n in enumerate(self.num_states):
-            Bf = dense[f]
+            flat, steps = flats[f], gathers[f]
             Q = np.asarray(qs[f], dtype=np.float64)
-            flat = None
             for t in range(T):
-                take = gathers[f][t]
+                take = steps[t]
                 if take is not None and take.size == 0:
-                    Q = self._by_action(Bf, f, t, Q)
-                elif t == 0:
-                    # B_f[:, :, u] q for every u, one column per action (no copy of B).
-                    Q = Bf.transpose(0, 2, 1).dot(Q).T
-                    if take is not None:
-                        Q = Q.take(take, axis=0)
+                    Q = self._by_action(flat, n, f, t, Q)
                 else:
-                    if flat is None:
-                        flat = Bf.transpose(1, 2, 0).reshape(n, -1)  # B~[j, u n + i]
                     X = Q.dot(flat).reshape(-1, n)
                     Q = X if take is None else X.take(take, axis=0)
                 rows[t].append(Q)
-        weights = self._weights(C)
         G = None
-        for g, (per_step, stacked) in zip(self.groups, weights, strict=True):
-            if g.incidence is not None:
+        for g, (per_step, stacked) in zip(self.groups, self._weights(C), strict=True):
+            if T == 1:
+                if g.pair_mask is not None:
+                    R1, R2 = rows[0][g.deps[0]], rows[0][g.deps[1]]
+                    Y = R1.dot(g.pair).reshape(-1, R2.shape[1]).dot(R2.T)
+                    part = (g.pair_mask.dot(_ylogy(Y)) - stacked.dot(Y)).reshape(-1)
+                else:
+                    Y = g.predict(rows[0], 0)
+                    # sum_o Y_o ln Y_o - c . Y_o + Y_H per case (0 ln 0 = 0).
+                    part = g.mask.dot(_ylogy(Y)) - stacked.dot(Y)
+                if g.cases[0] is not None:
+                    part = part.take(g.cases[0])
+            elif g.incidence is not None:
                 # Every step's cases side by side, scored at once, summed per policy.
                 if len(g.deps) == 1:
                     f = g.deps[0]
-                    Y = g.T2.dot(np.concatenate([rows[t][f] for t in range(T)]).T)
+                    Y = g.T_joint.dot(np.concatenate([rows[t][f] for t in range(T)]).T)
                 else:
-                    Y = np.concatenate([g.contract(rows[t]) for t in range(T)], axis=1)
+                    Y = np.concatenate([g.predict(rows[t], t) for t in range(T)], axis=1)
                 if stacked.ndim == 1:
-                    score = g.mask.dot(xlogy(Y, Y)) - stacked.dot(Y)
+                    score = g.mask.dot(_ylogy(Y)) - stacked.dot(Y)
                 else:
-                    score = g.mask.dot(xlogy(Y, Y)) - g.ones.dot(stacked * Y)
+                    score = g.mask.dot(_ylogy(Y)) - g.ones.dot(stacked * Y)
                 part = g.incidence.dot(score)
             else:
                 part = None
                 for t in range(T):
-                    Y = g.contract(rows[t])
-                    # sum_o Y_o ln Y_o - c . Y_o + Y_H per case (0 ln 0 = 0).
-                    score = g.mask.dot(xlogy(Y, Y)) - per_step[t].dot(Y)
+                    Y = g.predict(rows[t], t)
+                    score = g.mask.dot(_ylogy(Y)) - per_step[t].dot(Y)
                     case = g.cases[t]
                     if case is not None:
                         score = score.take(case)
@@ -221,13 +293,12 @@ class PolicyTables:
                 G = part
             else:
                 G += part
-        assert G is not None
         return G
 
     def _weights(self, C: Sequence[np.ndarray]) -> list[tuple[list[np.ndarray], np.ndarray]]:
         """Per group: w_t = [c_t, -1] per step (so that w_t . Y = c_t . q(o) - E_q(s)[H])
-        and, for the groups scored at once, w itself when C has no steps, else the w_t as
-        columns repeated over each step's cases; kept while C's contents stay the same
+        and, for scoring at once, w itself when C has no steps, else the w_t as columns
+        repeated over each step's cases; kept while C's contents stay the same
         (preferences seldom change between calls)."""
         C = [np.asarray(c, dtype=np.float64) for c in C]
         key = tuple((c.shape, c.tobytes()) for c in C)
@@ -244,20 +315,23 @@ class PolicyTables:
                 w[-1] = -1.0
                 steps.append(w)
             stacked = steps[0]
+            if g.pair_mask is not None:
+                stacked = np.kron(np.eye(g.pair_mask.shape[0]), steps[0][None, :])
             if g.incidence is not None and per_step_C:
-                counts = [math.prod(self.counts[f][t] for f in g.deps) for t in range(self.T)]
-                stacked = np.repeat(np.stack(steps, axis=1), counts, axis=1)
+                sizes = [math.prod(c) for c in g.case_counts]
+                stacked = np.repeat(np.stack(steps, axis=1), sizes, axis=1)
             out.append((steps, stacked))
         self._weights_key, self._weights_value = key, out
         return out
 
-    def _by_action(self, Bf: np.ndarray, f: int, t: int, Q: np.ndarray) -> np.ndarray:
-        """Rows B_f[:, :, u_k] q_k of the step's prefixes, one product per distinct action."""
+    def _by_action(self, flat: np.ndarray, n: int, f: int, t: int, Q: np.ndarray) -> np.ndarray:
+        """Rows B_f[:, :, u_k] q_k of the step's prefixes, one product per distinct action
+        (B_f[:, :, u]' = B~[:, u n : (u + 1) n])."""
         u, parent = self.prefixes[f][t]
         Q = Q[None] if Q.ndim == 1 else Q
         prev = Q[parent]
-        out = np.empty((len(u), Q.shape[1]))
+        out = np.empty((len(u), n))
         for action in np.unique(u):
             sel = u == action
-            out[sel] = prev[sel].dot(Bf[:, :, action].T)
+            out[sel] = prev[sel].dot(flat[:, action * n : (action + 1) * n])
         return out
