@@ -152,11 +152,11 @@ class PolicyTables:
         self.prefixes = [[(u, parent) for u, parent, _ in plan] for plan in policies.plan]
         self.counts = [[len(u) for u, _, _ in plan] for plan in policies.plan]
         self._takes: dict[tuple[int, ...], list[list[np.ndarray | None]]] = {}
-        self._weights_key: tuple | None = None
-        self._weights_value: list[tuple[list[np.ndarray], np.ndarray]] = []
-        # B~_f and the (shape, bytes) of the B_f it was made from.
-        self._flat: list[np.ndarray | None] = [None] * nf
-        self._flat_key: list[tuple | None] = [None] * nf
+        # (key, value) pairs, each replaced whole (a call reads one pair, so concurrent
+        # calls with other B or C never mix a key with another's value): C's weights, and
+        # per factor B~_f with the (shape, bytes) of the B_f it was made from.
+        self._weights_entry: tuple[tuple, list[tuple[list[np.ndarray], np.ndarray]]] | None = None
+        self._flat_entry: list[tuple[tuple, np.ndarray] | None] = [None] * nf
         self.groups = []
         identity = np.arange(P)
         for mods, deps, Tab in lik._groups():
@@ -220,10 +220,11 @@ class PolicyTables:
             if shape[0] != n or shape[1] != n or shape[2] <= self.max_action[f]:
                 return None
             key = (shape, Bf.tobytes())
-            if key != self._flat_key[f]:
-                self._flat[f] = Bf.transpose(1, 2, 0).reshape(n, -1)  # B~[j, u n + i]
-                self._flat_key[f] = key
-            flats.append(self._flat[f])
+            entry = self._flat_entry[f]
+            if entry is None or entry[0] != key:
+                entry = (key, Bf.transpose(1, 2, 0).reshape(n, -1))  # B~[j, u n + i]
+                self._flat_entry[f] = entry
+            flats.append(entry[1])
             num_controls.append(shape[2])
         return flats, tuple(num_controls)
 
@@ -302,8 +303,9 @@ class PolicyTables:
         (preferences seldom change between calls)."""
         C = [np.asarray(c, dtype=np.float64) for c in C]
         key = tuple((c.shape, c.tobytes()) for c in C)
-        if key == self._weights_key:
-            return self._weights_value
+        entry = self._weights_entry
+        if entry is not None and entry[0] == key:
+            return entry[1]
         per_step_C = any(c.ndim > 1 for c in C)
         out = []
         for g in self.groups:
@@ -321,7 +323,7 @@ class PolicyTables:
                 sizes = [math.prod(c) for c in g.case_counts]
                 stacked = np.repeat(np.stack(steps, axis=1), sizes, axis=1)
             out.append((steps, stacked))
-        self._weights_key, self._weights_value = key, out
+        self._weights_entry = (key, out)
         return out
 
     def _by_action(self, flat: np.ndarray, n: int, f: int, t: int, Q: np.ndarray) -> np.ndarray:
