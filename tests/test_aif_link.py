@@ -14,7 +14,12 @@ from scipy.special import logsumexp
 from scipy.stats import multivariate_normal, norm
 
 from shared.aif.continuous import GeneralizedFilter
-from shared.aif.link import bmr_log_evidence, bmr_shifted_means, posterior_over_states
+from shared.aif.link import (
+    bmr_log_evidence,
+    bmr_reduced_posterior,
+    bmr_shifted_means,
+    posterior_over_states,
+)
 
 
 def random_spd(k: int, rng, scale: float = 1.0) -> np.ndarray:
@@ -44,6 +49,37 @@ def test_one_dimensional_equals_quadrature() -> None:
             np.array([qE]), [[qC]], np.array([pE]), [[pC]], np.array([rE]), [[rC]]
         )
         assert closed == pytest.approx(brute, abs=1e-8)
+
+
+def test_the_reduced_posterior_equals_quadrature() -> None:
+    """sE and sC of the reduced posterior against the mean and variance of q r / p
+    integrated by quadrature; several reduced means at once match one at a time."""
+    cases = [(0.3, 0.2, 0.0, 4.0, 1.0, 0.5), (-1.2, 0.05, 0.5, 1.0, -1.0, 0.1)]
+    for qE, qC, pE, pC, rE, rC in cases:
+
+        def density(t, qE=qE, qC=qC, pE=pE, pC=pC, rE=rE, rC=rC):
+            return np.exp(
+                norm.logpdf(t, qE, np.sqrt(qC))
+                + norm.logpdf(t, rE, np.sqrt(rC))
+                - norm.logpdf(t, pE, np.sqrt(pC))
+            )
+
+        def moment(k, f=density, at=(qE, rE)):
+            return quad(lambda t: t**k * f(t), -30, 30, points=list(at), limit=200)[0]
+
+        mass = moment(0)
+        mean = moment(1) / mass
+        var = moment(2) / mass - mean**2
+        sE, sC = bmr_reduced_posterior(
+            np.array([qE]), [[qC]], np.array([pE]), [[pC]], np.array([rE]), [[rC]]
+        )
+        assert sE[0] == pytest.approx(mean, abs=1e-8)
+        assert sC[0, 0] == pytest.approx(var, abs=1e-8)
+    means = np.array([[-1.0], [0.0], [2.0]])
+    args = (np.array([0.3]), [[0.2]], np.array([0.0]), [[4.0]])
+    sE, _ = bmr_reduced_posterior(*args, means, [[0.5]])
+    for row, mu in zip(sE, means, strict=True):
+        assert row == pytest.approx(bmr_reduced_posterior(*args, mu, [[0.5]])[0])
 
 
 def test_two_dimensional_equals_grid_quadrature() -> None:

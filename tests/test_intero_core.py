@@ -70,11 +70,19 @@ def test_level_four_speaks_at_its_rate_and_level_three_follows_it(with_level_fou
     span = level3[-1].t - level3[0].t
     cfg = load_config()
     paddle_y = m.Bins.of(cfg.physics, cfg.intero).paddle_y
+    bins = m.Bins.of(cfg.physics, cfg.intero)
+    heard = {b.t: b for b in level3}  # what level 4 stepped on, by its time
     assert len(beliefs) == pytest.approx(span * cfg.intero.rate_hz, rel=0.05)
+    refined = 0
     for b in beliefs[::20]:
         assert b.q_target.sum() == pytest.approx(1.0) and b.q_ball.sum() == pytest.approx(1, 1e-5)
-        assert b.y_star == pytest.approx(float(b.q_target @ paddle_y))
-        assert b.y_star_var >= float(b.q_target @ (paddle_y - b.y_star) ** 2)
+        p = heard[b.t]
+        r = m.crossing_within_bins(bins, p.crossing_known, p.crossing_y, p.crossing_var)
+        y_bins = float(b.q_target @ paddle_y)
+        assert b.y_star == pytest.approx(y_bins + float(b.q_crossing @ r))
+        assert b.y_star_var >= float(b.q_target @ (paddle_y - y_bins) ** 2)
+        refined += p.crossing_known and abs(b.y_star - y_bins) > 1e-3
+    assert refined > 0
     followed = [b for b in level3 if b.target_source == "intero"]
     assert len(followed) > 0.95 * len(level3)
 

@@ -162,9 +162,11 @@ def test_the_hit_mapping_is_tied_by_the_offset_of_crossing_and_paddle(cfg) -> No
 
 
 def test_the_arrival_clock_has_the_ball_states_marginals(cfg) -> None:
-    """The arrival clock's chain (model.arrival_clock) gives at every step the probability
-    that the ball arrives which the coarse ball chain B_s^tau q(s) gives, and planning over
-    it gives the same G as planning over the ball's states themselves."""
+    """The arrival clock's chain (model.arrival_clock) reaches step tau + 1 carrying the
+    probability that the ball arrives during the step that began at tau, the coarse ball
+    chain's B_s^tau q(s); and planning over it gives the G of a direct sum over the steps
+    of a hit scored against the ball and crossing at a step's start and the paddle at its
+    end, each policy's risk KL[q(o) || C] plus ambiguity E[H(A)] per step."""
     bins = small_bins(cfg, x_bins=4, y_bins=3, headings=8, paddle_bins=4, horizon=3)
     counts = m.Counts.initial(bins, cfg.physics, dataclasses.replace(cfg.intero, horizon=3))
     B_s = counts.transitions()
@@ -172,34 +174,44 @@ def test_the_arrival_clock_has_the_ball_states_marginals(cfg) -> None:
     H = 3
     Bz, z = m.arrival_clock(bins, q, B_s, H), m.arrival_start(bins, q, H)
     arrive = bins.arrives(np.arange(bins.n_states))
-    qs = q.copy()
-    for tau in range(H + 1):
-        assert z.reshape(H + 1, 2).sum(axis=1) @ np.arange(H + 1) == pytest.approx(tau)
-        assert z[2 * tau + 1] == pytest.approx(qs[arrive].sum())
+    qs, q_arrive = q.copy(), []
+    for tau in range(H):
+        q_arrive.append(float(qs[arrive].sum()))
         z, qs = Bz[:, :, 0] @ z, B_s @ qs
+        assert z.reshape(H + 1, 2).sum(axis=1) @ np.arange(H + 1) == pytest.approx(tau + 1)
+        assert z[2 * (tau + 1) + 1] == pytest.approx(q_arrive[tau])
     q_c = m.discretise_crossing(bins, True, 0.1, 0.01)
     q_p = m.discretise_paddle(bins, 0.0, 1e-4)
     C = [m.preferences(cfg.intero.hit_nats, cfg.intero.miss_nats)]
     policies = m.hold_policies(bins.n_paddle, H)
     B_c, B_p = m.crossing_transitions(bins), m.paddle_transitions(bins, cfg.physics.paddle_speed)
+    A = counts.hit_mapping(H)
     G_clock = dm.expected_free_energy(
-        [counts.hit_mapping(H)],
+        [A],
         [Bz, B_c, B_p],
         C,
         [m.arrival_start(bins, q, H), q_c, q_p],
         policies,
         A_factor_list=[[0, 1, 2]],
     )
-    A_states = (counts.a / counts.a.sum(axis=0))[:, counts.cells]
-    G_states = dm.expected_free_energy(
-        [A_states],
-        [B_s.dense()[:, :, None], B_c, B_p],
-        C,
-        [q, q_c, q_p],
-        policies,
-        A_factor_list=[[0, 1, 2]],
-    )
-    assert np.allclose(G_clock, G_states, rtol=1e-10, atol=1e-10)
+    mean = counts.a / counts.a.sum(axis=0)  # (3, cells): p(o | tied cell)
+    n_off = bins.n_offsets
+    offsets = bins.offsets()
+    G_direct = np.zeros(bins.n_paddle)
+    for u in range(bins.n_paddle):
+        c, p = q_c.copy(), q_p.copy()
+        for tau in range(H):
+            c, p = B_c[:, :, 0] @ c, B_p[:, :, u] @ p  # after the step's action
+            joint = np.einsum("a,c,p->acp", [1 - q_arrive[tau], q_arrive[tau]], c, p)
+            cells = np.arange(2)[:, None, None] * n_off + offsets[None]
+            lik = mean[:, cells]  # (3, 2, nc, np)
+            qo = np.einsum("oacp,acp->o", lik, joint)
+            risk = float(qo @ (np.log(qo) - C[0]))
+            ambiguity = float(-np.einsum("oacp,acp->", lik * np.log(lik), joint))
+            G_direct[u] += risk + ambiguity
+    assert np.allclose(G_clock, G_direct, rtol=1e-10, atol=1e-10)
+    # The first action decides a ball about to arrive: targets differ already at one step.
+    assert np.ptp(G_direct) > 0
 
 
 def test_the_crossing_is_read_from_level_threes_prediction_by_bmr(cfg) -> None:
@@ -333,3 +345,57 @@ def test_a_step_learns_the_transition_its_beliefs_are_sure_of_and_at_most_a_boun
         before = counts.b.nnz
         counts.learn(np.eye(3)[m.NOTHING], q1, np.eye(8)[0], np.eye(8)[0], q2, 1.0)
         assert counts.b.nnz - before <= 1 / m.LEARN_CUTOFF
+
+
+def test_the_first_action_decides_a_ball_about_to_meet_the_paddle(cfg) -> None:
+    """A ball arriving within the coming step is met by the paddle where the step's action
+    takes it: over one step, the target at the crossing scores a lower G than the travel's
+    far end, and any target the paddle reaches the crossing under scores alike."""
+    bins = m.Bins.of(cfg.physics, cfg.intero)
+    counts = m.Counts.initial(bins, cfg.physics, cfg.intero)
+    H = 1
+    s = int(bins.state_of(bins.x_edges[0] + 0.01, 0.0, -1.5, 0.0))
+    assert bins.arrives(np.array([s]))[0]
+    q_ball = np.eye(bins.n_states)[s]
+    crossing, paddle = 4, 3  # the paddle one bin from the crossing: one step reaches it
+    G = dm.expected_free_energy(
+        [counts.hit_mapping(H)],
+        [
+            m.arrival_clock(bins, q_ball, counts.transitions(), H),
+            m.crossing_transitions(bins),
+            m.paddle_transitions(bins, cfg.physics.paddle_speed),
+        ],
+        [m.preferences(cfg.intero.hit_nats, cfg.intero.miss_nats)],
+        [m.arrival_start(bins, q_ball, H), np.eye(bins.n_crossing)[crossing], np.eye(8)[paddle]],
+        m.hold_policies(bins.n_paddle, H),
+        A_factor_list=[[0, 1, 2]],
+    )
+    assert G[crossing] < G[0] - 0.5
+    assert int(np.argmin(G)) in (crossing, crossing + 1)
+
+
+def test_the_target_is_refined_within_the_crossing_bin(cfg) -> None:
+    """crossing_within_bins: a sharp prediction's own bin puts the target on the crossing
+    (its bin centre plus the residual is y_c), a broad one's residual is shrunk toward the
+    bin's centre, none known gives zeros; every residual is the reduced posterior mean
+    found by quadrature of N(y_c, var) r_c / p over y."""
+    bins = m.Bins.of(cfg.physics, cfg.intero)
+    y_c = 0.05 + bins.paddle_y[4]
+    c = int(np.argmax(m.discretise_crossing(bins, True, y_c, 1e-6)))
+    assert c == 4
+    sharp = m.crossing_within_bins(bins, True, y_c, 1e-6)
+    assert bins.paddle_y[c] + sharp[c] == pytest.approx(y_c, abs=1e-3)
+    broad = m.crossing_within_bins(bins, True, y_c, 0.1**2)
+    assert 0.0 < broad[c] < sharp[c]
+    assert not m.crossing_within_bins(bins, False, y_c, 1e-6).any()
+    edges = bins.crossing_edges
+    centres, widths = 0.5 * (edges[:-1] + edges[1:]), np.diff(edges)
+    y = np.linspace(-3.0, 3.0, 200_001)
+    for k in (0, 3, 7):
+        log_w = (
+            -0.5 * (y - y_c) ** 2 / 0.1**2
+            - 0.5 * (y - centres[k]) ** 2 / (widths[k] ** 2 / 12)
+            + 0.5 * y**2 / m.PADDLE_PRIOR_SD**2
+        )
+        w = np.exp(log_w - log_w.max())
+        assert bins.paddle_y[k] + broad[k] == pytest.approx((w @ y) / w.sum(), abs=1e-6)

@@ -10,13 +10,15 @@ Every 1 / rate_hz of sim time (one step of the model in :mod:`.model`):
 2. state inference (exact: A = I for each), the prior being last step's posterior
    carried by B (flat for the ball and its crossing at a new rally: the serve puts it back
    at the centre, which no transition foresees);
-3. learning: the Dirichlet counts take the step just past, from its start's states (the
-   hit mapping always: its outcome is what happened during the step; the ball's
-   transition when the step continued a rally);
+3. learning: the Dirichlet counts take the step just past (the hit mapping always: its
+   outcome is what happened during the step, learned against the ball and crossing at
+   the step's start and the paddle at its end, where the step's action took it; the
+   ball's transition when the step continued a rally);
 4. planning: G of each hold-target policy over the horizon (risk + ambiguity of the
    interoceptive outcome, minus the hit mapping's novelty when on), q(pi) = softmax(ln E -
    gamma G) with the habit E leaning to the last step's q(pi) (uniform by default), and
-   y* = sum_u q(u) y_u, the Bayesian model average of the target bins, with its variance;
+   y* = sum_u q(u) y_u + sum_c q(c) r_c, the Bayesian model average of the target bins
+   refined by where within its bin level 3 predicts the crossing, with its variance;
 5. publishes ``intero/belief``: level 3 fuses y* with its own prediction of the crossing
    by precision while it is fresh (the empirical prior of a continuous cause set by a
    discrete decision), so a level 4 sure of its bin steers and an undecided one leaves it
@@ -123,7 +125,7 @@ class InteroCore:
                 np.eye(3)[o],
                 self.q_ball,
                 self.q_crossing,
-                self.q_paddle,
+                q_paddle,  # the paddle where the step's action took it
                 q_ball_after=None if boundary else q_ball,
                 lr=self.cfg.learning_rate,
             )
@@ -132,9 +134,7 @@ class InteroCore:
         self.q_ball, self.q_crossing, self.q_paddle = q_ball, q_crossing, q_paddle
         self.q_target = q_pi
         self.steps += 1
-        y = self.bins.paddle_y
-        y_star = float(q_pi @ y)
-        y_star_var = float(q_pi @ (y - y_star) ** 2) + self.bins.paddle_width**2 / 12
+        y_star, y_star_var = self._target(q_pi, q_crossing, p)
         belief = InteroBelief(
             t=p.t,
             grid=np.array([self.bins.nx, self.bins.ny, self.bins.headings], dtype="<i4"),
@@ -151,6 +151,24 @@ class InteroCore:
         )
         return [(BELIEF_TOPIC, belief)]
 
+    def _target(self, q_pi: Array, q_crossing: Array, p: ProprioBelief) -> tuple[float, float]:
+        """(y*, var*): the Bayesian model average of the target bins refined within the
+        crossing's bin,
+
+            y* = sum_u q(u) y_u + sum_c q(c) r_c,
+
+        r_c where within bin c level 3 predicts the crossing (:func:`.model.
+        crossing_within_bins`): the hit mapping depends on the crossing's offset from the
+        paddle alone, so the target that realises a chosen offset exactly is the bin's centre
+        moved by the crossing's place in its own bin (zero without a prediction). var* =
+        sum_u q(u) (y_u - ybar)^2 + w^2 / 12: the spread of the choice plus a bin's width,
+        the precision of a choice of bin (the refinement moves the mean, not the choice)."""
+        y = self.bins.paddle_y
+        y_bins = float(q_pi @ y)
+        residual = m.crossing_within_bins(self.bins, p.crossing_known, p.crossing_y, p.crossing_var)
+        y_star = y_bins + float(q_crossing @ residual)
+        return y_star, float(q_pi @ (y - y_bins) ** 2) + self.bins.paddle_width**2 / 12
+
     def _infer(
         self, p: ProprioBelief, boundary: bool, B_ball: m.Transitions
     ) -> tuple[Array, Array, Array, float]:
@@ -160,9 +178,9 @@ class InteroCore:
         q(f) ∝ D_f O_f per factor f (a soft outcome O under A = I is its own likelihood,
         SPM's ln(O . A)); F = -ln of the normalisers (the evidence). The interoceptive
         outcome of this tick is not among them: it tells of the step just past (the ball met
-        the paddle line during it), so it is learned against the previous step's states
-        (:meth:`.model.Counts.learn`), as the hit mapping predicts it in planning: from the
-        states at a step's start.
+        the paddle line during it), so it is learned against the previous step's ball and
+        crossing and this step's paddle (:meth:`.model.Counts.learn`), as the hit mapping
+        predicts it in planning (:func:`.model.arrival_clock`).
         """
         bins = self.bins
         o_ball = m.discretise(bins, p.mean[:4], p.cov[:4, :4])

@@ -30,7 +30,9 @@ Outcomes:
   (walls folded, its uncertainty carried) by model reduction against each bin
   (:func:`discretise_crossing`); flat when level 3 predicts none;
 - o_paddle, the paddle's bin, A = I, from level 3's paddle belief likewise;
-- o_intero in {nothing, hit, miss} (from the scoreboard's events), A[o, s, c, p] = E[Dir(a)]
+- o_intero in {nothing, hit, miss} (from the scoreboard's events) of a step, from the ball
+  and crossing at its start and the paddle at its end (where the step's action took the
+  paddle that met the ball: :func:`arrival_clock`), A[o, s, c, p] = E[Dir(a)]
   with one Dirichlet per tied cell k = (arrives(s), c - p): whether a ball in s meets the
   player's line soon (ix = 0, heading to the player) and the offset of the paddle's bin
   from the crossing's. The tie is the game's symmetry: a paddle face hits what comes within
@@ -63,7 +65,12 @@ from scipy import sparse
 
 from shared import world
 from shared.aif import discrete as dm
-from shared.aif.link import bmr_log_evidence, posterior_over_states, softmax
+from shared.aif.link import (
+    bmr_log_evidence,
+    bmr_reduced_posterior,
+    posterior_over_states,
+    softmax,
+)
 from shared.config import InteroConfig, PhysicsConfig
 
 Array = np.ndarray
@@ -261,6 +268,29 @@ def discretise_crossing(bins: Bins, known: bool, y: float, var: float) -> Array:
     return softmax(dF)
 
 
+def crossing_within_bins(bins: Bins, known: bool, y: float, var: float) -> Array:
+    """(nc,): where within each crossing bin the crossing lies, relative to the centre of
+    the paddle bin it pairs with: sE_c - y_p(c), sE_c the reduced posterior mean of level
+    3's N(y, var) under bin c's reduced prior N(centre_c, w_c^2 / 12) (the model reduction
+    :func:`discretise_crossing` scores; :func:`.link.bmr_reduced_posterior`). The hit
+    mapping ties a hit to the crossing's offset from the paddle, c - p, so a target held in
+    bin u at offset c - u is met exactly at y_c - (y_p(c) - y_p(u)): the bin's centre moved
+    by this residual. Zeros when no crossing is known."""
+    if not known:
+        return np.zeros(bins.n_crossing)
+    edges = bins.crossing_edges
+    centres, widths = 0.5 * (edges[:-1] + edges[1:]), np.diff(edges)
+    qE, qC = np.array([y]), np.array([[max(var, 1e-12)]])
+    pE, pC = np.zeros(1), np.array([[PADDLE_PRIOR_SD**2]])
+    sE = np.array(
+        [
+            bmr_reduced_posterior(qE, qC, pE, pC, np.array([c]), np.array([[w**2 / 12]]))[0][0]
+            for c, w in zip(centres, widths, strict=True)
+        ]
+    )
+    return sE - bins.paddle_y
+
+
 def crossing_transitions(bins: Bins) -> Array:
     """B_c (nc, nc, 1) = (1 - eps) I + eps / nc with eps = min(1, v dt / L): see the module
     docstring (the crossing holds through a flight; a paddle line, met every L / v s, makes
@@ -352,17 +382,25 @@ def preferences(hit_nats: float, miss_nats: float) -> Array:
 def arrival_clock(bins: Bins, q_ball: Array, B_ball: Transitions, horizon: int) -> Array:
     """B_z (2 (H + 1), 2 (H + 1), 1): the ball's arrival unrolled on a clock, for planning.
 
+    A step's interoceptive outcome (a hit or a miss during the step from tau to tau + 1) is
+    scored against the ball and its crossing at the step's start and the paddle at its end,
+    p_(tau + 1), where the step's action took it (:meth:`Counts.learn` learns it so): a
+    ball that meets the line within the coming step is met by the paddle the first action
+    moves, so the first action's choice is judged by it. The engine scores the states after
+    each transition, (z, c, p)_(tau + 1), so the clock state reached at tau + 1 carries the
+    arrival of the step that began at tau.
+
     The hit mapping sees a ball state s only through arrives(s) (its tied cells), and the
     ball is not controlled: under every policy its marginal at step tau is B_s^tau q(s), so
     the expected free energy of a mean-field rollout needs only q_tau(a) = sum_s
     [arrives(s) = a] (B_s^tau q(s))(s). A chain z = (tau, a) whose transition moves the clock
-    on and draws a from q_{tau + 1}, B_z[(tau + 1, a'), (tau, a)] = q_{tau + 1}(a'), has
-    exactly those marginals from z_0 ~ q_0 (:func:`arrival_start`), so planning over (z, c,
-    p) gives the same G as over (s, c, p) at 2 (H + 1) states instead of nx ny nh. The last
-    clock state stays where it is."""
+    on and draws a from the step just begun, B_z[(tau + 1, a'), (tau, a)] = q_tau(a'), has
+    z_(tau + 1) ~ q_tau (from z_0 of :func:`arrival_start`), so planning over (z, c, p)
+    gives the same G as over (s_tau, c, p_(tau + 1)) at 2 (H + 1) states instead of nx ny nh.
+    The last clock state stays where it is."""
     arrive = bins.arrives(np.arange(bins.n_states))
     q, marg = np.asarray(q_ball, float), []
-    for _ in range(horizon + 1):
+    for _ in range(horizon):
         p = float(q[arrive].sum())
         marg.append([1.0 - p, p])
         q = B_ball @ q
@@ -371,12 +409,13 @@ def arrival_clock(bins: Bins, q_ball: Array, B_ball: Transitions, horizon: int) 
     B = np.zeros((n, n, 1))
     for tau in range(horizon + 1):
         nxt = min(tau + 1, horizon)
-        B[2 * nxt : 2 * nxt + 2, 2 * tau : 2 * tau + 2, 0] = marg[nxt][:, None]
+        B[2 * nxt : 2 * nxt + 2, 2 * tau : 2 * tau + 2, 0] = marg[nxt - 1][:, None]
     return B
 
 
 def arrival_start(bins: Bins, q_ball: Array, horizon: int) -> Array:
-    """q(z_0): the clock at 0, a ~ q_0(a) (see :func:`arrival_clock`)."""
+    """q(z_0): the clock at 0, a ~ q_0(a) (see :func:`arrival_clock`; the engine scores
+    only the states after a transition, so z_0's split is never judged)."""
     p = float(np.asarray(q_ball)[bins.arrives(np.arange(bins.n_states))].sum())
     z = np.zeros(2 * (horizon + 1))
     z[:2] = 1.0 - p, p
@@ -528,9 +567,11 @@ class Counts:
         q_ball_after: Array | None,
         lr: float,
     ) -> None:
-        """One step learned from its start's beliefs q(s), q(c), q(p): a[:, k] += lr o q(k),
-        q(k) = sum over (s, c, p) in k of q(s) q(c) q(p) (the tied cells' share of the
-        beliefs), o the outcome of the step (what happened during it); b += lr q(s') (x)
+        """One step learned: a[:, k] += lr o q(k), q(k) = sum over (s, c, p) in k of q(s)
+        q(c) q(p) (the tied cells' share of the beliefs), o the outcome of the step (what
+        happened during it), q(s) and q(c) the beliefs at its start and q(p) the paddle's at
+        its end (where the step's action took the paddle that met the ball; planning scores
+        a step so: :func:`arrival_clock`); b += lr q(s') (x)
         q(s) when the step continued the same rally (q_ball_after = q(s'), its end's belief;
         None: not), over the pairs that hold a share of it (:func:`transition_pairs`)."""
         n_off = self.a.shape[1] // 2

@@ -65,6 +65,25 @@ def bmr_log_evidence(
     return float(dF[0]) if single else dF
 
 
+def bmr_reduced_posterior(
+    qE: Array, qC: Array, pE: Array, pC: Array, rE: Array, rC: Array
+) -> tuple[Array, Array]:
+    """The reduced posterior N(sE, sC) under reduced prior(s) N(rE, rC), the posterior
+    q(theta) r(theta) / p(theta) normalised (the companion of :func:`bmr_log_evidence`):
+
+        sP = qP + rP - pP,  sC = sP^-1,  sE_m = sC (qP qE - pP pE + rP rE_m).
+
+    Shapes as :func:`bmr_log_evidence`: rE (k,) gives sE (k,), rE (m, k) gives (m, k); sC
+    (k, k) is shared by the reduced means. Requires sP positive definite."""
+    qE, pE, rE = (np.asarray(a, dtype=float) for a in (qE, pE, rE))
+    qP, pP, rP = (np.linalg.inv(np.atleast_2d(C)) for C in (qC, pC, rC))
+    sP = qP + rP - pP
+    _logdet_pd(sP, "sP")  # refuses a reduced posterior that does not exist
+    sC = np.linalg.inv(sP)
+    sE = (np.atleast_2d(rE) @ rP + (qP @ qE - pP @ pE)) @ sC
+    return (sE[0] if rE.ndim == 1 else sE), sC
+
+
 def bmr_shifted_means(qE: Array, qC: Array, pE: Array, pC: Array, candidate_means: Array) -> Array:
     """dF_m = (mu_q - eta)' P_p d - 1/2 d' (P_p - P_p S_q P_p) d, d = eta_m - eta.
 
