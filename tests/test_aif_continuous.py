@@ -19,8 +19,11 @@ from scipy.linalg import expm, solve_discrete_lyapunov
 
 from shared.aif.continuous import (
     GeneralizedFilter,
+    PhiCache,
     expm_small,
+    forced_increment,
     local_linear_step,
+    phi_matrices,
     temporal_precision,
 )
 
@@ -215,6 +218,107 @@ def test_local_linearisation_is_exact_for_a_linear_flow() -> None:
         if abs(np.linalg.det(J)) > 1e-6:
             closed = (expm(dt * J) - np.eye(4)) @ np.linalg.solve(J, f0)
             np.testing.assert_allclose(local_linear_step(f0, J, dt), closed, atol=1e-10)
+
+
+def test_phi_matrices_give_the_forced_increment_to_round_off() -> None:
+    """sum_j M_j forcing[:, j] against forced_increment's own exponential (which scales
+    large forcing down first), relative to the increment's size, on random, stiff,
+    nilpotent and zero J with forcing up to 1e8, k = 1..4 polynomial columns; and
+    M_0 = (expm(dt J) - I) J^-1 against scipy where J is invertible."""
+    rng = np.random.default_rng(11)
+    dt = 0.01
+    for m in (1, 3, 8, 26):
+        stiff = rng.standard_normal((m, m)) * 10.0 - 1e5 * np.eye(m)
+        for J in (rng.standard_normal((m, m)) * 30.0, stiff, np.eye(m, k=1), np.zeros((m, m))):
+            for k in (1, 2, 3, 4):
+                forcing = rng.standard_normal((m, k)) * 10.0 ** rng.uniform(-2, 8, size=k)
+                exact = forced_increment(J, forcing, dt)
+                cached = phi_matrices(J, dt, k) @ forcing.ravel(order="F")
+                scale = np.abs(exact).max()
+                assert np.abs(cached - exact).max() <= 1e-12 * scale, (m, k)
+            if abs(np.linalg.det(J)) > 1e-6:
+                closed = (expm(dt * J) - np.eye(m)) @ np.linalg.inv(J)
+                np.testing.assert_allclose(phi_matrices(J, dt, 1), closed, rtol=1e-9, atol=1e-15)
+
+
+def test_phi_cache_computes_once_per_jacobian_and_step() -> None:
+    """Counted: increment computes M at the second sight of (J, dt, k) and reuses it while
+    it stays among the last ``size``; a J changed in its last bit, another dt or another k
+    is another entry; a J that changes every step never pays for an M."""
+    rng = np.random.default_rng(12)
+    J, forcing = rng.standard_normal((5, 5)), rng.standard_normal((5, 2))
+    cache = PhiCache(size=2)
+    for _ in range(10):
+        np.testing.assert_allclose(
+            cache.increment(J, forcing, 0.1), forced_increment(J, forcing, 0.1), rtol=1e-12
+        )
+    assert (cache.misses, cache.hits, cache.computed) == (2, 8, 1)
+    nudged = J.copy()
+    nudged[2, 3] = np.nextafter(nudged[2, 3], np.inf)
+    cache.get(nudged, 0.1, 2)  # get computes at once
+    cache.get(J, 0.1, 2)  # still there: two entries
+    assert (cache.misses, cache.hits, cache.computed) == (3, 9, 2)
+    cache.get(J, 0.2, 2)  # another dt: evicts the nudged J, the least recently used
+    cache.get(J, 0.1, 3)  # another k: evicts J at dt = 0.1 ...
+    cache.get(J, 0.1, 2)  # ... which is computed again
+    assert (cache.misses, cache.hits, cache.computed) == (6, 9, 5)
+    changing = PhiCache()
+    for _ in range(10):
+        J = rng.standard_normal((5, 5))
+        np.testing.assert_array_equal(
+            changing.increment(J, forcing, 0.1), forced_increment(J, forcing, 0.1)
+        )
+    assert (changing.misses, changing.hits, changing.computed) == (10, 0, 0)
+
+
+@pytest.mark.parametrize("closed_motion", [False, True])
+def test_a_cached_filter_runs_as_the_uncached_one(closed_motion: bool) -> None:
+    """300 steps of a filter with two actions (the action's 2 x 2 phi-matrix is cached
+    too), its sensory precision switched every 7th step (two entries, both reused): the
+    means, actions, free energies and covariances of the cached run equal the run that
+    recomputes everything to 1e-9 relative, with 4 phi-matrices instead of 600 exponentials."""
+    A, C = CHAIN
+    rng = np.random.default_rng(13)
+    ys = rng.standard_normal((300, 2))
+
+    def run_with(cache: bool):
+        filt = GeneralizedFilter(
+            lambda x, v: A @ x + np.array([v[0], 0.0, 0.0]),
+            lambda x, v: C @ x,
+            3,
+            1,
+            2,
+            Pz=np.exp(4),
+            Pw=np.exp(2),
+            Pv=np.exp(3),
+            eta=np.array([0.5]),
+            n=3,
+            d=2,
+            s=0.5,
+            dt=0.1,
+            df_dx=lambda x, v: A,
+            df_dv=lambda x, v: np.array([[1.0], [0.0], [0.0]]),
+            dg_dx=lambda x, v: C,
+            dg_dv=lambda x, v: np.zeros((2, 1)),
+            dy_da=np.array([[1.0, 0.0], [0.0, 1.0]]),
+            closed_motion=closed_motion,
+            cache=cache,
+        )
+        out = []
+        for k, y in enumerate(ys):
+            filt.set_sensory_precision(np.exp(4) * (1e-2 if k % 7 == 3 else 1.0))
+            filt.step(y)
+            a = filt.action()
+            out.append(np.concatenate([filt.mu, a, [filt.F], filt.cov.ravel()]))
+        return np.array(out), filt.phi_cache
+
+    cached, phi = run_with(True)
+    plain, unused = run_with(False)
+    # Step and action at each of two Pi_y, each seen twice before it is reused.
+    assert (phi.misses, phi.hits, phi.computed) == (8, 592, 4)
+    assert unused.misses == unused.hits == 0
+    scale = np.abs(plain).max(axis=0)
+    assert np.all(np.abs(cached - plain) <= 1e-9 * scale)
 
 
 def test_sensed_orders_mask_the_generalised_precision() -> None:

@@ -442,3 +442,25 @@ def test_action_alone_follows_a_moving_target_with_bounded_lag(cfg: Config) -> N
     kappa, peak_speed = cfg.proprio.target_gain, 0.3 * 2 * np.pi * 0.25
     assert lags[int(np.argmin(mismatch))] * dt <= 1.5 / kappa
     assert np.abs(y - target)[steady].max() < 1.2 * peak_speed / kappa
+
+
+def test_level_three_s_cached_exponentials_drive_the_paddle_as_the_recomputed_ones(
+    cfg: Config,
+) -> None:
+    """The shipped level-3 filter moving the real paddle by action (a closed loop through
+    MuJoCo): the paddle path with the cached linearisation equals the one recomputed every
+    step to 1e-9 m, from one phi-matrix for the whole run (the model is linear, its
+    precisions fixed; the 1-action reflex has a closed form)."""
+
+    def run(cache: bool) -> tuple[np.ndarray, TargetPlayer]:
+        player = TargetPlayer(cfg, lambda t: 0.3 * np.sin(2 * np.pi * 0.5 * t))
+        player.belief.gf.cache = cache
+        Lockstep([PhysicsCore(cfg), player]).run(lambda: False, 1.5)
+        return np.array(player.trace), player
+
+    cached, player = run(True)
+    plain, _ = run(False)
+    phi = player.belief.gf.phi_cache
+    assert phi.computed == 1 and phi.misses == 2 and phi.hits == len(cached) - 2 > 100
+    assert np.ptp(cached[:, 2]) > 0.3  # the paddle did move
+    np.testing.assert_allclose(cached, plain, rtol=0, atol=1e-9)

@@ -13,7 +13,13 @@ from aifpong.sim import Lockstep
 from services.camera.core import CameraCore
 from services.physics.core import PhysicsCore
 from services.proprio.core import ProprioCore
-from services.sensory.core import PADDLE_FINDING_NATS, SensoryCore, block_centre, predicted_at
+from services.sensory.core import (
+    GRID_LEVEL,
+    PADDLE_FINDING_NATS,
+    SensoryCore,
+    block_centre,
+    predicted_at,
+)
 from services.sensory.mdp import BALL, OPPONENT
 from shared import geometry as geo
 from shared import world
@@ -266,3 +272,38 @@ def test_a_ball_in_the_samples_coarser_cells_is_seen_outside_the_empty_block(
     assert np.argmax(b.what) == BALL and b.block_ratio < 1.0
     assert not np.all((b.block_lo <= ball) & (ball <= b.block_hi))
     assert np.hypot(*(b.ball_mean - ball)) < 0.04
+
+
+def test_the_eye_filter_s_cached_exponentials_move_the_eye_as_the_recomputed_ones(
+    cfg: Config,
+) -> None:
+    """The shipped oculomotor filter on the camera's plant, saccades between cell centres
+    with every 11th eye sense missing (the blind Pi_z): eye path, commands and beliefs with
+    the cached linearisation equal those recomputed every step to 1e-9 relative, from 4
+    phi-matrices (the step's and the action's J, sensed and blind) instead of 2
+    exponentials per tick."""
+    from aifpong.bench.sensory import camera_plant
+    from services.sensory.oculomotor import EyeBelief
+
+    targets = geo.grid_centres_norm(GRID_LEVEL)[[0, 37, 12, 63, 5]]
+
+    def run(cache: bool) -> tuple[np.ndarray, EyeBelief]:
+        eye = EyeBelief(
+            speed_limit=cfg.camera.eye_speed,
+            dt=1.0 / cfg.sensory.rate_hz,
+            kappa=cfg.sensory.eye_kappa,
+        )
+        eye.gf.cache = cache
+        plant, e, out = camera_plant(cfg.camera.eye_speed), np.zeros(2), []
+        for k in range(250):
+            a, s = eye.step(None if k % 11 == 4 else e, targets[k // 50])
+            e = plant(e, a, eye.dt)
+            out.append(np.concatenate([e, a, s.eye, s.eye_velocity, s.cause, [s.free_energy]]))
+        return np.array(out), eye
+
+    cached, eye = run(True)
+    plain, _ = run(False)
+    phi = eye.gf.phi_cache
+    assert (phi.misses, phi.hits, phi.computed) == (8, 492, 4)
+    assert np.abs(np.diff(cached[:, :2], axis=0)).max() > 0.01  # the eye did travel
+    assert np.all(np.abs(cached - plain) <= 1e-9 * np.abs(plain).max(axis=0))

@@ -45,7 +45,10 @@ Free energy under the Laplace assumption (up to constants) and the filter's flow
 
 integrated over each sample interval dt jointly with the sensations (dy~/dt = D y~) by
 local linearisation (:func:`local_linear_step`): du = (expm(dt J) - I) J^-1 f, J the
-Jacobian of the joint flow. The conditional covariance is Sigma = (-d2F/du2)^-1.
+Jacobian of the joint flow. The conditional covariance is Sigma = (-d2F/du2)^-1. A linear
+model with fixed precisions has the same J every step: the increment is then a product
+with phi-matrices computed once (:func:`phi_matrices`, :class:`PhiCache`), and H, J and
+Sigma are kept too.
 
 Generalised sensations from samples: the filter keeps the last n samples and fits the
 polynomial of degree n-1 through them (causal Taylor embedding, the online version of
@@ -68,6 +71,7 @@ and a small prior precision Pi_a pulling a to 0; also integrated by local linear
 from __future__ import annotations
 
 import math
+from collections import OrderedDict
 from collections.abc import Callable
 from math import factorial
 
@@ -158,6 +162,86 @@ def forced_increment(J: Array, forcing: Array, dt: float) -> Array:
     return expm_small(A)[:m, m] * c
 
 
+def phi_matrices(J: Array, dt: float, k: int) -> Array:
+    """M = [M_0, ..., M_(k-1)] (m, k m), M_j = dt^(j+1) phi_(j+1)(dt J), so that
+
+        forced_increment(J, forcing, dt) = sum_j M_j forcing[:, j] = M @ forcing.ravel("F"),
+
+    phi_p(z) = sum_i z^i / (i + p)! (phi_1(z) = (e^z - 1) / z). Column i of every M_j from
+    one exponential of forced_increment's (m + k)-square matrix, forcing e_i on the top
+    clock order only: started from the clock's order c instead of 0 the forcing arrives as
+    t^(k-1-c) / (k-1-c)!, so the c-th column of its top-right block is M_(k-1-c) e_i. m
+    small exponentials rather than one of the (k + 1) m-square block matrix
+    [[J, I, 0, ...], [0, 0, I, ...], ...], whose products are large enough for OpenBLAS to
+    thread them (a hundredfold slower when the other cores are busy).
+    """
+    m = J.shape[0]
+    size = m + k
+    A = np.zeros((size, size))
+    np.multiply(J, dt, out=A[:m, :m])
+    A.reshape(-1)[(m + 1) * size + m :: size + 1] = dt  # the clock, as in forced_increment
+    M = np.empty((m, k, m))
+    for i in range(m):
+        A[:m, m + k - 1] = 0.0
+        A[i, m + k - 1] = dt
+        # Clock columns c = 0..k-1 hold M_(k-1-c) e_i: reversed, M_0 e_i .. M_(k-1) e_i.
+        M[:, :, i] = expm_small(A)[:m, m:][:, ::-1]
+    return M.reshape(m, k * m)
+
+
+class PhiCache:
+    """A small LRU of :func:`phi_matrices` keyed on the exact bytes of (J, dt, k).
+
+    A linear model with fixed precisions has the same Jacobian J every step, so its
+    increments need one exponential in all; comparing J's bytes costs microseconds, the
+    exponential it saves a fraction of a millisecond. ``hits`` counts lookups answered
+    from the cache, ``misses`` the others, ``computed`` the phi_matrices evaluated.
+    """
+
+    def __init__(self, size: int = 4) -> None:
+        self.size = size
+        # None: (J, dt, k) seen once, its M not computed (see increment).
+        self._store: OrderedDict[tuple, Array | None] = OrderedDict()
+        self.hits = 0
+        self.misses = 0
+        self.computed = 0
+
+    def _lookup(self, J: Array, dt: float, k: int, compute: bool) -> Array | None:
+        """M for (J, dt, k) if stored; else computed if ``compute`` (or if seen before)."""
+        key = (J.shape, J.tobytes(), float(dt), k)
+        M = self._store.get(key)
+        if M is not None:
+            self.hits += 1
+        else:
+            self.misses += 1
+            if compute or key in self._store:
+                M = phi_matrices(J, dt, k)
+                self.computed += 1
+            self._store[key] = M
+        self._store.move_to_end(key)
+        if len(self._store) > self.size:
+            self._store.popitem(last=False)
+        return M
+
+    def get(self, J: Array, dt: float, k: int) -> Array:
+        """phi_matrices(J, dt, k), computed only if (J, dt, k) is not among the last few."""
+        M = self._lookup(J, dt, k, compute=True)
+        assert M is not None
+        return M
+
+    def increment(self, J: Array, forcing: Array, dt: float) -> Array:
+        """forced_increment(J, forcing, dt) = sum_j M_j forcing[:, j], M from the cache.
+
+        M takes m exponentials, forced_increment one: so M is computed when (J, dt, k)
+        comes a second time, and a J that changes every step costs only forced_increment
+        and the comparison.
+        """
+        M = self._lookup(J, dt, forcing.shape[1], compute=False)
+        if M is None:
+            return forced_increment(J, forcing, dt)
+        return M @ forcing.ravel(order="F")
+
+
 def local_linear_step(f: Array, J: Array, dt: float) -> Array:
     """du = (expm(dt J) - I) J^-1 f, the exact increment of du/dt = f + J (u - u0) over dt.
 
@@ -199,6 +283,19 @@ def _as_precision(P: float | Array, m: int) -> Array:
     return P
 
 
+class _Linearisation:
+    """What one step needs that depends only on the Jacobians and the precisions:
+    EyPy = Ey' Pi_y, ExPx = Ex' Pi_x, the curvature H = d2F/du2, the joint Jacobian
+    J = D + H (D~ with closed_motion) and, once asked for, Sigma = (-H)^-1. Read-only by
+    contract: the filter shares them between the steps that hit the same entry."""
+
+    __slots__ = ("ExPx", "EyPy", "H", "J", "cov")
+
+    def __init__(self, EyPy: Array, ExPx: Array, H: Array, J: Array) -> None:
+        self.EyPy, self.ExPx, self.H, self.J = EyPy, ExPx, H, J
+        self.cov: Array | None = None
+
+
 class GeneralizedFilter:
     """Online generalised filter: one sample in, the posterior mean of x out.
 
@@ -233,6 +330,7 @@ class GeneralizedFilter:
         Pa: float | Array = 1e-2,
         action_dt: float | None = None,
         closed_motion: bool = False,
+        cache: bool = True,
     ) -> None:
         """Set up the model; see the module docstring for the symbols.
 
@@ -245,6 +343,10 @@ class GeneralizedFilter:
         creeping toward it at the rate dy~/da' Pi_y dy~/da.
         closed_motion: close the states' top order with the model, (D~ x~)_(n-1) = f~_(n-1)
         instead of 0 (module docstring). False (default): SPM's truncated D.
+        cache: reuse what depends only on the Jacobians and precisions while they stay the
+        same (byte for byte): the curvature H, the joint Jacobian J, its phi-matrices
+        (:class:`PhiCache`) and Sigma. False recomputes all of it every step (the reference
+        the cached path is tested against; they agree to round-off).
         """
         self.f, self.g = f, g
         self.nx, self.nv, self.ny, self.n, self.d = nx, nv, ny, n, d
@@ -275,6 +377,13 @@ class GeneralizedFilter:
         self._H = -np.eye(self.nu)
         self._eye_u = np.eye(self.nu)
         self._cov: Array | None = None
+        self.cache = cache
+        # A few entries each: a sense that switches between precisions (the eye's sensed
+        # and blind Pi_z) keeps one per value, for the step's J and the action's alike; a
+        # linear model with fixed precisions misses once and then hits every step.
+        self.phi_cache = PhiCache(size=8)
+        self._lin: OrderedDict[bytes, _Linearisation] = OrderedDict()
+        self._lin_now: _Linearisation | None = None
         self.eps_y = np.zeros(n * ny)
         self.F = 0.0
 
@@ -363,12 +472,19 @@ class GeneralizedFilter:
     def cov(self) -> Array:
         """Conditional covariance Sigma = (-d2F/du2)^-1 of [x~, v~] at the last step."""
         if self._cov is None:
+            lin = self._lin_now
+            if lin is not None and lin.cov is not None:
+                self._cov = lin.cov  # the same H as a step before: the same Sigma
+                return self._cov
             # Computed on demand: the step itself never needs it. LAPACK's gesv against the
             # identity is what numpy.linalg.inv does, without its Python-level checks (a
             # third of its time at this size); the same result to the last bit here.
             *_, cov, info = _dgesv(-self._H, self._eye_u, overwrite_a=1, overwrite_b=0)
             if info != 0:
                 raise np.linalg.LinAlgError("Singular matrix")
+            if lin is not None:
+                cov.flags.writeable = False  # shared with later steps of the same H
+                lin.cov = cov
             self._cov = cov
         return self._cov
 
@@ -468,9 +584,9 @@ class GeneralizedFilter:
         self._jac_key, self._jac_blocks = key, (Ey, Ex)
         return Ey, Ex
 
-    def _closed_shift(self, Du_u: Array, f_top: Array, fx: Array, fv: Array) -> tuple[Array, Array]:
-        """D~ and D~ u: the states' top-order row of D replaced by f~_(n-1) = f_x x^(n-1) +
-        f_v v^(n-1) (f(x, v) at n = 1), its Jacobian [f_x, f_v] in the columns of x^(n-1)
+    def _closed_shift(self, fx: Array, fv: Array) -> Array:
+        """D~: the states' top-order row of D replaced by the Jacobian [f_x, f_v] of
+        f~_(n-1) = f_x x^(n-1) + f_v v^(n-1) (f(x, v) at n = 1), in the columns of x^(n-1)
         and v^(n-1) (the causes' column only where they have that order, n - 1 < d)."""
         n, nx, nv = self.n, self.nx, self.nv
         top = slice((n - 1) * nx, n * nx)
@@ -479,9 +595,38 @@ class GeneralizedFilter:
         if n - 1 < self._nd:
             col = n * nx + (n - 1) * nv
             Du[top, col : col + nv] = fv
-        Du_u = Du_u.copy()
-        Du_u[top] = f_top
-        return Du, Du_u
+        return Du
+
+    def _linearise(self, Ey: Array, Ex: Array, fx: Array, fv: Array) -> _Linearisation:
+        """EyPy = Ey' Pi_y, ExPx = Ex' Pi_x, H = -(EyPy Ey + ExPx Ex + Pi_v) (Pi_v on the
+        causes' block) and J = D + H (D~ with closed_motion).
+
+        With ``cache``, kept for a few (f_x, f_v, g_x, g_v, Pi_y, Pi_x, Pi_v), compared by
+        their bytes (fixed shapes: the concatenation is unambiguous): a linear model whose
+        precisions stay the same, or switch between a few values, recomputes none of it.
+        """
+        key = b""
+        if self.cache:
+            # _error_jacobians has just set _jac_key to the bytes of f_x, f_v, g_x, g_v.
+            key = b"".join(
+                (self._jac_key, self.Pi_y.tobytes(), self.Pi_x.tobytes(), self.Pi_v.tobytes())
+            )
+            lin = self._lin.get(key)
+            if lin is not None:
+                self._lin.move_to_end(key)
+                return lin
+        i = self.n * self.nx
+        EyPy = Ey.T @ self.Pi_y
+        ExPx = Ex.T @ self.Pi_x
+        H = -(EyPy @ Ey + ExPx @ Ex)
+        H[i:, i:] -= self.Pi_v
+        Du = self._closed_shift(fx, fv) if self.closed_motion else self.Du
+        lin = _Linearisation(EyPy, ExPx, H, Du + H)
+        if self.cache:
+            self._lin[key] = lin
+            if len(self._lin) > 4:
+                self._lin.popitem(last=False)
+        return lin
 
     def step(self, y: Array, eta: Array | None = None, y_tilde: Array | None = None) -> Array:
         """Integrate one sample y (ny,) over dt; return the posterior mean of x (nx,).
@@ -509,17 +654,15 @@ class GeneralizedFilter:
         # Start at t - dt: the sensations' polynomial there; the posterior from last step.
         y0 = self._back @ self.y
         eps_y, eps_x, eps_v, Ey, Ex, f_top, fx, fv = self._errors(y0)
-        EyPy = Ey.T @ self.Pi_y
-        ExPx = Ex.T @ self.Pi_x
+        lin = self._linearise(Ey, Ex, fx, fv)
+        EyPy, ExPx = lin.EyPy, lin.ExPx
         Pv_ev = self.Pi_v @ eps_v
         dF = -(EyPy @ eps_y + ExPx @ eps_x)
         dF[n * nx :] -= Pv_ev
-        H = -(EyPy @ Ey + ExPx @ Ex)
-        H[n * nx :, n * nx :] -= self.Pi_v
         u = self.mu
-        Du, Du_u = self.Du, self.Du @ u
+        Du_u = self.Du @ u
         if self.closed_motion:
-            Du, Du_u = self._closed_shift(Du_u, f_top, fx, fv)
+            Du_u[(n - 1) * nx : n * nx] = f_top  # (D~ u)_(n-1) = f~_(n-1)
         # Forcing of u: its flow at the start, then the sensations' motion
         # y~(t) - y~(0) = sum_k t^k / k! D^k y~(0), entering through -Ey' Pi_y.
         forcing = self._forcing
@@ -530,10 +673,15 @@ class GeneralizedFilter:
             for k in range(1, n):
                 shifted[: n - k, :, k - 1] = y0[k:]
             forcing[:, 1:] = -EyPy @ shifted.reshape(-1, n - 1)
-        u = u + forced_increment(Du + H, forcing, self.dt)
+        if self.cache:
+            # J constant (a linear model, fixed precisions): one expm for all the steps.
+            u = u + self.phi_cache.increment(lin.J, forcing, self.dt)
+        else:
+            u = u + forced_increment(lin.J, forcing, self.dt)
         self.x = u[: n * nx].reshape(n, nx)
         self.v = u[n * nx :].reshape(self.d, self.nv)
-        self._H = H
+        self._H = lin.H
+        self._lin_now = lin if self.cache else None
         self._cov = None
         self.eps_y = eps_y
         self.F = -0.5 * float(eps_y @ self.Pi_y @ eps_y + eps_x @ self.Pi_x @ eps_x + eps_v @ Pv_ev)
@@ -559,5 +707,9 @@ class GeneralizedFilter:
         GP = G.T @ self.Pi_y
         flow = -GP @ eps_y - self.Pi_a @ self.a
         J = -(GP @ G) - self.Pi_a
-        self.a = self.a + local_linear_step(flow, J, self.action_dt)
+        if self.cache and J.size > 1:
+            # da = action_dt phi_1(action_dt J) flow, the phi-matrix cached like the step's.
+            self.a = self.a + self.phi_cache.increment(J, flow[:, None], self.action_dt)
+        else:
+            self.a = self.a + local_linear_step(flow, J, self.action_dt)
         return self.a.copy()
