@@ -1,689 +1,46 @@
-"""The lockstep runner: every core in one process under a deterministic scheduler.
+"""`aifpong sim`: play an agent against the world in lockstep and report the match.
 
-The same cores that run as Zenoh nodes run here in sim time, which makes evaluation fast
-and reproducible (DESIGN.md section 5). The scheduler mirrors the bus:
-
-- each core ticks at its own rate, at sim times k / rate_hz (k = 0, 1, ...); at each
-  scheduler time the cores that are due tick in the order they were given, so whatever an
-  earlier core publishes reaches a later one in the same instant, and an earlier one at its
-  next tick (physics first makes it the time source: every other core sees the state of
-  "now");
-- a core with a ``wake`` subscription also ticks at the first scheduler time after a message
-  arrives on it (the node's reactive tick), without moving its periodic schedule;
-- outputs are stamped (sender, sequence) and validated as the wire codec validates them;
-  each subscriber is handed, just before its tick, what it would decode from the payload
-  (``shared.messages.received`` builds it without the bytes; ``Lockstep(wire=True)``
-  encodes and decodes every payload instead, and gives the same run). ``latest`` inboxes
-  keep only the newest message (older ones count as drops), queues keep every message in
-  order up to their bound.
-
-``aifpong sim`` plays an agent against the world for a number of serves and reports hits,
-misses and the score; the same seed gives the same result. The agent is a baseline
-(random, tracker, intercept) or ``aif``: the active inference levels named by ``--levels``
-(sensory, proprio, intero; by default the whole hierarchy from vision), which also reports
-``ball_rmse_m`` (level 3's believed ball position against the truth) and, with the sensory
-level, ``gaze_on_ball_rate``. Every run reports the player's hits per rally (a learning
-curve: ``--plot-learning``); ``--compare`` plays every variant on the same serves.
+``aifpong sim`` plays an agent against the world for a number of serves
+(:func:`aifpong.match.simulate`) and reports hits, misses and the score; the same seed
+gives the same result. The agent is a baseline (random, tracker, intercept) or ``aif``: the
+active inference levels named by ``--levels`` (sensory, proprio, intero; by default the
+whole hierarchy from vision), which also reports ``ball_rmse_m`` (level 3's believed ball
+position against the truth) and, with the sensory level, ``gaze_on_ball_rate``. Every run
+reports the player's hits per rally (a learning curve: ``--plot-learning``); ``--compare``
+plays every variant on the same serves, as a sweep of one grid point
+(:mod:`aifpong.sweep`).
 """
 
 from __future__ import annotations
 
 import argparse
-import collections
 import dataclasses
 import json
-import math
 import os
 import sys
-import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 
-from aifpong.options import positive_integer, progress_option
-from shared import world
-from shared.bus import true_state_read
-from shared.config import Config, ConfigError, load_config
-from shared.messages import (
-    InteroBelief,
-    Message,
-    MessageError,
-    PhysicsEvent,
-    PhysicsState,
-    ProprioBelief,
-    SensoryBelief,
-    decode,
-    encode,
-    received,
-    validate,
+from aifpong.match import (
+    AIF_AGENT,
+    LEARNING_WINDOW,
+    LEVELS,
+    VARIANTS,
+    VISIONS,
+    naive_agent,
+    parse_levels,
+    simulate,
+    with_seed,
 )
-from shared.service import Core, Stamper, Subscription
+from aifpong.options import positive_integer, progress_option
+from shared.config import Config, ConfigError, load_config
 
-# Relative tolerance for "this core is due now": due times are k / rate, computed exactly
-# once each, but two cores' grids may meet at times that differ in the last bits.
-DUE_TOLERANCE = 1e-9
-# Slack added to the longest possible rally when bounding a run's sim time.
-RALLY_SLACK_S = 5.0
-SEED_MAX = 2**31 - 1
 # camera/frame's rate in a run recorded with --record (unless the user set one): enough
 # frames for a video of the match.
 RECORD_FRAME_RATE_HZ = 25.0
-# Queued in place of a message the decoder would refuse: its subscriber counts it bad.
-REFUSED = object()
-
-
-# --- the scheduler --------------------------------------------------------------------------
-
-
-class Inbox:
-    """Payloads waiting for one core on one topic, kept as the subscription says."""
-
-    def __init__(self, topic: str, sub: Subscription) -> None:
-        self.topic, self.sub = topic, sub
-        # Received messages (payloads with Lockstep's wire; REFUSED for a refused one).
-        self.items: collections.deque[Any] = collections.deque(
-            maxlen=1 if sub.latest else sub.queue_size
-        )
-        self.drops = 0
-
-    def put(self, item: Any) -> None:
-        if len(self.items) == self.items.maxlen:
-            self.drops += 1  # latest: superseded; queue: overflow, the oldest is lost
-        self.items.append(item)
-
-
-class TruthLeak(ValueError):
-    """An agent core that would read the world's true state without taking the oracle's
-    evidence by design."""
-
-
-def refuse_truth(core: Core) -> None:
-    """Raise :class:`TruthLeak` when ``core`` is one of the agent's levels, does not take
-    oracle evidence (its ``evidence`` attribute, "fovea" when it has none) and subscribes
-    to a true-state topic: as on the secure bus, where the router denies it them, the agent
-    senses the world only through its senses."""
-    truth = true_state_read(core.name, core.subscriptions)
-    if truth and getattr(core, "evidence", "fovea") != "oracle":
-        raise TruthLeak(
-            f"core {core.name!r} subscribes to the world's true state ({', '.join(truth)}); "
-            "an agent level that sees through its fovea senses only physics/sense, "
-            "physics/score and its levels' messages"
-        )
-
-
-@dataclasses.dataclass
-class TopicCounts:
-    """What the scheduler moved on one topic."""
-
-    published: int = 0
-    delivered: int = 0
-    bad: int = 0
-
-
-class Lockstep:
-    """Deterministic scheduler of cores in sim time (see the module docstring)."""
-
-    def __init__(
-        self,
-        cores: Sequence[Core],
-        taps: Sequence[Callable[[str, Message], None]] = (),
-        wire: bool = False,
-    ) -> None:
-        self.cores = list(cores)
-        self.wire = wire
-        if len({c.name for c in self.cores}) != len(self.cores):
-            raise ValueError("core names must be unique")
-        for core in self.cores:
-            refuse_truth(core)
-        self.taps = list(taps)
-        self.t = 0.0
-        self.ticks = [0] * len(self.cores)  # periodic ticks done: next due = ticks / rate
-        self.stampers = [Stamper(c.name) for c in self.cores]
-        self.inboxes: list[list[Inbox]] = []
-        self.routes: dict[str, list[Inbox]] = collections.defaultdict(list)
-        self.counts: dict[str, TopicCounts] = collections.defaultdict(TopicCounts)
-        for core in self.cores:
-            mine = [Inbox(topic, sub) for topic, sub in core.subscriptions.items()]
-            self.inboxes.append(mine)
-            for inbox in mine:
-                self.routes[inbox.topic].append(inbox)
-
-    def due(self, index: int) -> float:
-        """Sim time of core ``index``'s next periodic tick: k / rate_hz."""
-        return self.ticks[index] / self.cores[index].rate_hz
-
-    def next_time(self) -> float:
-        return min(self.due(i) for i in range(len(self.cores)))
-
-    def step(self) -> float:
-        """Run one scheduler instant: every due (or woken) core delivers, ticks, publishes."""
-        t = self.next_time()
-        limit = t + DUE_TOLERANCE * max(1.0, abs(t))
-        for i, core in enumerate(self.cores):
-            due = self.due(i) <= limit
-            if not (due or self._woken(i)):
-                continue
-            self._deliver(i)
-            outputs = core.tick(t)
-            if due:
-                self.ticks[i] += 1
-            for topic, msg in outputs:
-                self.publish(i, topic, msg)
-        self.t = t
-        return t
-
-    def run(self, until: Callable[[], bool], t_max: float) -> float:
-        """Step until ``until()`` holds (checked after every instant) or t passes t_max."""
-        while not until() and self.t < t_max:
-            self.step()
-        return self.t
-
-    def publish(self, index: int, topic: str, msg: Message) -> None:
-        """Stamp and check an output; queue what each subscriber receives of it.
-
-        By default the received message is built in process (:func:`received`, equal to
-        decoding the payload); with ``wire`` every output is encoded and each subscriber
-        decodes its own copy, the bytes a bus would carry.
-        """
-        msg = self.stampers[index].stamp(topic, msg)
-        try:
-            payload = encode(msg) if self.wire else None
-            if not self.wire:
-                validate(msg)  # what encode checks: the bytes are never needed in process
-        except MessageError:  # as on the bus: an invalid output is dropped and counted
-            self.counts[topic].bad += 1
-            return
-        self.counts[topic].published += 1
-        for tap in self.taps:
-            tap(topic, msg)
-        item = payload if self.wire else self._received(msg)
-        inboxes = self.routes.get(topic)
-        if not inboxes:  # nobody listens: decoded once anyway, so every message round-trips
-            if self._decoded(item, None) is REFUSED:
-                self.counts[topic].bad += 1
-            return
-        for k, inbox in enumerate(inboxes):
-            # Each subscriber its own message, as each decodes its own copy (arrays are
-            # read-only, so a shallow copy is enough).
-            inbox.put(item if k == 0 or not isinstance(item, Message) else _shallow(item))
-
-    @staticmethod
-    def _received(msg: Message) -> Message | object:
-        try:
-            return received(msg)
-        except MessageError:  # the decoder would refuse it: each subscriber counts it bad
-            return REFUSED
-
-    @staticmethod
-    def _decoded(item: Any, schema: type[Message] | None) -> Message | object:
-        """What a subscriber expecting ``schema`` gets of a queued item, or REFUSED."""
-        if item is REFUSED:
-            return REFUSED
-        if isinstance(item, bytes):
-            try:
-                return decode(item, schema)
-            except MessageError:
-                return REFUSED
-        if schema is not None and type(item) is not schema:  # decode's schema check
-            return REFUSED
-        return item
-
-    def _woken(self, index: int) -> bool:
-        return any(inbox.sub.wake and inbox.items for inbox in self.inboxes[index])
-
-    def _deliver(self, index: int) -> None:
-        """Hand over what waits for core ``index``, subscription by subscription."""
-        core = self.cores[index]
-        for inbox in self.inboxes[index]:
-            counts = self.counts[inbox.topic]
-            while inbox.items:
-                msg = self._decoded(inbox.items.popleft(), inbox.sub.schema)
-                if msg is REFUSED:
-                    counts.bad += 1
-                    continue
-                counts.delivered += 1
-                core.handle(inbox.topic, msg)
-
-    def drops(self) -> dict[str, int]:
-        """Payloads superseded or overflowed, per (core, topic)."""
-        return {
-            f"{core.name}:{inbox.topic}": inbox.drops
-            for core, mine in zip(self.cores, self.inboxes, strict=True)
-            for inbox in mine
-        }
-
-
-def _shallow(msg: Message) -> Message:
-    """A new message object holding the same field values."""
-    copy = object.__new__(type(msg))
-    copy.__dict__.update(msg.__dict__)
-    return copy
-
-
-# --- a match between the world and a baseline --------------------------------------------
-
-
-AIF_AGENT = "aif"
-# The agent levels that exist, bottom-up; `--levels` picks among them.
-LEVELS = ("sensory", "proprio", "intero")
-VISIONS = ("oracle", "fovea")
-
-
-def with_seed(cfg: Config, seed: int) -> Config:
-    """cfg with physics.seed = seed, baseline.seed = seed + 1 and proprio.oracle_seed =
-    seed + 2 (mod 2^31)."""
-    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed <= SEED_MAX:
-        raise ConfigError(f"seed {seed!r} must be an integer in [0, {SEED_MAX}]")
-    return dataclasses.replace(
-        cfg,
-        physics=dataclasses.replace(cfg.physics, seed=seed),
-        baseline=dataclasses.replace(cfg.baseline, seed=(seed + 1) % (SEED_MAX + 1)),
-        proprio=dataclasses.replace(cfg.proprio, oracle_seed=(seed + 2) % (SEED_MAX + 1)),
-    )
-
-
-def parse_levels(text: str | None, evidence: str = "oracle") -> tuple[str, ...]:
-    """``sensory,proprio`` -> the named levels in bottom-up order. None: the whole
-    hierarchy the evidence allows (fovea: every level; oracle: proprio and intero, the
-    sensory level having nothing to do)."""
-    if text is None:
-        return LEVELS if evidence == "fovea" else ("proprio", "intero")
-    names = [n.strip() for n in text.split(",") if n.strip()]
-    unknown = [n for n in names if n not in LEVELS]
-    if unknown or not names:
-        raise ConfigError(
-            f"--levels {text!r}: unknown or empty ({', '.join(unknown) or 'none given'}); "
-            f"levels that exist: {', '.join(LEVELS)}"
-        )
-    if "proprio" not in names:
-        raise ConfigError("--levels must include proprio: it is the level that moves the paddle")
-    if evidence == "fovea" and "sensory" not in names:
-        raise ConfigError("--vision fovea needs the sensory level (--levels sensory,proprio)")
-    return tuple(n for n in LEVELS if n in names)
-
-
-GAZE_GRID_LEVEL = 3  # level 2's grid (16 x 32 cells of 8 x 8 px)
-
-
-class GazeTap:
-    """A tap: the fraction of fixations whose acuity block held the true ball.
-
-    On each ``sensory/belief`` (published as a fixation ends), the true ball's centre at
-    that instant is tested against the block of the fixation's (L, h), a closed box: a
-    centre on a block's edge lies in the blocks on both sides (the ball resting at the
-    table's centre sits on the corner of four, and straddles them all).
-    """
-
-    def __init__(self) -> None:
-        from shared import geometry as geo
-
-        self.ball: np.ndarray | None = None
-        self.fixations = self.on_ball = 0
-        self._edges = geo.grid_edges_world(GAZE_GRID_LEVEL)
-        self._cols = geo.level_shape(GAZE_GRID_LEVEL)[1]
-
-    def __call__(self, topic: str, msg: Message) -> None:
-        if isinstance(msg, PhysicsState):
-            self.ball = msg.ball[:2].copy()
-        elif isinstance(msg, SensoryBelief) and self.ball is not None:
-            self.fixations += 1
-            self.on_ball += self.holds(msg.fixation, msg.acuity, self.ball)
-
-    def holds(self, L: int, h: int, ball: np.ndarray) -> bool:
-        """Whether the ball's centre lies in block_h(L), edges included."""
-        from services.sensory.mdp import BLOCK_CELLS
-
-        size = BLOCK_CELLS[h - 1]
-        row, col = divmod(int(L), self._cols)
-        r0, c0 = (row // size) * size, (col // size) * size
-        x_edges, y_edges = self._edges
-        xs, ys = x_edges[[c0, c0 + size]], y_edges[[r0, r0 + size]]
-        eps = 1e-9
-        return bool(
-            xs.min() - eps <= ball[0] <= xs.max() + eps
-            and ys.min() - eps <= ball[1] <= ys.max() + eps
-        )
-
-    def rate(self) -> float | None:
-        return self.on_ball / self.fixations if self.fixations else None
-
-
-class BallError:
-    """A tap: level 3's believed ball position against the world's, at the same sim time.
-
-    RMSE = sqrt(mean over beliefs of |(bx, by)_believed - (bx, by)_true|^2), over every
-    belief and over those while the ball is in play.
-    """
-
-    def __init__(self) -> None:
-        self.truth: tuple[float, np.ndarray, bool] | None = None
-        self.sq = [0.0, 0.0]  # all, in play
-        self.n = [0, 0]
-
-    def __call__(self, topic: str, msg: Message) -> None:
-        if isinstance(msg, PhysicsState):
-            self.truth = (msg.t, msg.ball[:2].copy(), msg.in_play)
-        elif isinstance(msg, ProprioBelief) and self.truth is not None:
-            t, ball, in_play = self.truth
-            if abs(msg.t - t) > DUE_TOLERANCE * max(1.0, abs(t)):
-                return
-            err = float(np.sum((msg.mean[:2] - ball) ** 2))
-            for i in (0, 1) if in_play else (0,):
-                self.sq[i] += err
-                self.n[i] += 1
-
-    def rmse(self, in_play: bool = False) -> float | None:
-        i = int(in_play)
-        return math.sqrt(self.sq[i] / self.n[i]) if self.n[i] else None
-
-
-LEARNING_WINDOW = 50  # rallies in the first and last windows of a learning curve
-# How long (s) before each crossing of the paddle line the target in force is judged: about
-# the time the paddle needs to cover half its length at the default speed limit, so a
-# target right only later is one the paddle could not have followed.
-TARGET_LEAD_S = 0.3
-
-
-def line_crossings(
-    t: np.ndarray, x: np.ndarray, y: np.ndarray, line: float
-) -> tuple[np.ndarray, np.ndarray]:
-    """Where the ball, moving toward the player, reached the paddle line x = line: the
-    consecutive samples with x_i > line >= x_(i+1), the crossing's time and y interpolated
-    linearly between the two, w = (x_i - line) / (x_i - x_(i+1)), t_c = t_i + w (t_(i+1) -
-    t_i), y_c likewise."""
-    i = np.flatnonzero((x[:-1] > line) & (x[1:] <= line))
-    w = (x[i] - line) / (x[i] - x[i + 1])
-    return t[i] + w * (t[i + 1] - t[i]), y[i] + w * (y[i + 1] - y[i])
-
-
-def errors_before(
-    t_c: np.ndarray,
-    y_c: np.ndarray,
-    target_t: np.ndarray,
-    target_y: np.ndarray,
-    lead: float = TARGET_LEAD_S,
-) -> np.ndarray:
-    """|y*(t_c - lead) - y_c| per crossing, y* the newest target at or before t_c - lead
-    (target_t sorted); NaN where none was yet in force."""
-    out = np.full(len(t_c), np.nan)
-    if not len(target_t):
-        return out
-    i = np.searchsorted(target_t, np.asarray(t_c) - lead + DUE_TOLERANCE, side="right") - 1
-    ok = i >= 0
-    out[ok] = np.abs(np.asarray(target_y)[i[ok]] - np.asarray(y_c)[ok])
-    return out
-
-
-class TargetTap:
-    """A tap: the paddle targets against where the ball crossed the paddle line
-    (:func:`line_crossings` of physics/state): level 3's target in force (proprio/belief's
-    y_star) and level 4's own (intero/belief's y_star), each judged TARGET_LEAD_S before
-    every crossing (:func:`errors_before`), against the crossing y_c and against the
-    reachable crossing clip(y_c, -travel, travel): a target is a place for the paddle's
-    centre, which stops at +-travel, so a ball crossing beyond it (met by the paddle's end)
-    leaves |y_c| - travel of error that no target can remove."""
-
-    def __init__(self, line: float, travel: float) -> None:
-        self.line, self.travel = line, travel
-        self.ball: list[tuple[float, float, float]] = []  # (t, x, y)
-        self.targets: dict[str, list[tuple[float, float]]] = {"proprio": [], "intero": []}
-
-    def __call__(self, topic: str, msg: Message) -> None:
-        if isinstance(msg, PhysicsState):
-            self.ball.append((msg.t, float(msg.ball[0]), float(msg.ball[1])))
-        elif isinstance(msg, ProprioBelief):
-            self.targets["proprio"].append((msg.t, msg.y_star))
-        elif isinstance(msg, InteroBelief):
-            self.targets["intero"].append((msg.t, msg.y_star))
-
-    def summary(self) -> dict[str, float | int | None]:
-        """target_error_m_p50 / _p90 (level 3's), l4_target_error_m_p50 / _p90 (level 4's),
-        and the same against the reachable crossing (target_reach_error_m_*,
-        l4_target_reach_error_m_*), over the crossings where each had a target in force;
-        crossings counted, and those beyond the paddle centre's travel."""
-        b = np.asarray(self.ball, dtype=float).reshape(-1, 3)
-        t_c, y_c = line_crossings(b[:, 0], b[:, 1], b[:, 2], self.line)
-        reach = np.clip(y_c, -self.travel, self.travel)
-        out: dict[str, float | int | None] = {
-            "crossings": len(t_c),
-            "crossings_beyond_travel": int(np.count_nonzero(reach != y_c)),
-        }
-        for level, key in (("", "proprio"), ("l4_", "intero")):
-            y = np.asarray(self.targets[key], dtype=float).reshape(-1, 2)
-            for name, truth in (("target_error_m", y_c), ("target_reach_error_m", reach)):
-                err = errors_before(t_c, truth, y[:, 0], y[:, 1])
-                err = err[np.isfinite(err)]
-                for q in (50, 90):
-                    value = float(np.percentile(err, q)) if len(err) else None
-                    out[f"{level}{name}_p{q}"] = value
-        return out
-
-
-class RallyTap:
-    """A tap: the player's hits in each finished rally (``physics/event``: the player's hits
-    between a serve and the point or timeout that ends its rally)."""
-
-    def __init__(self) -> None:
-        self.hits: list[int] = []
-        self._current = 0
-
-    def __call__(self, topic: str, msg: Message) -> None:
-        if not isinstance(msg, PhysicsEvent):
-            return
-        if msg.kind == "hit" and msg.side == "player":
-            self._current += 1
-        elif msg.kind in ("point", "timeout"):
-            self.hits.append(self._current)
-            self._current = 0
-
-    def window_means(self, k: int = LEARNING_WINDOW) -> tuple[float | None, float | None]:
-        """Mean hits per rally over the first k and the last k rallies (fewer if fewer)."""
-        if not self.hits:
-            return None, None
-        return float(np.mean(self.hits[:k])), float(np.mean(self.hits[-k:]))
-
-
-def player_line(cfg: Config) -> float:
-    """The player's paddle line: the ball centre's x at contact with its face."""
-    from services.baseline.core import player_line_x
-
-    return player_line_x(cfg.physics.player_x)
-
-
-def agent_cores(
-    cfg: Config, agent: str, levels: Sequence[str], vision_model: Any = None
-) -> list[Core]:
-    """The cores that play for the player: one baseline, or the active inference levels
-    bottom-up (the sensory level brings the camera, its eye, and the weak models:
-    ``vision_model``, else the default model, trained first if need be)."""
-    if agent != AIF_AGENT:
-        from services.baseline.core import BaselineCore
-
-        return [BaselineCore(cfg, agent)]
-    from services.proprio.core import ProprioCore
-
-    cores: list[Core] = []
-    if "sensory" in levels:
-        from aifpong.vision import ensure_default_model
-        from services.camera.core import CameraCore
-        from services.sensory.core import SensoryCore
-
-        model = vision_model if vision_model is not None else ensure_default_model(cfg)
-        cores += [CameraCore(cfg), SensoryCore(cfg, model)]
-    if "proprio" in levels:
-        cores.append(ProprioCore(cfg))
-    if "intero" in levels:
-        from services.intero.core import InteroCore
-
-        cores.append(InteroCore(cfg))
-    return cores
-
-
-def simulate(
-    cfg: Config,
-    agent: str,
-    serves: int,
-    seed: int,
-    progress: bool = False,
-    levels: Sequence[str] | None = None,
-    vision_model: Any = None,
-    record: str | os.PathLike | None = None,
-    wire: bool = False,
-) -> dict[str, Any]:
-    """Play ``serves`` complete rallies of an agent against the world (``aif``: the
-    ``levels`` given, checked against proprio.evidence by :func:`parse_levels`; None: the
-    whole hierarchy that evidence allows).
-
-    Returns hits (player returns), misses (balls past the player's goal line), hit_rate =
-    hits / (hits + misses) (None without either), the score, mean player hits per rally,
-    timeouts, sim and wall seconds; for ``aif`` also the levels, the evidence,
-    ball_rmse_m and, with the sensory level, gaze_on_ball_rate. Same seed, same result
-    (wall_seconds apart). ``record``: write every published message to this MCAP file
-    (:class:`RecordTap`), summarised under ``record`` in the result. ``wire``: carry
-    every message as encoded bytes (:class:`Lockstep`; the same result, slower).
-    """
-    from services.physics.core import PhysicsCore
-
-    if serves < 1:
-        raise ValueError("serves must be at least 1")
-    cfg = with_seed(cfg, seed)
-    levels = parse_levels(None if levels is None else ",".join(levels), cfg.proprio.evidence)
-    physics = PhysicsCore(cfg)
-    players = agent_cores(cfg, agent, levels, vision_model)
-    ball_error, gaze, rallies = BallError(), GazeTap(), RallyTap()
-    targets = TargetTap(player_line(cfg), world.PADDLE_HALF_Y)
-    taps: list[Callable[[str, Message], None]] = [rallies]
-    taps += [ball_error, gaze, targets] if agent == AIF_AGENT else []
-    recording = None
-    if record is not None:
-        run = {"agent": agent, "seed": str(seed), "serves": str(serves)}
-        if agent == AIF_AGENT:
-            run.update(levels=",".join(levels), evidence=cfg.proprio.evidence)
-        recording = RecordTap(record, cfg, run)
-        taps.append(recording)
-    sched = Lockstep([physics, *players], taps=taps, wire=wire)
-    p = cfg.physics
-    t_max = serves * (p.rally_timeout_s + p.serve_delay_s + RALLY_SLACK_S)
-    start = time.perf_counter()
-    try:
-        with _Progress(progress, serves) as advance:
-            while physics.rallies_done < serves and sched.t < t_max:
-                if recording is not None:
-                    recording.now(sched.next_time())  # the instant the step runs at
-                sched.step()
-                advance(physics.rallies_done)
-    finally:
-        if recording is not None:
-            recording.close()
-    wall = time.perf_counter() - start
-    for core in players:
-        close = getattr(core, "close", None)  # a level that keeps what it learned
-        if close is not None:
-            close()
-    result = _summary(physics, agent, seed, serves, wall, sched)
-    first, last = rallies.window_means()
-    result.update(
-        hits_per_rally_first50=first,
-        hits_per_rally_last50=last,
-        hits_per_rally=rallies.hits,
-    )
-    if agent == AIF_AGENT:
-        result.update(
-            levels=list(levels),
-            evidence=cfg.proprio.evidence,
-            naive="intero" in levels and cfg.intero.naive,
-            ball_rmse_m=ball_error.rmse(),
-            ball_rmse_in_play_m=ball_error.rmse(in_play=True),
-            gaze_on_ball_rate=gaze.rate(),
-            fixations=gaze.fixations,
-            agent_stats={core.name: core.extra_stats() for core in players},
-            **targets.summary(),
-        )
-    if recording is not None:
-        result["record"] = recording.recorder.summary()
-    return result
-
-
-class RecordTap:
-    """A tap that writes every published message to an MCAP recording (aifpong.recording),
-    encoded as the bus would carry it, with the scheduler's sim time (ns) as log time; the
-    recording's metadata holds the run and its whole configuration."""
-
-    def __init__(self, path: str | os.PathLike, cfg: Config, run: dict[str, str]) -> None:
-        from aifpong.recording.files import Recorder
-
-        meta = {"source": "sim", "clock": "sim", **run, "config": json.dumps(cfg.to_dict())}
-        self.recorder = Recorder(path, cfg.bus.prefix, meta)
-        self._now_ns = 0
-
-    def now(self, t: float) -> None:
-        """Set the sim time (s) the next messages are published at."""
-        self._now_ns = round(t * 1e9)
-
-    def __call__(self, topic: str, msg: Message) -> None:
-        self.recorder.write(topic, encode(msg), self._now_ns)
-
-    def close(self) -> None:
-        self.recorder.close()
-
-
-def _summary(
-    physics: Any, agent: str, seed: int, serves: int, wall: float, sched: Lockstep
-) -> dict[str, Any]:
-    stats = physics.extra_stats()
-    done = physics.rallies_done
-    return {
-        "agent": agent,
-        "seed": seed,
-        "serves": done,
-        "serves_asked": serves,
-        "hits": stats["hits"],
-        "touches": stats["touches"],
-        "misses": stats["misses"],
-        "hit_rate": stats["hit_rate"],
-        "score": {"player": stats["score"][0], "opponent": stats["score"][1]},
-        "mean_hits_per_rally": stats["hits"] / done if done else None,
-        "timeouts": stats["timeouts"],
-        "opponent_hits": stats["opponent_hits"],
-        "opponent_misses": stats["opponent_misses"],
-        "sim_seconds": physics.time,
-        "steps": physics.step_count,
-        "messages": sum(c.published for c in sched.counts.values()),
-        "wall_seconds": wall,
-    }
-
-
-class _Progress:
-    """A rich progress bar of completed serves on stderr (or nothing)."""
-
-    def __init__(self, enabled: bool, total: int) -> None:
-        self.enabled, self.total = enabled, total
-        self._bar: Any = None
-        self._task: Any = None
-        self._shown = -1
-
-    def __enter__(self) -> Callable[[int], None]:
-        if self.enabled:
-            from rich.console import Console
-            from rich.progress import Progress
-
-            self._bar = Progress(console=Console(stderr=True), transient=True)
-            self._bar.start()
-            self._task = self._bar.add_task("serves", total=self.total)
-        return self.advance
-
-    def advance(self, done: int) -> None:
-        if self._bar is not None and done != self._shown:
-            self._shown = done
-            self._bar.update(self._task, completed=done)
-
-    def __exit__(self, *exc: object) -> None:
-        if self._bar is not None:
-            self._bar.stop()
-
-
-# --- command line ----------------------------------------------------------------------------
+COMPARE = "aifpong sim --compare"  # how --compare's lines on stderr begin
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -754,7 +111,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--jobs",
         type=positive_integer,
         default=os.cpu_count() or 1,
-        help="--compare: variants played at once, in worker processes (default: the cores)",
+        help="--compare: variants played at once, on a local Ray of N CPUs (in local worker "
+        "processes without Ray; default: the cores)",
     )
     parser.add_argument("--serves", type=positive_integer, default=200, help="rallies to play")
     parser.add_argument("--seed", type=int, default=0, help="physics seed (baseline: seed + 1)")
@@ -774,78 +132,43 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     progress_option(parser)
 
 
-# --compare: name -> (agent, level 3's evidence, levels, naive level 4), on the same serves.
-VARIANTS: dict[str, tuple[str, str, tuple[str, ...], bool]] = {
-    "random": ("random", "oracle", (), False),
-    "tracker": ("tracker", "oracle", (), False),
-    "intercept": ("intercept", "oracle", (), False),
-    "aif-oracle-no-intero": (AIF_AGENT, "oracle", ("proprio",), False),
-    "aif-oracle": (AIF_AGENT, "oracle", ("proprio", "intero"), False),
-    "aif-fovea-no-intero": (AIF_AGENT, "fovea", ("sensory", "proprio"), False),
-    "aif-fovea": (AIF_AGENT, "fovea", LEVELS, False),
-    "aif-fovea-naive": (AIF_AGENT, "fovea", LEVELS, True),
-}
+def compare(
+    cfg: Config, serves: int, seed: int, jobs: int, progress: bool
+) -> tuple[dict[str, Any], dict[str, str]]:
+    """Every variant on the same serves, as the sweep of one grid point (the variants x
+    [seed], :func:`aifpong.sweep.point_plan`): on a new local Ray of ``jobs`` CPUs, with
+    the sweep's progress and retries, when Ray is installed; else in ``jobs`` local worker
+    processes, said once on stderr. Each run is deterministic, so where and in which order
+    they run changes nothing. ({name: result} in VARIANTS order, {name: why it failed})."""
+    from aifpong import sweep
+
+    plan = sweep.point_plan(cfg, tuple(VARIANTS), (seed,), serves)
+    mode = sweep.progress_mode(progress, sys.stderr.isatty())
+    try:
+        ray = sweep.import_ray()
+    except ImportError:
+        print(
+            f"{COMPARE}: Ray is not installed, so the variants run in {jobs} local worker "
+            f"processes; {sweep.INSTALL_HINT} runs them on Ray",
+            file=sys.stderr,
+        )
+        results, failures = sweep.run_plan_locally(plan, jobs, mode, COMPARE)
+    else:
+        where = sweep.Where(workers=jobs)
+        results, failures = sweep.run_plan_on_ray(ray, plan, where, mode, COMPARE)
+    return _by_variant(plan.runs, results), _by_variant(plan.runs, failures)
 
 
-def run_variant(cfg: Config, name: str, serves: int, seed: int) -> dict[str, Any]:
-    """One --compare variant's simulate() result (a top-level function: worker processes
-    run it). Level 4 starts from the rules' counts (flat when naive), never from a file,
-    and writes none: the variants are what their names say, and would overwrite each
-    other's file."""
-    agent, evidence, levels, naive = VARIANTS[name]
-    cfg = dataclasses.replace(
-        cfg,
-        proprio=dataclasses.replace(cfg.proprio, evidence=evidence),
-        intero=dataclasses.replace(cfg.intero, naive=False, load_counts="", save_counts=""),
-    )
-    if naive:
-        cfg = naive_agent(cfg)
-    return simulate(cfg, agent, serves, seed, levels=levels or ("proprio",))
-
-
-def naive_agent(cfg: Config) -> Config:
-    """cfg for an agent that learns the game from scratch (``--naive``): level 4's counts
-    start flat (intero.naive) and level 3 steers by level 4 alone while it speaks
-    (proprio.fuse_prediction off: level 3's own prediction of the crossing does not
-    steer, so where the paddle stands is what level 4 has learned)."""
-    return dataclasses.replace(
-        cfg,
-        intero=dataclasses.replace(cfg.intero, naive=True),
-        proprio=dataclasses.replace(cfg.proprio, fuse_prediction=False),
-    )
-
-
-def compare(cfg: Config, serves: int, seed: int, jobs: int, progress: bool) -> dict[str, Any]:
-    """Every variant on the same serves, ``jobs`` at a time in worker processes (each is
-    deterministic, so the order they finish in changes nothing); {name: result}."""
-    import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor, as_completed
-
-    from aifpong.vision import ensure_default_model
-
-    ensure_default_model(cfg)  # trained once here, not by several workers at once
-    results: dict[str, Any] = {}
-    # spawn, not fork: training rendered through EGL in this process, and a forked EGL
-    # context is not a child's to use.
-    spawn = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(max_workers=jobs, mp_context=spawn) as pool:
-        futures = {pool.submit(run_variant, cfg, name, serves, seed): name for name in VARIANTS}
-        for future in as_completed(futures):
-            name = futures[future]
-            results[name] = future.result()
-            if progress:
-                rate = results[name]["hit_rate"]
-                shown = "-" if rate is None else f"{rate:.1%}"
-                done = f"{len(results)}/{len(VARIANTS)}"
-                print(f"aifpong sim --compare: {name} done ({done}): {shown}", file=sys.stderr)
-    return {name: results[name] for name in VARIANTS}
+def _by_variant(runs: Sequence[Any], found: dict[int, Any]) -> dict[str, Any]:
+    """{run index: x} -> {variant: x}, in the runs' order, for the runs found."""
+    return {run.agent: found[run.index] for run in runs if run.index in found}
 
 
 def _print_comparison(results: dict[str, Any], serves: int, seed: int) -> None:
     from rich.console import Console
     from rich.table import Table
 
-    table = Table(title=f"aifpong sim --compare: {serves} serves, seed {seed}")
+    table = Table(title=f"{COMPARE}: {serves} serves, seed {seed}")
     for column in ("variant", "hit rate", "hits", "misses", "hits/rally", "ball RMSE", "gaze"):
         table.add_column(column, justify="left" if column == "variant" else "right")
     for name, r in results.items():
@@ -926,7 +249,8 @@ def _with_counts_files(cfg: Config, args: argparse.Namespace, levels: Sequence[s
 
 
 def _run_compare(args: argparse.Namespace) -> int:
-    """`aifpong sim --compare`: every variant on the same serves; one table or JSON."""
+    """`aifpong sim --compare`: every variant on the same serves; one table or JSON; 2 on
+    config errors, 1 when a variant failed (the others are shown)."""
     try:
         cfg = _config_of(args)
         with_seed(cfg, args.seed)
@@ -950,12 +274,14 @@ def _run_compare(args: argparse.Namespace) -> int:
         print(f"aifpong sim: {exc}", file=sys.stderr)
         return 2
     progress = sys.stderr.isatty() if args.progress is None else args.progress
-    results = compare(cfg, args.serves, args.seed, args.jobs, progress)
+    results, failures = compare(cfg, args.serves, args.seed, args.jobs, progress)
     if args.json:
         print(json.dumps(results))
     else:
         _print_comparison(results, args.serves, args.seed)
-    return 0
+    for name, why in failures.items():
+        print(f"{COMPARE}: variant {name} failed: {why}", file=sys.stderr)
+    return 1 if failures else 0
 
 
 def _record_path(text: str | None) -> Any:

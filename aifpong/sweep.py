@@ -1,8 +1,8 @@
 """`aifpong sweep`: a grid of ``--set`` values x agents x seeds, each point an independent
 lockstep run on Ray.
 
-A run is exactly what ``aifpong sim`` plays: :func:`aifpong.sim.simulate` (through
-:func:`aifpong.sim.run_variant` for a ``sim --compare`` variant name) under the
+A run is exactly what ``aifpong sim`` plays: :func:`aifpong.match.simulate` (through
+:func:`aifpong.match.run_variant` for a ``sim --compare`` variant name) under the
 configuration that ``--config`` and ``--set`` make, with the grid point's own
 ``section.key=value`` settings laid over them by the same :func:`shared.config.load_config`.
 Runs are deterministic, so a run gives the same numbers locally, under Ray, and under
@@ -15,6 +15,10 @@ Student-t confidence intervals (:func:`t_interval`, :func:`summarize`). The impe
 connects to Ray (a local instance by default, a cluster with ``--address`` or
 ``RAY_ADDRESS``), submits every run as a task that Ray retries when its worker dies, shows
 progress, and writes the rows, the table and a figure per swept key.
+
+``aifpong sim --compare`` is a sweep of one grid point (:func:`point_plan`: its variants x
+its seed), run by the same engine (:func:`run_plan_on_ray`), or without Ray by
+:func:`run_plan_locally` in local worker processes.
 
 Ray is an optional extra (``pip install -e '.[sweep]'``); it is imported only when a sweep
 runs.
@@ -39,14 +43,14 @@ from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+from aifpong.match import AIF_AGENT, SEED_MAX, VARIANTS, run_variant, simulate
 from aifpong.options import non_negative_integer, positive_integer
-from aifpong.sim import AIF_AGENT, SEED_MAX, VARIANTS, run_variant, simulate
 from shared.config import Config, ConfigError, load_config, parse_override
 
 log = logging.getLogger("aifpong.sweep")
 
 INSTALL_HINT = "pip install -e '.[sweep]'"
-# The keys every run's seed sets (aifpong.sim.with_seed): swept by --seeds, never by --grid.
+# The keys every run's seed sets (aifpong.match.with_seed): swept by --seeds, never by --grid.
 SEED_KEYS = ("physics.seed", "baseline.seed", "proprio.oracle_seed")
 # The result fields summarised per grid cell, with their table headings.
 METRICS = {
@@ -62,6 +66,8 @@ OUT_SUFFIXES = (".jsonl", ".csv")
 # create the file ends its worker process, as a crash would; Ray's retry must finish the run.
 DIE_ONCE_ENV = "AIFPONG_SWEEP_DIE_ONCE"
 LOCAL_OBJECT_STORE_MB = 256  # results are small dicts: a local Ray needs little shared memory
+RETRIES = 3  # times Ray reruns a run whose worker died, unless told otherwise
+COMMAND = "aifpong sweep"  # how the engine's lines on stderr begin, unless told otherwise
 
 
 class GridError(ValueError):
@@ -326,12 +332,18 @@ def plan_sweep(
     return Plan(axes, runs, configs)
 
 
+def point_plan(cfg: Config, agents: Sequence[str], seeds: Sequence[int], serves: int) -> Plan:
+    """The sweep of one grid point, no key swept: ``agents`` x ``seeds`` under ``cfg`` as
+    it is (``sim --compare``: its variants x its seed)."""
+    return Plan((), expand([()], agents, seeds, serves), {(): cfg})
+
+
 # --- one run ----------------------------------------------------------------------------------
 
 
 def play(cfg: Config, agent: str, serves: int, seed: int) -> dict[str, Any]:
     """simulate()'s result for one run, as ``aifpong sim`` plays it: a ``--compare``
-    variant by :func:`aifpong.sim.run_variant`, a plain agent by :func:`simulate`."""
+    variant by :func:`aifpong.match.run_variant`, a plain agent by :func:`simulate`."""
     if agent in VARIANTS:
         return run_variant(cfg, agent, serves, seed)
     return simulate(cfg, agent, serves, seed)
@@ -616,8 +628,8 @@ class Progress:
     """Finished runs on stderr: a rich bar on a terminal, a plain line per run otherwise,
     or nothing."""
 
-    def __init__(self, mode: str | None, total: int) -> None:
-        self.mode, self.total, self.done = mode, total, 0
+    def __init__(self, mode: str | None, total: int, command: str = COMMAND) -> None:
+        self.mode, self.total, self.done, self.command = mode, total, 0, command
         self._bar: Any = None
         self._task: Any = None
 
@@ -638,7 +650,7 @@ class Progress:
         if self._bar is not None:
             self._bar.update(self._task, completed=self.done)
         if self.mode == "lines" or (error and self.mode):
-            print(f"aifpong sweep: {self._line(run, result, error)}", file=sys.stderr)
+            print(f"{self.command}: {self._line(run, result, error)}", file=sys.stderr)
 
     def _line(self, run: Run, result: Mapping[str, Any] | None, error: str | None) -> str:
         head = f"{self.done}/{self.total} {run.describe()}"
@@ -761,6 +773,89 @@ def _why(exc: BaseException) -> str:
     return f"{type(shown).__name__}: {lines[0] if lines else ''}"
 
 
+def execute_in_processes(
+    plan: Plan,
+    jobs: int,
+    on_done: Callable[[Run, dict[str, Any] | None, str | None], None],
+) -> tuple[dict[int, dict[str, Any]], dict[int, str]]:
+    """Every run of the plan by :func:`play` in ``jobs`` local worker processes, without
+    Ray and its retries; ({index: result}, {index: why it failed}), as
+    :func:`execute_all`. The workers are spawned, not forked: the vision model may have
+    been trained through EGL here, and a forked EGL context is not a child's to use."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    results: dict[int, dict[str, Any]] = {}
+    failures: dict[int, str] = {}
+    spawn = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=jobs, mp_context=spawn) as pool:
+        futures = {
+            pool.submit(play, plan.configs[run.point], run.agent, run.serves, run.seed): run
+            for run in plan.runs
+        }
+        for future in as_completed(futures):
+            run = futures[future]
+            try:
+                results[run.index] = future.result()
+            except Exception as exc:  # the run's own error, or its worker's death
+                failures[run.index] = _why(exc)
+            on_done(run, results.get(run.index), failures.get(run.index))
+    return results, failures
+
+
+@dataclasses.dataclass(frozen=True)
+class Where:
+    """Where a plan runs on Ray: the cluster at ``address`` (None: a new local Ray),
+    ``workers`` runs at once (None: every CPU), the local Ray's object store, and the
+    times a run whose worker died is run again."""
+
+    address: str | None = None
+    workers: int | None = None
+    object_store_mb: int = LOCAL_OBJECT_STORE_MB
+    retries: int = RETRIES
+
+
+def run_plan_on_ray(
+    ray: Any, plan: Plan, where: Where, mode: str | None, command: str = COMMAND
+) -> tuple[dict[int, dict[str, Any]], dict[int, str]]:
+    """Every run of the plan on Ray (:func:`execute_all`), the vision model trained first
+    (:func:`_vision_ready`), progress in ``mode`` (:func:`progress_mode`) and where and
+    how long on stderr, each line starting with ``command``; ({index: result}, {index:
+    why it failed})."""
+    _vision_ready(plan)
+    start = time.perf_counter()
+    # What Ray prints for its workers and itself (some of it on stdout) goes to stderr:
+    # stdout carries the summary alone.
+    with (
+        contextlib.redirect_stdout(sys.stderr),
+        ray_session(ray, where.address, where.workers, where.object_store_mb) as place,
+    ):
+        ready = time.perf_counter()
+        print(f"{command}: {len(plan.runs)} runs on {place}", file=sys.stderr)
+        with Progress(mode, len(plan.runs), command) as progress:
+            window = where.workers or len(plan.runs)
+            results, failures = execute_all(
+                ray, plan, where.retries, window, progress.finished, os.environ.get(DIE_ONCE_ENV)
+            )
+        runs_s, ray_s = time.perf_counter() - ready, ready - start
+    print(
+        f"{command}: {len(results)} runs done in {runs_s:.1f} s (Ray ready in {ray_s:.1f} s)",
+        file=sys.stderr,
+    )
+    return results, failures
+
+
+def run_plan_locally(
+    plan: Plan, jobs: int, mode: str | None, command: str = COMMAND
+) -> tuple[dict[int, dict[str, Any]], dict[int, str]]:
+    """Every run of the plan in ``jobs`` local worker processes
+    (:func:`execute_in_processes`), the vision model trained first, progress in ``mode``;
+    what :func:`run_plan_on_ray` returns."""
+    _vision_ready(plan)
+    with Progress(mode, len(plan.runs), command) as progress:
+        return execute_in_processes(plan, jobs, progress.finished)
+
+
 def check_reachable(address: str, timeout: float = 5.0) -> None:
     """Refuse (ConnectionError) a host:port address where nothing accepts a TCP
     connection, rather than leave Ray retrying it for minutes; other forms (auto,
@@ -815,9 +910,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--retries",
         type=non_negative_integer,
-        default=3,
         metavar="N",
-        help="times Ray reruns a run whose worker died (default 3)",
+        default=RETRIES,
+        help=f"times Ray reruns a run whose worker died (default {RETRIES})",
     )
     parser.add_argument(
         "--object-store-mb",
@@ -886,28 +981,10 @@ def run(args: argparse.Namespace) -> int:
 def _sweep(ray: Any, plan: Plan, args: argparse.Namespace) -> tuple[list[dict], dict[int, str]]:
     """Run the plan on Ray; the rows of the runs that finished, in run order, and the
     failures."""
-    _vision_ready(plan)
     address = args.address or os.environ.get("RAY_ADDRESS") or None
+    where = Where(address, args.workers, args.object_store_mb, args.retries)
     mode = progress_mode(args.progress, sys.stderr.isatty())
-    start = time.perf_counter()
-    # What Ray prints for its workers and itself (some of it on stdout) goes to stderr:
-    # stdout carries the summary alone.
-    with (
-        contextlib.redirect_stdout(sys.stderr),
-        ray_session(ray, address, args.workers, args.object_store_mb) as where,
-    ):
-        ready = time.perf_counter()
-        print(f"aifpong sweep: {len(plan.runs)} runs on {where}", file=sys.stderr)
-        with Progress(mode, len(plan.runs)) as progress:
-            window = args.workers or len(plan.runs)
-            results, failures = execute_all(
-                ray, plan, args.retries, window, progress.finished, os.environ.get(DIE_ONCE_ENV)
-            )
-        runs_s, ray_s = time.perf_counter() - ready, ready - start
-    print(
-        f"aifpong sweep: {len(results)} runs done in {runs_s:.1f} s (Ray ready in {ray_s:.1f} s)",
-        file=sys.stderr,
-    )
+    results, failures = run_plan_on_ray(ray, plan, where, mode)
     rows = [row_of(r, results[r.index]) for r in plan.runs if r.index in results]
     return rows, failures
 

@@ -145,7 +145,8 @@ def _collector(into: list, topic: str) -> Callable[[str, Any], None]:
 def poses(cfg: Config, seed: int) -> Iterator[tuple[np.ndarray, ...]]:
     """Endless (ball, player, opponent) poses: every Nth state of lockstep play, segments of
     vision.segment_frames cycling the agents, random serves; a fraction re-posed at random."""
-    from aifpong.sim import Lockstep, with_seed
+    from aifpong.lockstep import Lockstep
+    from aifpong.match import with_seed
     from services.baseline.core import BaselineCore
     from services.physics.core import STATE_TOPIC, PhysicsCore
 

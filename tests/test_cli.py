@@ -196,7 +196,8 @@ def test_the_intero_node_writes_its_counts_when_it_stops(router: str, tmp_path: 
 def test_lazy_subcommands_are_not_imported_for_the_others() -> None:
     code = (
         "import sys; from aifpong import cli; cli.build_parser(['echo']); "
-        "lazy = ('aifpong.sim', 'aifpong.bench', 'aifpong.recording', 'mujoco'); "
+        "lazy = ('aifpong.sim', 'aifpong.match', 'aifpong.lockstep', 'aifpong.bench', "
+        "'aifpong.recording', 'mujoco'); "
         "print(sorted(m for m in sys.modules if m.startswith(lazy)))"
     )
     result = subprocess.run(

@@ -28,7 +28,7 @@ from mcap.reader import make_reader
 from mcap.writer import Writer
 from websockets.sync.client import connect as ws_connect
 
-from aifpong import cli, sim
+from aifpong import cli, match
 from aifpong.recording import foxglove_convert as fc
 from aifpong.recording.files import Recorder, read_messages, read_records
 from shared import geometry as geo
@@ -162,7 +162,7 @@ def fovea_run(small_vision_model, tmp_path_factory) -> Path:
     recorded by `sim`'s RecordTap."""
     path = tmp_path_factory.mktemp("foxglove") / "run.mcap"
     cfg = load_config(overrides=SMALL_VISION)
-    sim.simulate(cfg, "aif", serves=1, seed=0, vision_model=small_vision_model[0], record=path)
+    match.simulate(cfg, "aif", serves=1, seed=0, vision_model=small_vision_model[0], record=path)
     return path
 
 

@@ -21,11 +21,11 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 PACKAGE = ROOT / "aifpong"
-# Circles through function-level imports that stay, each with why. sim's vision runs
+# Circles through function-level imports that stay, each with why. A match's vision runs
 # train the default model first (vision.ensure_default_model) and the training gathers
-# its frames by running the lockstep sim (sim.Lockstep): the two call each other at run
-# time, never while either is being imported.
-KNOWN_RUNTIME_CIRCLES = [{"aifpong.sim", "aifpong.vision"}]
+# its frames by playing lockstep segments under a match's seeds (match.with_seed): the two
+# call each other at run time, never while either is being imported.
+KNOWN_RUNTIME_CIRCLES = [{"aifpong.match", "aifpong.vision"}]
 
 
 @dataclass(frozen=True)

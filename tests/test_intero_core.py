@@ -10,7 +10,7 @@ import math
 import numpy as np
 import pytest
 
-from aifpong.sim import Lockstep
+from aifpong.lockstep import Lockstep
 from services.baseline.core import BaselineCore, player_line_x
 from services.intero import model as m
 from services.intero.core import InteroCore, outcome_of

@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 from conftest import make_state  # tests/ is on sys.path (rootdir conftest)
 
-from aifpong.sim import Lockstep, simulate
+from aifpong.lockstep import Lockstep
+from aifpong.match import simulate
 from services.physics.core import PhysicsCore, sense_of
 from services.proprio.core import (
     BELIEF_TOPIC,

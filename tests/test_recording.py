@@ -18,7 +18,7 @@ import pytest
 from conftest import Children, in_process_router, make_state, run_aifpong
 from mcap.reader import make_reader
 
-from aifpong import cli, sim
+from aifpong import cli, match, sim
 from aifpong.recording.files import (
     MESSAGE_ENCODING,
     SCHEMA_ENCODING,
@@ -326,7 +326,7 @@ def test_sim_record_raises_the_frame_rate_unless_it_was_set(
 ) -> None:
     args = _sim_args(tmp_path, overrides, config_text)
     cfg = load_config(args.config, overrides)
-    got = sim._for_recording(cfg, args, sim.AIF_AGENT, sim.LEVELS)
+    got = sim._for_recording(cfg, args, match.AIF_AGENT, match.LEVELS)
     assert got.camera.frame_rate_hz == rate
 
 

@@ -30,7 +30,8 @@ Messages = list[tuple[str, float, Message]]
 def play(cfg: Config, model: Any, serves: int) -> Messages:
     """A real lockstep match of the whole hierarchy (camera, sensory, proprio, intero)
     against the world, every published (topic, msg.t, msg) collected by a tap."""
-    from aifpong.sim import LEVELS, Lockstep, agent_cores, with_seed
+    from aifpong.lockstep import Lockstep
+    from aifpong.match import LEVELS, agent_cores, with_seed
     from services.physics.core import PhysicsCore
 
     cfg = with_seed(cfg, SEED)

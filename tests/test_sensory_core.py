@@ -9,7 +9,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from aifpong.sim import Lockstep
+from aifpong.lockstep import Lockstep
 from services.camera.core import CameraCore
 from services.physics.core import PhysicsCore
 from services.proprio.core import ProprioCore

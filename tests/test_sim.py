@@ -6,15 +6,20 @@ import argparse
 import dataclasses
 import json
 import math
+import subprocess
+import sys
 from typing import Any
 
 import numpy as np
 import pytest
-from conftest import make_state  # tests/ is on sys.path (rootdir conftest)
+import test_sweep
+from conftest import ROOT, make_state  # tests/ is on sys.path (rootdir conftest)
 from test_messages import assert_same_as_decoded, sample_messages
+from test_sweep import _run_in_session, needs_ray
 
-from aifpong import sim
-from aifpong.sim import Lockstep, simulate
+from aifpong import lockstep, match, sim
+from aifpong.lockstep import Lockstep
+from aifpong.match import simulate
 from shared.config import load_config
 from shared.messages import InteroBelief, Message, PaddleCmd, PhysicsState, ProprioBelief
 from shared.service import Subscription
@@ -158,7 +163,7 @@ def test_an_agent_level_that_reads_the_true_state_is_refused(name: str) -> None:
     for topic in ("physics/state", "physics/event"):
         peeker = Listener(name, 10.0, latest=True)
         peeker.subscriptions = {topic: Subscription(PhysicsState, latest=True)}
-        with pytest.raises(sim.TruthLeak, match=f"{name}.*{topic}"):
+        with pytest.raises(lockstep.TruthLeak, match=f"{name}.*{topic}"):
             Lockstep([Talker(), peeker])
         peeker.evidence = "oracle"
         Lockstep([Talker(), peeker])  # taking the oracle's evidence, it may
@@ -171,8 +176,8 @@ def test_an_agent_level_that_reads_the_true_state_is_refused(name: str) -> None:
 def test_the_fovea_hierarchy_senses_only_through_its_senses(small_vision_model) -> None:
     """The whole hierarchy from vision: no agent level subscribes to the true state (the
     camera, the world's renderer, does)."""
-    cores = sim.agent_cores(load_config(), sim.AIF_AGENT, sim.LEVELS, small_vision_model[0])
-    assert [c.name for c in cores] == ["camera", *sim.LEVELS]
+    cores = match.agent_cores(load_config(), match.AIF_AGENT, match.LEVELS, small_vision_model[0])
+    assert [c.name for c in cores] == ["camera", *match.LEVELS]
     for core in cores[1:]:
         assert not {"physics/state", "physics/event"} & set(core.subscriptions), core.name
     Lockstep(cores)
@@ -292,13 +297,13 @@ def test_learning_options_refuse_what_cannot_work(capsys, argv, words):
 
 def test_the_defaults_run_the_whole_hierarchy_from_vision() -> None:
     """`sim --agent aif` with nothing else: every level, fovea evidence (the config's)."""
-    from aifpong.sim import parse_levels
+    from aifpong.match import parse_levels
 
     cfg = load_config()
     assert cfg.proprio.evidence == "fovea" and cfg.proprio.fuse_prediction
-    assert parse_levels(None, cfg.proprio.evidence) == sim.LEVELS
+    assert parse_levels(None, cfg.proprio.evidence) == match.LEVELS
     assert cfg.up.services == ["physics", "camera", "sensory", "proprio", "intero"]
-    naive = sim.naive_agent(cfg)
+    naive = match.naive_agent(cfg)
     assert naive.intero.naive and not naive.proprio.fuse_prediction
 
 
@@ -327,25 +332,79 @@ def test_learned_counts_are_saved_and_a_run_starts_from_them(capsys, tmp_path):
     assert "intero.load_counts" in err and str(saved) in err and "grid" in err
 
 
-def test_compare_plays_every_variant_on_the_same_serves(capsys, tmp_path):
-    """--compare --json: one object keyed by variant, each holding the fields of sim --json
-    (a tiny vision model trained first, into a file of the test's own)."""
-    tiny = [
-        f"vision.model_path='{tmp_path / 'vision.npz'}'",
-        "vision.train_frames=200",
-        "vision.segment_frames=100",
-        "vision.test_frames=20",
-    ]
-    argv = ["--compare", "--serves", "1", "--jobs", "2", "--json", "--no-progress"]
-    assert sim.main([*argv, *[x for item in tiny for x in ("--set", item)]]) == 0
-    results = json.loads(capsys.readouterr().out)
-    assert list(results) == list(sim.VARIANTS)
-    single = set(simulate(load_config(), "tracker", serves=1, seed=0))
+# The Ray tests' fixture: a short RAY_TMPDIR of their own, and no Ray process left after.
+ray_env = test_sweep.ray_env
+# The tiny vision model --compare's fovea variants share, trained by whichever run comes first.
+TINY_VISION = ["vision.train_frames=200", "vision.segment_frames=100", "vision.test_frames=20"]
+# What --compare reports that the runs measure of the machine, not of the match.
+TIMINGS = ("wall_seconds", "render_ms")
+# The variants played again in this process: a baseline, levels 3+4, and the naive vision
+# loop (short: it misses its first serve).
+REPLAYED = ("tracker", "aif-oracle", "aif-fovea-naive")
+
+
+def without_timings(result: dict[str, Any]) -> dict[str, Any]:
+    """The result, nested dicts too, without the fields named in TIMINGS."""
+    return {
+        k: without_timings(v) if isinstance(v, dict) else v
+        for k, v in result.items()
+        if k not in TIMINGS
+    }
+
+
+@pytest.fixture(scope="module")
+def tiny_vision(tmp_path_factory: pytest.TempPathFactory) -> list[str]:
+    """The --set settings of the tiny vision model, saved in a folder of the module's own."""
+    model = tmp_path_factory.mktemp("compare") / "vision.npz"
+    return [f"vision.model_path='{model}'", *TINY_VISION]
+
+
+def compare_argv(settings: list[str]) -> list[str]:
+    """`aifpong sim --compare` of one serve, two at a time, JSON, under these --set."""
+    sets = [x for item in settings for x in ("--set", item)]
+    return ["sim", "--compare", "--serves", "1", "--jobs", "2", "--json", *sets]
+
+
+def assert_results_are_run_variants(results: dict[str, Any], settings: list[str]) -> None:
+    """Every variant once, in VARIANTS order, each with sim --json's fields and one serve;
+    the REPLAYED ones the very result run_variant (tracker: simulate) gives here."""
+    assert list(results) == list(match.VARIANTS)
+    cfg = load_config(None, settings)
+    single = set(simulate(cfg, "tracker", serves=1, seed=0))
     for name, result in results.items():
         assert set(result) >= single and result["serves"] == 1, name
     assert results["aif-fovea"]["levels"] == ["sensory", "proprio", "intero"]
     assert results["aif-oracle-no-intero"]["levels"] == ["proprio"]
-    assert results["tracker"]["hits"] == simulate(load_config(), "tracker", 1, seed=0)["hits"]
+    assert without_timings(results["tracker"]) == without_timings(simulate(cfg, "tracker", 1, 0))
+    for name in REPLAYED:
+        replayed = without_timings(match.run_variant(cfg, name, 1, 0))
+        assert without_timings(results[name]) == replayed, name
+
+
+@needs_ray
+def test_compare_is_a_sweep_on_a_local_ray(ray_env: dict[str, str], tiny_vision: list[str]):
+    """--compare on a real local Ray of --jobs CPUs: the variants' results are run_variant's."""
+    result = _run_in_session([*compare_argv(tiny_vision), "--no-progress"], ray_env)
+    assert result.returncode == 0, result.stderr
+    assert "8 runs on a local Ray of 2 CPUs" in result.stderr
+    assert_results_are_run_variants(json.loads(result.stdout), tiny_vision)
+
+
+def test_compare_without_ray_runs_in_local_processes(tiny_vision: list[str]):
+    """`import ray` made to fail as when the extra is missing (None in sys.modules), then
+    the real command line: the local worker processes play the same, said once."""
+    code = (
+        "import sys; sys.modules['ray'] = None; from aifpong import cli; "
+        f"sys.exit(cli.main({[*compare_argv(tiny_vision), '--progress']!r}))"
+    )
+    result = subprocess.run(
+        [sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=600
+    )
+    assert result.returncode == 0, result.stderr
+    assert result.stderr.count("pip install -e '.[sweep]'") == 1, result.stderr
+    assert "aifpong sim --compare: 8/8 #" in result.stderr  # the sweep's progress lines
+    assert "Traceback" not in result.stderr
+    assert_results_are_run_variants(json.loads(result.stdout), tiny_vision)
 
 
 def test_compare_refuses_the_options_it_sets_itself(capsys):
@@ -364,7 +423,7 @@ def test_add_arguments_leaves_the_callers_config_options_alone():
 
 
 def test_levels_follow_the_vision_and_refuse_what_cannot_run() -> None:
-    from aifpong.sim import parse_levels
+    from aifpong.match import parse_levels
     from shared.config import ConfigError
 
     assert parse_levels(None, "oracle") == ("proprio", "intero")
@@ -407,7 +466,7 @@ def test_the_gaze_tap_counts_a_ball_in_its_block_edges_included() -> None:
     """Away from edges the tap agrees with in_block of the centre's level-3 cell (2000
     random points, every acuity); a ball resting on the table's centre, the corner of four
     cells (and of four blocks at every acuity), lies in each of them."""
-    from aifpong.sim import GazeTap
+    from aifpong.match import GazeTap
     from services.sensory.mdp import in_block
     from shared import geometry as geo
 
@@ -431,7 +490,7 @@ def test_the_target_tap_judges_targets_against_the_crossing_and_the_reachable_cr
     0.2 / 0.6."""
     samples = {type(msg): msg for msg in sample_messages()}
     level3, level4 = samples[ProprioBelief], samples[InteroBelief]
-    tap = sim.TargetTap(line=-1.0, travel=0.6)
+    tap = match.TargetTap(line=-1.0, travel=0.6)
     for t0, y in ((0.0, 0.2), (10.0, 0.75)):
         for k in range(200):  # the ball from x = 0 toward the player at 1 m/s
             t = t0 + 0.01 * k
@@ -464,7 +523,7 @@ def test_the_lockstep_hands_over_what_the_bus_would_carry(small_vision_model) ->
     assert fast == wired
     assert fast["hits"] + fast["misses"] > 0
 
-    cores = [PhysicsCore(cfg), *sim.agent_cores(cfg, sim.AIF_AGENT, sim.LEVELS, model)]
+    cores = [PhysicsCore(cfg), *match.agent_cores(cfg, match.AIF_AGENT, match.LEVELS, model)]
     seen: list[messages.Message] = []
     Lockstep(cores, taps=[lambda _, msg: seen.append(msg)]).run(lambda: False, 1.0)
     assert {msg.SCHEMA for msg in seen} >= {"camera.fovea", "sensory.belief", "intero.belief"}

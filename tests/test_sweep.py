@@ -31,7 +31,7 @@ import pytest
 from conftest import ROOT, free_port  # tests/ is on sys.path (rootdir conftest)
 
 from aifpong import cli, sweep
-from aifpong.sim import simulate
+from aifpong.match import simulate
 from shared.config import load_config
 
 HAVE_RAY = importlib.util.find_spec("ray") is not None

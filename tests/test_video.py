@@ -14,8 +14,9 @@ import pytest
 from conftest import make_state, run_aifpong, small_vision_settings  # tests/ is on sys.path
 from PIL import Image
 
+from aifpong.lockstep import Lockstep
+from aifpong.match import agent_cores, with_seed
 from aifpong.recording import video
-from aifpong.sim import Lockstep, agent_cores, with_seed
 from shared import geometry as geo
 from shared.config import load_config
 from shared.messages import Frame, Message, SensoryBelief

@@ -19,7 +19,7 @@ from shared.messages import Message, ProprioBelief, encode
 
 def record_beliefs(cfg: Config, seconds: float) -> list[bytes]:
     """Encoded level 3 beliefs, one per level 4 step, of a lockstep match."""
-    from aifpong.sim import Lockstep
+    from aifpong.lockstep import Lockstep
     from services.intero.core import InteroCore
     from services.physics.core import PhysicsCore
     from services.proprio.core import ProprioCore

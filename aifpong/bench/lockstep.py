@@ -22,18 +22,19 @@ from shared.config import Config
 
 def realtime_factor(cfg: Config, evidence: str, sim_seconds: float) -> float:
     """sim seconds / wall seconds of the whole hierarchy the evidence allows."""
-    from aifpong import sim
+    from aifpong import match
+    from aifpong.lockstep import Lockstep
     from services.physics.core import PhysicsCore
 
-    cfg = sim.with_seed(
+    cfg = match.with_seed(
         dataclasses.replace(cfg, proprio=dataclasses.replace(cfg.proprio, evidence=evidence)),
         0,
     )
     cores = [
         PhysicsCore(cfg),
-        *sim.agent_cores(cfg, sim.AIF_AGENT, sim.parse_levels(None, evidence)),
+        *match.agent_cores(cfg, match.AIF_AGENT, match.parse_levels(None, evidence)),
     ]
-    sched = sim.Lockstep(cores)
+    sched = Lockstep(cores)
     start = time.perf_counter()
     played = sched.run(lambda: False, sim_seconds)
     wall = time.perf_counter() - start

@@ -19,7 +19,7 @@ from shared.messages import Message, PhysicsState, encode
 
 def record_states(cfg: Config, seconds: float) -> list[bytes]:
     """Encoded physics states of a lockstep match of physics + proprio."""
-    from aifpong.sim import Lockstep
+    from aifpong.lockstep import Lockstep
     from services.physics.core import PhysicsCore
     from services.proprio.core import ProprioCore
 

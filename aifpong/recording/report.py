@@ -138,7 +138,7 @@ class Gatherer:
         self.counts: dict[str, int] = dict.fromkeys(TOPICS, 0)
         self.ignored = 0
         self.t_range = [math.inf, -math.inf]
-        from aifpong.sim import BallError  # the sim's own measure, fed the same messages
+        from aifpong.match import BallError  # the sim's own measure, fed the same messages
 
         self.ball_error = BallError()
 
@@ -299,7 +299,7 @@ def crossings(data: Data) -> Crossings:
     """From physics/state: consecutive states with x_i > x_line >= x_(i+1) (the ball's
     centre reaching the paddle line, the contact line of the player's face), the crossing
     time and y interpolated linearly between the two."""
-    from aifpong.sim import line_crossings
+    from aifpong.match import line_crossings
 
     state = data.need(STATE)
     tc, yc = line_crossings(state["t"], state["ball"][:, 0], state["ball"][:, 1], data.line_x())
@@ -384,7 +384,7 @@ def gaze_on_ball(data: Data) -> float | None:
     state, sensory = data.get(STATE), data.get(SENSORY)
     if state is None or sensory is None:
         return None
-    from aifpong.sim import GazeTap
+    from aifpong.match import GazeTap
 
     gaze = GazeTap()
     balls = state["ball"][truth_at(state, sensory["t"]), :2]
@@ -400,7 +400,7 @@ def target_errors(data: Data) -> dict[str, Any]:
     level 4 (the newest belief at or before each crossing); the p50 and p90 of |y*(t_c -
     lead) - y_c|, the target in force sim.TARGET_LEAD_S before (as ``sim --json`` reports
     them); and the crossings counted."""
-    from aifpong.sim import errors_before
+    from aifpong.match import errors_before
 
     out: dict[str, Any] = {"crossings": None, "y_star_error_m": None, "intero_y_star_error_m": None}
     for prefix in ("target_error_m", "l4_target_error_m"):
@@ -936,7 +936,7 @@ def _draw_target_errors(
         lw=0,
         label=f"|error| < paddle half length + ball radius ({reach:.3f} m)",
     )
-    from aifpong.sim import TARGET_LEAD_S
+    from aifpong.match import TARGET_LEAD_S
 
     for key, s, colour, shift in ((PROPRIO, proprio, "C0", -0.04), (INTERO, intero, "C1", 0.04)):
         if s is None or not len(c.t):
@@ -1024,7 +1024,8 @@ def fig_learning_curve(data: Data, path: Path) -> str:
     the level that learns, is in the recording."""
     data.need(INTERO)
     data.need(EVENT)
-    from aifpong.sim import RallyTap, plot_learning
+    from aifpong.match import RallyTap
+    from aifpong.sim import plot_learning
 
     rallies = RallyTap()
     for event in data.events:
