@@ -38,7 +38,7 @@ COMMAND_TOPICS = ("physics/cmd/paddle", "camera/cmd/eye")
 # design) and the observers (monitor, recordings, the view). The agent's levels sense the
 # world only through their senses (physics/sense, physics/score, camera/fovea): the secure
 # router denies the agent identities these (configs/zenoh/router-secure.json5), and the
-# lockstep runner refuses an agent core that subscribes to one (aifpong/sim.py).
+# lockstep runner refuses an agent core that subscribes to one (aifpong/lockstep.py).
 TRUE_STATE_TOPICS = ("physics/state", "physics/event")
 AGENT_SERVICES = ("sensory", "proprio", "intero")
 BAD_LOG_PERIOD_S = 5.0

@@ -1,7 +1,7 @@
 """The contract between a service's pure core and whatever drives it.
 
 A core never touches the bus, files or clocks. Its driver (the Zenoh node in
-``shared.bus`` or the deterministic scheduler in ``aifpong.sim``) does three things:
+``shared.bus`` or the deterministic scheduler in ``aifpong.lockstep``) does three things:
 
 1. before each tick, hands it the messages that arrived on its subscriptions
    (``handle(topic, msg)``), honouring each subscription's delivery mode: *latest* keeps only

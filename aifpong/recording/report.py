@@ -245,7 +245,7 @@ class Data:
     t_range: tuple[float, float]
     cfg: Config
     run: dict[str, str]  # what the recording says of its run (agent, seed, levels, ...)
-    rmse: dict[str, float | None]  # level 3's ball RMSE, all and in play (sim.BallError)
+    rmse: dict[str, float | None]  # level 3's ball RMSE, all and in play (match.BallError)
 
     def get(self, key: str) -> dict[str, np.ndarray] | None:
         return self.series[key]
@@ -373,7 +373,7 @@ def game_counts(data: Data) -> dict[str, Any]:
 
 
 def ball_rmse(data: Data) -> dict[str, float | None]:
-    """Level 3's ball RMSE, all and in play, as the sim measures it (sim.BallError: each
+    """Level 3's ball RMSE, all and in play, as the sim measures it (match.BallError: each
     belief against the physics/state of the same sim time)."""
     return dict(data.rmse)
 
@@ -398,7 +398,7 @@ def gaze_on_ball(data: Data) -> float | None:
 def target_errors(data: Data) -> dict[str, Any]:
     """Mean |y*(t_c) - y_c| over the crossings of the paddle line (m), y* of level 3 and of
     level 4 (the newest belief at or before each crossing); the p50 and p90 of |y*(t_c -
-    lead) - y_c|, the target in force sim.TARGET_LEAD_S before (as ``sim --json`` reports
+    lead) - y_c|, the target in force match.TARGET_LEAD_S before (as ``sim --json`` reports
     them); and the crossings counted."""
     from aifpong.match import errors_before
 
@@ -878,7 +878,7 @@ def fig_paddle_target(data: Data, path: Path) -> str:
     """The paddle target y* (m) of level 3 (the target in force) and of level 4 (sum_u q(u)
     y_u, +- its sd) against y_c, where the ball's centre crossed the paddle line x =
     player_x + paddle half thickness + ball radius (from physics/state), with the paddle's
-    true y; below, each level's y* in force sim.TARGET_LEAD_S before each crossing minus y_c,
+    true y; below, each level's y* in force match.TARGET_LEAD_S before each crossing minus y_c,
     against the band the paddle covers."""
     data.need(STATE)
     proprio, intero = data.get(PROPRIO), data.get(INTERO)
