@@ -432,7 +432,8 @@ class InteroBelief(Message):
     cross the paddle line (as many as the paddle bins, edges midway between their centres);
     ``q_paddle`` q(p) over the paddle bins; ``q_target`` the
     probability of each target bin (the policy posterior's action marginal), ``y_star`` its
-    Bayesian model average sum_u q(u) y_u (m) and ``y_star_var`` its variance (m^2: the
+    Bayesian model average refined within the crossing's bin, sum_u q(u) y_u + sum_c q(c)
+    r_c (m; r_c where in bin c the crossing lies) and ``y_star_var`` its variance (m^2: the
     spread of q(u) over the bins plus a bin's own w^2 / 12), level 3's prior on its
     target; ``G`` and ``q_pi`` per
     policy (policy u holds target bin u); ``outcome`` the interoceptive outcome of the step;
