@@ -107,7 +107,9 @@ def test_learning_from_flat_counts_converges_to_the_frequencies_of_recorded_play
     on a coarse grid: the true state's coarse state each step, one-hot. Flat (naive)
     counts that learn each transition end with B's columns within 0.05 (total variation)
     of the empirical frequencies wherever a state was left at least 30 times, and nearer
-    with all the play than with its first half."""
+    with all the play than with its first half. The frequencies are tied with their
+    mirrors y -> -y as the counts are (a flight from m(s) to m(s') counts as one from s to
+    s'; model.mirrored_pairs)."""
     grid = ["intero.x_bins=4", "intero.y_bins=2", "intero.headings=4"]  # 32 states: often seen
     cfg = load_config(overrides=["physics.seed=5", "intero.naive=true", *grid])
     bins = m.Bins.of(cfg.physics, cfg.intero)
@@ -135,6 +137,8 @@ def test_learning_from_flat_counts_converges_to_the_frequencies_of_recorded_play
     empirical = np.zeros((n, n))
     for a, b in pairs:
         empirical[b, a] += 1
+    mirror = bins.mirror_states()
+    empirical += empirical[np.ix_(mirror, mirror)]
     visits = empirical.sum(axis=0)
     often = np.flatnonzero(visits >= 30)
     assert len(often) >= 5

@@ -82,6 +82,19 @@ def test_state_indices_round_trip(cfg) -> None:
     assert np.array_equal(bins.index(*bins.unravel(s)), s)
 
 
+def test_the_mirror_of_a_state_holds_the_mirrored_ball(cfg) -> None:
+    """Bins.mirror_states maps the state of (x, y, vx, vy) to the state of (x, -y, vx, -vy),
+    and is its own inverse."""
+    bins = m.Bins.of(cfg.physics, cfg.intero)
+    rng = np.random.default_rng(3)
+    x = rng.uniform(bins.x_edges[0], bins.x_edges[-1], 500)
+    y = rng.uniform(-0.99, 0.99, 500) * bins.y_edges[-1]
+    vx, vy = rng.normal(0.0, 2.0, (2, 500))
+    mirror = bins.mirror_states()
+    assert np.array_equal(mirror[bins.state_of(x, y, vx, vy)], bins.state_of(x, -y, vx, -vy))
+    assert np.array_equal(mirror[mirror], np.arange(bins.n_states))
+
+
 def test_rules_transitions_are_stochastic_and_move_the_ball_its_way(cfg) -> None:
     """Columns sum to 1; a ball heading to the player, a little downward, in a middle
     x-bin stays or moves up to two x-bins toward the player (0.28-0.4 m a step), never
@@ -141,9 +154,10 @@ def test_hit_mapping_from_the_rules(cfg) -> None:
 
 
 def test_the_hit_mapping_is_tied_by_the_offset_of_crossing_and_paddle(cfg) -> None:
-    """Every (s, c, p) with the same arrival and offset c - p shares one Dirichlet: a
-    contact learned at one crossing and paddle bin teaches every pair at that offset (the
-    paddle's face hits alike wherever along the line it stands), and nothing else."""
+    """Every (s, c, p) with the same arrival and offset c - p shares one Dirichlet, tied with
+    the mirrored offset p - c: a contact learned at one crossing and paddle bin teaches
+    every pair at that offset and its mirror (the paddle's face hits alike wherever along
+    the line it stands, and alike above and below its centre), and nothing else."""
     bins = m.Bins.of(cfg.physics, cfg.intero)
     counts = m.Counts.initial(bins, cfg.physics, cfg.intero)
     cells = bins.hit_cells()
@@ -155,7 +169,14 @@ def test_the_hit_mapping_is_tied_by_the_offset_of_crossing_and_paddle(cfg) -> No
     one = np.eye(bins.n_paddle)
     counts.learn(np.eye(3)[m.MISS], np.eye(bins.n_states)[s], one[5], one[3], None, 1)
     changed = np.argwhere(counts.a != before)
-    assert changed.tolist() == [[m.MISS, cells[s, 5, 3]]]
+    assert changed.tolist() == sorted([[m.MISS, cells[s, 5, 3]], [m.MISS, cells[s, 3, 5]]])
+    step = (counts.a - before).reshape(3, 2, -1)
+    assert np.allclose(step, step[:, :, ::-1])
+    centre = cells[s, 4, 4]  # offset 0 is its own mirror: learned once
+    before = counts.a.copy()
+    counts.learn(np.eye(3)[m.HIT], np.eye(bins.n_states)[s], one[4], one[4], None, 1)
+    assert np.argwhere(counts.a != before).tolist() == [[m.HIT, centre]]
+    assert counts.a[m.HIT, centre] - before[m.HIT, centre] == pytest.approx(1.0)
     A = counts.hit_mapping(2)  # over the arrival clock: (3, 2 (H + 1), nc, np)
     assert A.shape == (3, 6, bins.n_crossing, bins.n_paddle)
     assert np.allclose(A[:, 1, 4, 2], A[:, 1, 7, 5]) and np.allclose(A[:, 3], A[:, 1])
@@ -335,16 +356,19 @@ def test_a_step_learns_the_transition_its_beliefs_are_sure_of_and_at_most_a_boun
     sharp_from, sharp_to = np.eye(n)[10], 0.9 * np.eye(n)[11] + 0.1 * np.eye(n)[12]
     counts.learn(np.eye(3)[m.NOTHING], sharp_from, np.eye(8)[0], np.eye(8)[0], sharp_to, 1.0)
     assert counts.b[11, 10] == pytest.approx(0.9) and counts.b[12, 10] == pytest.approx(0.1)
-    assert counts.b.nnz == 2
+    mirror = bins.mirror_states()  # and the mirrored flight, y -> -y, as often
+    assert counts.b[mirror[11], mirror[10]] == pytest.approx(0.9)
+    assert counts.b[mirror[12], mirror[10]] == pytest.approx(0.1)
+    assert counts.b.nnz == 4
     flat = np.full(n, 1.0 / n)
     counts.learn(np.eye(3)[m.NOTHING], flat, np.eye(8)[0], np.eye(8)[0], flat, 1.0)
-    assert counts.b.nnz == 2  # a lost ball teaches no transition
+    assert counts.b.nnz == 4  # a lost ball teaches no transition
     rng = np.random.default_rng(0)
     for _ in range(20):  # soft beliefs of every breadth
         q1, q2 = (rng.dirichlet(np.full(n, rng.choice([0.01, 0.1, 1.0]))) for _ in range(2))
         before = counts.b.nnz
         counts.learn(np.eye(3)[m.NOTHING], q1, np.eye(8)[0], np.eye(8)[0], q2, 1.0)
-        assert counts.b.nnz - before <= 1 / m.LEARN_CUTOFF
+        assert counts.b.nnz - before <= 2 / m.LEARN_CUTOFF
 
 
 def test_the_first_action_decides_a_ball_about_to_meet_the_paddle(cfg) -> None:

@@ -44,6 +44,16 @@ Outcomes:
   crossing bin within reach of the paddle bin's centre, averaged over the bins of each
   offset).
 
+The mirror y -> -y ties what is learned a second time. The walls, the paddle lines, the
+paddles' faces, the serves (angles drawn within +-serve_angle_max_deg) and the opponent (it
+follows the ball, whatever its side) are symmetric about y = 0 in every world the
+configuration can make, so a ball mirrored behaves as the ball mirrored: the hit cell of
+offset -k is the cell of k (the paddle below the crossing as far as it was above), and the
+ball's transition from m(s) to m(s') is the one from s to s' (:meth:`Bins.mirror_states`).
+:meth:`Counts.learn` adds each step's share to a pair and to its mirror, so the two stay
+one Dirichlet (equal counts, from a symmetric start) and a contact or a flight teaches both
+sides of the table.
+
 Preferences C over o_intero: ln C(hit) = hit_nats, ln C(miss) = -miss_nats (normalised).
 Policies hold one target bin for the horizon (np of them, not np ** horizon). o_ball,
 o_crossing and o_paddle are exact and carry no preference: their information gain is the
@@ -174,6 +184,13 @@ class Bins:
         state, crossing bin and paddle bin."""
         arrive = self.arrives(np.arange(self.n_states)).astype(int)
         return arrive[:, None, None] * self.n_offsets + self.offsets()[None, :, :]
+
+    def mirror_states(self) -> Array:
+        """(n,): the state m(s) of the ball mirrored y -> -y, (ix, iy, ih) -> (ix, ny - 1 -
+        iy, nh - 1 - ih): the y-edges are symmetric about 0, and sector k's centre angle
+        (k + 1/2) 2 pi / nh negated is sector nh - 1 - k's."""
+        ix, iy, ih = self.unravel(np.arange(self.n_states))
+        return self.index(ix, self.ny - 1 - iy, self.headings - 1 - ih)
 
     def heading_angles(self) -> Array:
         """Centre angle (rad) of each sector: (k + 1/2) 2 pi / nh."""
@@ -479,10 +496,11 @@ def _fsync_folder(folder: Path) -> None:
 
 # A pair (s', s) holding less than this share of a step's one transition count is left
 # out of it. The pairs' shares q(s') q(s) sum to 1, so a step adds at most 1 / LEARN_CUTOFF
-# entries whatever the beliefs: a soft belief has every state nonzero, and its outer
-# product would fill all n^2 counts (and every later step's cost with them). A belief
-# spread over more than about 1 / LEARN_CUTOFF pairs (a lost ball) adds nothing: it says
-# nothing of where a ball in a given state goes.
+# entries, and as many mirrored (:func:`mirrored_pairs`), whatever the beliefs: a soft
+# belief has every state nonzero, and its outer product would fill all n^2 counts (and
+# every later step's cost with them). A belief spread over more than about
+# 1 / LEARN_CUTOFF pairs (a lost ball) adds nothing: it says nothing of where a ball in a
+# given state goes.
 LEARN_CUTOFF = 1e-3
 
 
@@ -494,6 +512,31 @@ def transition_pairs(q_after: Array, q_before: Array) -> tuple[Array, Array, Arr
     share = np.outer(q_after[to], q_before[frm])
     i, j = np.nonzero(share >= LEARN_CUTOFF)
     return to[i], frm[j], share[i, j]
+
+
+def mirror_tied(share: Array) -> Array:
+    """A share over the offsets c - p (index c - p + np - 1, length 2 np - 1) tied with its
+    mirror: share(k) + share(-k) at k and at -k, share(0) at 0 (the offset that is its own
+    mirror), so cells k and -k receive what either was given (see the module docstring)."""
+    tied = share + share[::-1]
+    centre = len(share) // 2
+    tied[centre] = share[centre]
+    return tied
+
+
+def mirrored_pairs(
+    rows: Array, cols: Array, share: Array, mirror: Array
+) -> tuple[Array, Array, Array]:
+    """The transition pairs (s', s) with their mirrors (m(s'), m(s)) added, each with the
+    pair's share (a pair that is its own mirror once): summed, every pair then holds its own
+    share and its mirror's (see the module docstring)."""
+    m_rows, m_cols = mirror[rows], mirror[cols]
+    other = (m_rows != rows) | (m_cols != cols)
+    return (
+        np.concatenate([rows, m_rows[other]]),
+        np.concatenate([cols, m_cols[other]]),
+        np.concatenate([share, share[other]]),
+    )
 
 
 @dataclass
@@ -508,6 +551,7 @@ class Counts:
     flat: float
     shape: tuple[int, int, int, int]  # (nx, ny, headings, paddle bins)
     cells: Array  # (n, nc, np): the tied cell of every state, crossing bin and paddle bin
+    mirror: Array  # (n,): each state's mirror y -> -y (Bins.mirror_states)
 
     @classmethod
     def initial(cls, bins: Bins, physics: PhysicsConfig, intero: InteroConfig) -> Counts:
@@ -524,6 +568,7 @@ class Counts:
                 flat=1.0 / n,
                 shape=shape,
                 cells=cells,
+                mirror=bins.mirror_states(),
             )
         B = rules_transitions(bins, physics, intero.rule_samples, intero.seed)
         k = intero.prior_counts
@@ -533,6 +578,7 @@ class Counts:
             flat=k * OUTCOME_FLOOR / n,
             shape=shape,
             cells=cells,
+            mirror=bins.mirror_states(),
         )
 
     def transitions(self) -> Transitions:
@@ -573,15 +619,17 @@ class Counts:
         its end (where the step's action took the paddle that met the ball; planning scores
         a step so: :func:`arrival_clock`); b += lr q(s') (x)
         q(s) when the step continued the same rally (q_ball_after = q(s'), its end's belief;
-        None: not), over the pairs that hold a share of it (:func:`transition_pairs`)."""
+        None: not), over the pairs that hold a share of it (:func:`transition_pairs`). Both
+        are tied with their mirrors y -> -y (:func:`mirror_tied`, :func:`mirrored_pairs`)."""
         n_off = self.a.shape[1] // 2
         arrive = self.cells[:, 0, 0] >= n_off  # (c, p) = (0, 0) is offset index np - 1 < n_off
         q_arrive = float(q_ball[arrive].sum())
-        q_offset = np.convolve(q_crossing, q_paddle[::-1])  # index c - p + np - 1
+        q_offset = mirror_tied(np.convolve(q_crossing, q_paddle[::-1]))  # c - p + np - 1
         q_cell = np.concatenate([(1.0 - q_arrive) * q_offset, q_arrive * q_offset])
         self.a += lr * np.outer(o, q_cell)
         if q_ball_after is not None:
             rows, cols, share = transition_pairs(q_ball_after, q_ball)
+            rows, cols, share = mirrored_pairs(rows, cols, share, self.mirror)
             if len(share):
                 step = sparse.csc_matrix((lr * share, (rows, cols)), shape=self.b.shape)
                 self.b = self.b + step
@@ -671,4 +719,6 @@ class Counts:
         if a.min() <= 0 or (len(data) and data.min() < 0) or not flat >= 0:
             raise ValueError(f"{path}: counts must be positive")
         b = sparse.csc_matrix((data.astype(float), (row, col)), shape=(n, n))
-        return cls(a=a, b=b, flat=flat, shape=shape, cells=bins.hit_cells())
+        return cls(
+            a=a, b=b, flat=flat, shape=shape, cells=bins.hit_cells(), mirror=bins.mirror_states()
+        )
