@@ -356,6 +356,17 @@ def test_catch_up_is_capped_and_counted(cfg):
     assert state.t == pytest.approx(0.11) and core.catchups_capped == 1
 
 
+def test_a_tick_that_takes_no_step_reports_nothing(cfg):
+    """The real-time loop called again within the step already done (at once after a
+    stall) finds the world unmoved: no second state at the same sim time."""
+    core = PhysicsCore(cfg)
+    first = states(core.tick(0.0))
+    assert [s.t for s in first] == [0.0]  # the world as it starts is reported once
+    assert core.tick(0.0) == [] and core.tick(core.dt * 0.5) == []
+    assert [s.t for s in states(core.tick(0.01))] == [pytest.approx(0.01)]
+    assert core.tick(0.01 + core.dt * 0.4) == []
+
+
 def test_stats_report_the_game(cfg):
     core = PhysicsCore(cfg)
     run(core, 5.0)

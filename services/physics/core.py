@@ -216,6 +216,7 @@ class PhysicsCore:
     def _init_counters(self) -> None:
         self.step_count = 0  # MuJoCo steps done (the benchmark's counter)
         self.time = 0.0  # sim time = step_count * dt
+        self._reported_step = -1  # the step count of the last state reported
         self.score = [0, 0]  # player, opponent
         self.hits = 0  # player returns
         self.misses = 0  # balls past the player's goal line
@@ -277,10 +278,17 @@ class PhysicsCore:
         self._cmd_arrival = self.time
 
     def tick(self, t: float) -> list[Output]:
-        """Step to sim time t (whole steps, capped catch-up), apply the rules, report."""
+        """Step to sim time t (whole steps, capped catch-up), apply the rules, report.
+
+        A tick that takes no step (t within the step already done: the real-time loop
+        called again at once after a stall) reports nothing: the world has not moved, and
+        a second state at the same sim time would tell its readers time stood still."""
         fresh = self._apply_command()
-        t_before = self.time
+        t_before, steps_before = self.time, self.step_count
         self._advance(t)
+        if self.step_count == steps_before and self._reported_step == steps_before:
+            return []
+        self._reported_step = self.step_count
         state = self._state_rows()
         events: list[Output] = []
         self._feel(state, t_before)
