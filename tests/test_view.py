@@ -492,10 +492,14 @@ def test_a_recording_plays_and_seeks(match: Match, browser: Any, tmp_path: Path)
             assert 3.0 < end - start < 5.0 and when() == pytest.approx(start)
             assert page.locator("#controls").is_visible()
             cpu0 = psutil.Process(proc.pid).cpu_times()
+            clicked = time.monotonic()
             page.click("#play")
             page.wait_for_timeout(1500)
             page.click("#play")  # pause
             page.wait_for_function("document.getElementById('play').dataset.playing === 'false'")
+            # Playback runs at 1x, so it can never play more than the wall time that passed
+            # between the two clicks; a loaded machine only stretches that time.
+            wall = time.monotonic() - clicked
             page.wait_for_timeout(200)
             played = when() - start
             cpu1 = psutil.Process(proc.pid).cpu_times()
@@ -513,8 +517,11 @@ def test_a_recording_plays_and_seeks(match: Match, browser: Any, tmp_path: Path)
             got = spreads(page)
             page.screenshot(path=str(SHOTS / "recording.png"), full_page=True)
         cores = sum(cpu1[:2]) - sum(cpu0[:2])
-        print(f"\nplayed {played:.2f} s in 1.5 s; sought to {sought:.2f}; view CPU {cores:.2f} s")
-        assert 1.0 < played < 2.5
+        print(
+            f"\nplayed {played:.2f} s in {wall:.2f} s; sought to {sought:.2f};"
+            f" view CPU {cores:.2f} s"
+        )
+        assert 1.0 < played < wall + 0.1
         assert sought == pytest.approx(0.25, abs=0.08)
         assert all(value > 5.0 for value in got.values()), got
     finally:
