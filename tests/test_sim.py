@@ -529,3 +529,80 @@ def test_the_lockstep_hands_over_what_the_bus_would_carry(small_vision_model) ->
     assert {msg.SCHEMA for msg in seen} >= {"camera.fovea", "sensory.belief", "intero.belief"}
     for msg in seen:
         assert_same_as_decoded(messages.received(msg), messages.decode(messages.encode(msg)))
+
+
+# A short run's figures, pinned before the lockstep's speed work (#23) so that a faster
+# lockstep is seen to compute the same match. Counts (ints) must match exactly; real
+# figures to PINNED_REL, which leaves room for reordered sums (round-off) and none for a
+# single changed decision (one saccade or paddle step moves them by far more).
+PINNED_REL = 1e-6
+PINNED_FIELDS = (
+    "hits",
+    "misses",
+    "touches",
+    "score",
+    "steps",
+    "messages",
+    "fixations",
+    "ball_rmse_m",
+    "ball_rmse_in_play_m",
+    "gaze_on_ball_rate",
+    "crossings",
+    "target_error_m_p50",
+    "l4_target_error_m_p50",
+)
+PINNED: dict[str, dict[str, Any]] = {
+    "vision": {
+        "hits": 1,
+        "misses": 0,
+        "touches": 1,
+        "score": {"player": 1, "opponent": 0},
+        "steps": 1965,
+        "messages": 3690,
+        "fixations": 98,
+        "ball_rmse_m": 0.028152363654775168,
+        "ball_rmse_in_play_m": 0.02932983786449416,
+        "gaze_on_ball_rate": 0.9489795918367347,
+        "crossings": 1,
+        "target_error_m_p50": 0.0402183975064315,
+        "l4_target_error_m_p50": 0.03339005694407987,
+    },
+    "oracle": {
+        "hits": 3,
+        "misses": 0,
+        "touches": 3,
+        "score": {"player": 3, "opponent": 0},
+        "steps": 5035,
+        "messages": 4107,
+        "fixations": 0,
+        "ball_rmse_m": 0.0018563018594489342,
+        "ball_rmse_in_play_m": 0.001946230157985554,
+        "gaze_on_ball_rate": None,
+        "crossings": 3,
+        "target_error_m_p50": 0.05396167931893481,
+        "l4_target_error_m_p50": 0.01814783337604342,
+    },
+}
+
+
+def _pinned_view(result: dict[str, Any]) -> dict[str, Any]:
+    return {key: result[key] for key in PINNED_FIELDS}
+
+
+@pytest.mark.parametrize("evidence", ["vision", "oracle"])
+def test_a_short_run_computes_the_pinned_match(evidence: str, small_vision_model) -> None:
+    """The whole hierarchy (from vision with the small weak models, one serve; on the true
+    ball, levels 3+4, three serves) gives the figures pinned in PINNED: the lockstep's
+    speed-ups change how the match is computed, never what."""
+    overrides = [] if evidence == "vision" else ["proprio.evidence='oracle'"]
+    cfg = load_config(overrides=overrides)
+    serves = 1 if evidence == "vision" else 3
+    result = simulate(cfg, "aif", serves, seed=7, vision_model=small_vision_model[0])
+    got = _pinned_view(result)
+    want = PINNED[evidence]
+    assert got.keys() == want.keys()
+    for key, value in want.items():
+        if isinstance(value, float):
+            assert got[key] == pytest.approx(value, rel=PINNED_REL), key
+        else:
+            assert got[key] == value, key
