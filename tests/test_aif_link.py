@@ -17,6 +17,7 @@ from shared.aif.continuous import GeneralizedFilter
 from shared.aif.link import (
     bmr_log_evidence,
     bmr_reduced_posterior,
+    bmr_scalar,
     bmr_shifted_means,
     posterior_over_states,
 )
@@ -80,6 +81,43 @@ def test_the_reduced_posterior_equals_quadrature() -> None:
     sE, _ = bmr_reduced_posterior(*args, means, [[0.5]])
     for row, mu in zip(sE, means, strict=True):
         assert row == pytest.approx(bmr_reduced_posterior(*args, mu, [[0.5]])[0])
+
+
+def test_the_scalar_reduction_equals_the_general_one_prior_by_prior() -> None:
+    """bmr_scalar over reduced priors of different widths at once: each dF_m, sE_m, sV_m
+    equals bmr_log_evidence / bmr_reduced_posterior of that prior alone (k = 1), and dF of
+    one case equals quadrature; an improper reduced posterior is refused."""
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        qE, pE = rng.normal(0.0, 1.0, 2)
+        qV, pV = rng.uniform(0.01, 0.5), rng.uniform(2.0, 100.0)
+        rE, rV = rng.normal(0.0, 1.0, 7), rng.uniform(0.001, 1.0, 7)
+        dF, sE, sV = bmr_scalar(qE, qV, pE, pV, rE, rV)
+        for m in range(7):
+            args = ([qE], [[qV]], [pE], [[pV]], [rE[m]], [[rV[m]]])
+            assert dF[m] == pytest.approx(bmr_log_evidence(*args), rel=1e-10, abs=1e-10)
+            mean, cov = bmr_reduced_posterior(*args)
+            assert sE[m] == pytest.approx(mean[0], rel=1e-10, abs=1e-12)
+            assert sV[m] == pytest.approx(cov[0, 0], rel=1e-10)
+    qE, qV, pE, pV, rE, rV = 0.3, 0.2, 0.0, 4.0, 1.0, 0.5
+    brute = np.log(
+        quad(
+            lambda t: np.exp(
+                norm.logpdf(t, qE, np.sqrt(qV))
+                + norm.logpdf(t, rE, np.sqrt(rV))
+                - norm.logpdf(t, pE, np.sqrt(pV))
+            ),
+            -30,
+            30,
+            points=[qE, rE],
+            limit=200,
+        )[0]
+    )
+    assert bmr_scalar(qE, qV, pE, pV, np.array([rE]), np.array([rV]))[0][0] == pytest.approx(
+        brute, abs=1e-8
+    )
+    with pytest.raises(ValueError, match="not proper"):
+        bmr_scalar(0.0, 1.0, 0.0, 0.1, np.array([0.0]), np.array([1.0]))  # sP = 1 + 1 - 10
 
 
 def test_two_dimensional_equals_grid_quadrature() -> None:

@@ -76,8 +76,7 @@ from scipy import sparse
 from shared import world
 from shared.aif import discrete as dm
 from shared.aif.link import (
-    bmr_log_evidence,
-    bmr_reduced_posterior,
+    bmr_scalar,
     posterior_over_states,
     softmax,
 )
@@ -268,20 +267,12 @@ def discretise_paddle(bins: Bins, y: float, var: float) -> Array:
 
 def discretise_crossing(bins: Bins, known: bool, y: float, var: float) -> Array:
     """o_crossing: level 3's predicted crossing N(y, var) by model reduction against each
-    crossing bin's N(centre, w_c^2 / 12) (as :func:`discretise`); flat when none is
-    known (``known`` false: no prediction says anything of it)."""
+    crossing bin's N(centre, w_c^2 / 12) (as :func:`discretise`; one-dimensional, so
+    :func:`.link.bmr_scalar`); flat when none is known (``known`` false: no prediction
+    says anything of it)."""
     if not known:
         return np.full(bins.n_crossing, 1.0 / bins.n_crossing)
-    edges = bins.crossing_edges
-    centres, widths = 0.5 * (edges[:-1] + edges[1:]), np.diff(edges)
-    qE, qC = np.array([y]), np.array([[max(var, 1e-12)]])
-    pE, pC = np.zeros(1), np.array([[PADDLE_PRIOR_SD**2]])
-    dF = np.array(
-        [
-            bmr_log_evidence(qE, qC, pE, pC, np.array([c]), np.array([[w**2 / 12]]))
-            for c, w in zip(centres, widths, strict=True)
-        ]
-    )
+    dF, _, _ = _crossing_reduction(bins, y, var)
     return softmax(dF)
 
 
@@ -289,23 +280,22 @@ def crossing_within_bins(bins: Bins, known: bool, y: float, var: float) -> Array
     """(nc,): where within each crossing bin the crossing lies, relative to the centre of
     the paddle bin it pairs with: sE_c - y_p(c), sE_c the reduced posterior mean of level
     3's N(y, var) under bin c's reduced prior N(centre_c, w_c^2 / 12) (the model reduction
-    :func:`discretise_crossing` scores; :func:`.link.bmr_reduced_posterior`). The hit
-    mapping ties a hit to the crossing's offset from the paddle, c - p, so a target held in
-    bin u at offset c - u is met exactly at y_c - (y_p(c) - y_p(u)): the bin's centre moved
-    by this residual. Zeros when no crossing is known."""
+    :func:`discretise_crossing` scores; :func:`.link.bmr_scalar`). The hit mapping ties a
+    hit to the crossing's offset from the paddle, c - p, so a target held in bin u at
+    offset c - u is met exactly at y_c - (y_p(c) - y_p(u)): the bin's centre moved by this
+    residual. Zeros when no crossing is known."""
     if not known:
         return np.zeros(bins.n_crossing)
+    _, sE, _ = _crossing_reduction(bins, y, var)
+    return sE - bins.paddle_y
+
+
+def _crossing_reduction(bins: Bins, y: float, var: float) -> tuple[Array, Array, Array]:
+    """:func:`.link.bmr_scalar` of N(y, var) (floored at 1e-12), obtained under the broad
+    N(0, PADDLE_PRIOR_SD^2), against each crossing bin's N(centre_c, w_c^2 / 12)."""
     edges = bins.crossing_edges
     centres, widths = 0.5 * (edges[:-1] + edges[1:]), np.diff(edges)
-    qE, qC = np.array([y]), np.array([[max(var, 1e-12)]])
-    pE, pC = np.zeros(1), np.array([[PADDLE_PRIOR_SD**2]])
-    sE = np.array(
-        [
-            bmr_reduced_posterior(qE, qC, pE, pC, np.array([c]), np.array([[w**2 / 12]]))[0][0]
-            for c, w in zip(centres, widths, strict=True)
-        ]
-    )
-    return sE - bins.paddle_y
+    return bmr_scalar(y, max(var, 1e-12), 0.0, PADDLE_PRIOR_SD**2, centres, widths**2 / 12)
 
 
 def crossing_transitions(bins: Bins) -> Array:

@@ -84,6 +84,35 @@ def bmr_reduced_posterior(
     return (sE[0] if rE.ndim == 1 else sE), sC
 
 
+def bmr_scalar(
+    qE: float, qV: float, pE: float, pV: float, rE: Array, rV: Array
+) -> tuple[Array, Array, Array]:
+    """One-dimensional model reduction against m reduced priors N(rE_m, rV_m), each with
+    its own variance: (dF_m, sE_m, sV_m), the closed forms of :func:`bmr_log_evidence` and
+    :func:`bmr_reduced_posterior` at k = 1 with precisions as scalars,
+
+        sP_m = 1/qV + 1/rV_m - 1/pV,  sV_m = 1 / sP_m,
+        sE_m = sV_m (qE / qV + rE_m / rV_m - pE / pV),
+        dF_m = 1/2 (ln qP + ln rP_m - ln pP - ln sP_m)
+               - 1/2 (qE^2 qP + rE_m^2 rP_m - pE^2 pP - sE_m^2 sP_m),
+
+    qP = 1/qV, rP_m = 1/rV_m, pP = 1/pV (sE_m^2 sP_m computed as b_m sE_m, b_m = sP_m sE_m),
+
+    vectorised over m (the general forms share one reduced covariance, so m priors of
+    different widths took m calls of a few k x k inversions each). ValueError when a
+    reduced posterior does not exist (some sP_m <= 0)."""
+    rE, rV = np.asarray(rE, dtype=float), np.asarray(rV, dtype=float)
+    qP, pP, rP = 1.0 / qV, 1.0 / pV, 1.0 / rV
+    sP = qP + rP - pP
+    if not (qP > 0 and pP > 0 and np.all(rP > 0) and np.all(sP > 0)):
+        raise ValueError("a reduced posterior of the one-dimensional model is not proper")
+    b = qP * qE - pP * pE + rP * rE
+    sE = b / sP
+    logdets = np.log(qP) + np.log(rP) - np.log(pP) - np.log(sP)
+    dF = 0.5 * logdets - 0.5 * (qE * qE * qP + rE * rE * rP - pE * pE * pP - b * sE)
+    return dF, sE, 1.0 / sP
+
+
 def bmr_shifted_means(qE: Array, qC: Array, pE: Array, pC: Array, candidate_means: Array) -> Array:
     """dF_m = (mu_q - eta)' P_p d - 1/2 d' (P_p - P_p S_q P_p) d, d = eta_m - eta.
 
