@@ -174,30 +174,6 @@ def test_flight_with_walls_matches_monte_carlo(cfg: Config, mean, tau) -> None:
     assert events == []
 
 
-@pytest.mark.parametrize(
-    "m",
-    [
-        [0.2, 0.1, -1.5, 0.8],  # straight
-        [0.2, 0.5, -1.5, 1.5],  # off the top wall
-        [-0.9, -0.3, -2.0, -1.0],  # into the player's paddle, then a wall
-        [0.9, 0.55, 3.0, 2.5],  # the opponent's line and a wall close together
-    ],
-)
-def test_ahead_walks_the_horizons_as_propagate_from_now(cfg: Config, m) -> None:
-    """ahead() takes each horizon on from the one before (unsorted, repeated horizons
-    among them); each equals propagate() from now to that horizon, to round-off."""
-    A = np.array([[3, 1, 1, 2], [1, 2, -1, 1], [1, -1, 4, 0], [2, 1, 0, 5]]) * 1e-5
-    e = flying(cfg, m, A @ A.T * 1e4 + np.diag([1e-5, 1e-5, 4e-4, 4e-4]), q=0.05)
-    horizons = np.array([0.16, 0.02, 0.3, 0.08, 0.08, 0.5, 0.0])
-    means, covs = e.ahead(horizons, 0.0)
-    for tau, mean, cov in zip(horizons, means, covs, strict=True):
-        want_m, want_P, _, _ = propagate(
-            e.m, e.P, float(tau), e.q, e.rules, 0.0, e.hit_var, e.corner_var
-        )
-        assert np.allclose(mean, want_m[:2], rtol=1e-12, atol=1e-12)
-        assert np.allclose(cov, want_P[:2, :2], rtol=1e-10, atol=1e-14)
-
-
 def test_unseen_the_belief_widens_as_a_random_acceleration_says(cfg: Config) -> None:
     """No sightings for 1 s: the position variance grows every step, by exactly
     q tau^3 / 3 + tau^2 P_vv + ... (the closed form of F P F' + Q at tau = 1 s)."""

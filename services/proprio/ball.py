@@ -269,15 +269,14 @@ def propagate(
     paddle_y: float,
     hit_var: float,
     corner_var: float = 0.0,
-    budget: int = MAX_REFLECTIONS,
 ) -> tuple[Array, Array, int, list[tuple[str, bool]]]:
     """tau seconds of the ball under the rules: flight between events, each reflection
     exact at its time (walls specular; paddles with restitution e and hit_var added to the
     velocity's variance, at the player's paddle also p_corner corner_var, p_corner from
-    :func:`corner_probability`), at most ``budget`` events followed (straight flight after).
-    Returns (m, P, reflections, paddle events (side, reflected))."""
+    :func:`corner_probability`). Returns (m, P, reflections, paddle events (side,
+    reflected))."""
     turns, events = 0, []
-    while turns + len(events) < budget:
+    while turns + len(events) < MAX_REFLECTIONS:
         nxt = _next_turn(m, rules, paddle_y, tau)
         if nxt is None:
             break
@@ -923,29 +922,12 @@ class BallEmbedding:
         )
 
     def ahead(self, horizons: Array, paddle_y: float) -> tuple[Array, Array]:
-        """Ball position moments tau ahead for each horizon: (k, 2) means, (k, 2, 2) covs.
-
-        One walk through the horizons in increasing order, each taken on from the one
-        before: straight flight composes (F(b) Q(a) F(b)' + Q(b) = Q(a + b) for the white
-        acceleration's Q) and every event falls at its own time either way, so this is
-        :func:`propagate` from now to each horizon, MAX_REFLECTIONS events in all."""
-        horizons = np.asarray(horizons, dtype=float)
+        """Ball position moments tau ahead for each horizon: (k, 2) means, (k, 2, 2) covs."""
         means, covs = np.empty((len(horizons), 2)), np.empty((len(horizons), 2, 2))
         y = paddle_y if math.isfinite(paddle_y) else math.inf
-        m, P, now, used = self.m, self.P, 0.0, 0
-        for i in np.argsort(horizons, kind="stable"):
-            tau = float(horizons[i])
-            m, P, turns, events = propagate(
-                m,
-                P,
-                tau - now,
-                self.q,
-                self.rules,
-                y,
-                self.hit_var,
-                self.corner_var,
-                budget=MAX_REFLECTIONS - used,
+        for i, tau in enumerate(horizons):
+            m, P, _, _ = propagate(
+                self.m, self.P, float(tau), self.q, self.rules, y, self.hit_var, self.corner_var
             )
-            now, used = tau, used + turns + len(events)
             means[i], covs[i] = m[:2], P[:2, :2]
         return means, covs
