@@ -376,3 +376,29 @@ def test_non_finite_coefficients_are_refused(
     spoilt[1, 2] = bad
     with pytest.raises(ValueError, match="non-finite"):
         locator.locate(cells, spoilt, box_r, box_c)
+
+
+def test_what_the_locator_keeps_changes_no_answer(scene: Scene, locator: BallLocator) -> None:
+    """The same cells and box met again with other coefficients (a ball elsewhere in the
+    block, the opponent's paddle beside it): every answer equals a fresh locator's, and the
+    arrays kept cannot be written."""
+    import collections
+    import dataclasses
+
+    kept = dataclasses.replace(locator, _cache=collections.OrderedDict())
+    x0, y0 = OPPONENT_X - 0.06, 0.1
+    for dx, dy in [(0.0, 0.0), (0.01, -0.02), (-0.012, 0.015), (0.0, 0.0)]:
+        cells, _, box_r, box_c = sample_on_ball(render(scene, (x0, y0), -0.5, 0.1), x0, y0, 4)
+        image = render(scene, (x0 + dx, y0 + dy), -0.5, 0.1 + dy)
+        nx, ny = geo.cell_centre_norm(geo.Cell(*cells[0]))
+        same_cells, coeffs = wavelets.foveal_sample(image, float(nx), float(ny), 4)
+        assert np.array_equal(same_cells, cells)
+        fresh = dataclasses.replace(locator, _cache=collections.OrderedDict())
+        args = (cells, coeffs, box_r, box_c, None, OPPONENT_LINE)
+        got, want = kept.locate_with_evidence(*args), fresh.locate_with_evidence(*args)
+        assert np.array_equal(got.mean, want.mean) and np.array_equal(got.cov, want.cov)
+        assert got.log_bf == want.log_bf and got.paddle == want.paddle
+    assert len(kept._cache) == 2  # one lattice and one set of paddle places, met four times
+    R = next(iter(kept._cache.values()))[0]
+    with pytest.raises(ValueError):
+        R[0] = 0.0

@@ -27,7 +27,8 @@ patch, computed once.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import collections
+from dataclasses import dataclass, field
 
 import numpy as np
 import pywt
@@ -54,6 +55,10 @@ FLOOR_VAR_PX = 0.3**2
 # Lattice step (px) of an unknown paddle's y: finer than a pixel, so each pixel row's
 # coverage gets its share of the flat prior.
 PADDLE_STEP_PX = 0.25
+# Lattices kept by (cells, box) and paddle places by (cells, line): the eye lands on a few
+# hundred block centres, so the same sample cells and boxes come back (half of them within
+# a few serves). An entry holds at most about 250 kB (h = 5's box), the cache 32 MB.
+CACHE_SIZE = 128
 
 
 @dataclass(frozen=True)
@@ -163,6 +168,12 @@ class BallLocator:
     kernels: tuple[Array, ...]  # per level: K_k (3, 2^k, 2^k)
     contrast: float = CONTRAST
     noise_sd: float = NOISE_SD
+    # What depends only on the sample's cells and the box (or the paddle's line), never on
+    # the coefficients: computed once per key, kept for CACHE_SIZE keys (least recent out).
+    # Read-only by contract; the answers are the same arrays either way.
+    _cache: collections.OrderedDict = field(
+        default_factory=collections.OrderedDict, compare=False, repr=False
+    )
 
     @classmethod
     def build(cls, contrast: float = CONTRAST, noise_sd: float = NOISE_SD) -> BallLocator:
@@ -220,6 +231,31 @@ class BallLocator:
         return contrast * out
 
     def paddle_hypotheses(self, cells: Array, line: PaddleLine) -> PaddleHypotheses:
+        """:meth:`_paddle_hypotheses`, kept per (cells, line)."""
+        cells = np.asarray(cells, dtype=int)
+        key = ("paddle", cells.tobytes(), cells.shape, line)
+
+        def build() -> PaddleHypotheses:
+            places = self._paddle_hypotheses(cells, line)
+            for a in (places.R, places.ln_prior, places.y, places.y_var):
+                a.flags.writeable = False
+            return places
+
+        return self._cached(key, build)
+
+    def _cached(self, key: tuple, build):
+        """The cache's value for key, built (and the oldest key dropped) when absent."""
+        cache = self._cache
+        value = cache.get(key)
+        if value is None:
+            value = cache[key] = build()
+            if len(cache) > CACHE_SIZE:
+                cache.popitem(last=False)
+        else:
+            cache.move_to_end(key)
+        return value
+
+    def _paddle_hypotheses(self, cells: Array, line: PaddleLine) -> PaddleHypotheses:
         """line's paddle at each y on a PADDLE_STEP_PX lattice over its travel that touches
         the sample, and one hypothesis of none (the paddle elsewhere, R = 0) carrying the
         rest of the flat prior; no hypotheses at all when no place on the travel touches
@@ -312,16 +348,12 @@ class BallLocator:
 
             p(o | v) ∝ p(o) [mean_p N(v; R_o + d(p), sigma^2 I) + N(v; R_o, sigma^2 I)].
         """
-        r = np.arange(box_rows[0], box_rows[1] + 1e-9, STEP_PX)
-        c = np.arange(box_cols[0], box_cols[1] + 1e-9, STEP_PX)
-        R, C = np.meshgrid(r, c, indexing="ij")
-        R, C = R.ravel(), C.ravel()
         seen = np.asarray(coeffs, dtype=float)
         if not np.isfinite(seen).all():
             raise ValueError("a foveal sample with non-finite coefficients cannot be located")
         if others is not None:
             seen = seen - others
-        D = self.predicted(cells, R, C).reshape(len(R), -1)  # d(p), flattened
+        R, C, D, sq_d = self._lattice(np.asarray(cells, dtype=int), box_rows, box_cols)
         places = (
             self.paddle_hypotheses(cells, free_paddle)
             if free_paddle is not None
@@ -332,7 +364,7 @@ class BallLocator:
             paddles, ln_prior = np.zeros((1, *seen.shape)), np.zeros(1)
         V = seen.reshape(1, -1) - paddles.reshape(len(paddles), -1)  # (n_h, F)
         sq_v = (V**2).sum(axis=1)
-        sq = sq_v[None, :] - 2.0 * D @ V.T + (D**2).sum(axis=1)[:, None]
+        sq = sq_v[None, :] - 2.0 * D @ V.T + sq_d[:, None]
         scale = 0.5 / self.noise_sd**2
         log_joint = -scale * sq  # ln p(v | p, o) up to a constant, (candidates, places)
         log_lik = _log_sum_exp(log_joint + ln_prior[None, :], axis=1)
@@ -350,6 +382,29 @@ class BallLocator:
             fix = _paddle_fix(places, ln_prior + np.logaddexp(with_ball, -scale * sq_v))
         mean = np.array([float(x), float(y)])
         return Located(mean, geo.pixel_cov_to_world(cov_rc), log_bf, fix)
+
+    def _lattice(
+        self, cells: Array, box_rows: tuple[float, float], box_cols: tuple[float, float]
+    ) -> tuple[Array, Array, Array, Array]:
+        """The candidate centres (rows R, cols C: the half-pixel lattice over the box), d(p)
+        flattened (candidates, 3 n_cells) and |d(p)|^2 per candidate, kept per (cells,
+        box)."""
+        box = (float(box_rows[0]), float(box_rows[1]), float(box_cols[0]), float(box_cols[1]))
+        key = ("lattice", cells.tobytes(), cells.shape, box)
+
+        def build() -> tuple[Array, Array, Array, Array]:
+            r = np.arange(box[0], box[1] + 1e-9, STEP_PX)
+            c = np.arange(box[2], box[3] + 1e-9, STEP_PX)
+            R, C = np.meshgrid(r, c, indexing="ij")
+            R, C = R.ravel(), C.ravel()
+            D = self.predicted(cells, R, C).reshape(len(R), -1)
+            for a in (R, C, D):
+                a.flags.writeable = False
+            sq_d = (D**2).sum(axis=1)
+            sq_d.flags.writeable = False
+            return R, C, D, sq_d
+
+        return self._cached(key, build)
 
 
 def _paddle_fix(places: PaddleHypotheses, log_post: Array) -> PaddleFix:
