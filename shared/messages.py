@@ -356,7 +356,7 @@ class SensoryBelief(Message):
     def check_together(self) -> None:
         if self.opponent_seen and not self.opponent_var > 0.0:
             raise MessageError(f"{self.SCHEMA}: an opponent sighting needs a positive variance")
-        if np.any(self.block_hi <= self.block_lo):
+        if (self.block_hi <= self.block_lo).any():
             raise MessageError(f"{self.SCHEMA}: block_hi must exceed block_lo")
         if self.ball_cov[0, 0] < 0 or self.ball_cov[1, 1] < 0:
             raise MessageError(f"{self.SCHEMA}: a negative variance in ball_cov")

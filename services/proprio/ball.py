@@ -754,7 +754,7 @@ class BallEmbedding:
         surprise.
         """
         z, R = np.asarray(z, dtype=float), np.asarray(R, dtype=float)
-        if z.shape != (2,) or not np.all(np.isfinite(z)) or not np.all(np.isfinite(R)):
+        if z.shape != (2,) or not np.isfinite(z).all() or not np.isfinite(R).all():
             return False
         return bool(self._at(t_obs, lambda: self._fuse(z, R)))
 
@@ -779,8 +779,8 @@ class BallEmbedding:
         if (
             lo.shape != (2,)
             or hi.shape != (2,)
-            or not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)))
-            or not np.all(hi > lo)
+            or not (np.isfinite(lo).all() and np.isfinite(hi).all())
+            or not (hi > lo).all()
             or not 0.0 <= ratio < 1.0
         ):
             return 0.0

@@ -200,7 +200,7 @@ class SensoryCore:
         ):
             return
         q_what, _ = self.vision.recognise(sample.cells, sample.coeffs)
-        if np.all(np.isfinite(q_what)):
+        if np.isfinite(q_what).all():
             self.landed = np.asarray(q_what, dtype=float)
             self.landed_t = float(sample.frame_t)
             self.landed_sample = (np.asarray(sample.cells), np.asarray(sample.coeffs))
@@ -251,7 +251,7 @@ class SensoryCore:
         in time for a sample within the fixation (oculomotor.landing_time; None before the
         eye is sensed, or with cfg.landing_aware off)."""
         eye = None if self.fovea is None else np.asarray(self.fovea.eye, dtype=float)
-        if not self.cfg.landing_aware or eye is None or not np.all(np.isfinite(eye)):
+        if not self.cfg.landing_aware or eye is None or not np.isfinite(eye).all():
             return None
         t_land = landing_time(
             eye, self._targets, self._target_half, self._eye_speed, self.cfg.eye_kappa

@@ -84,10 +84,10 @@ class OculomotorState:
 
 def clip_norm(a: Array, limit: float) -> Array:
     """a * min(1, limit / |a|): the norm capped, the direction kept; a NaN a gives 0."""
-    if not np.all(np.isfinite(a)):
+    if not np.isfinite(a).all():
         # An infinite component keeps its sign (the direction is still meaningful); a NaN
         # carries no direction at all.
-        if np.any(np.isnan(a)):
+        if np.isnan(a).any():
             return np.zeros_like(a)
         a = np.where(np.isinf(a), np.sign(a) * limit, 0.0)
     norm = math.hypot(float(a[0]), float(a[1]))
@@ -176,7 +176,7 @@ class EyeBelief:
         """eta = the target location (2,), the prior mean of the cause v; a non-finite
         target keeps the last one (a bad message must not fling the eye)."""
         target = np.asarray(target, dtype=float).reshape(NV)
-        if np.all(np.isfinite(target)):
+        if np.isfinite(target).all():
             self.gf.set_eta(target)
 
     # -- the step -----------------------------------------------------------------------
@@ -204,14 +204,14 @@ class EyeBelief:
         beyond what the plant can do); it is never NaN.
         """
         e = None if eye_sensed is None else np.asarray(eye_sensed, dtype=float).reshape(-1)
-        sensed = e is not None and e.shape == (NY,) and bool(np.all(np.isfinite(e)))
+        sensed = e is not None and e.shape == (NY,) and bool(np.isfinite(e).all())
         y = e if sensed else self._efference_prediction()
         self.set_eta(target)
         self._set_precision(sensed)
         self.gf.step(y)
         a = clip_norm(self.gf.action(), self.speed_limit)
         self.gf.a[:] = a
-        if not np.all(np.isfinite(self.gf.x)) or not np.all(np.isfinite(self.gf.v)):
+        if not np.isfinite(self.gf.x).all() or not np.isfinite(self.gf.v).all():
             self._reset_belief(y)
         if self._accumulated is not None:
             self._accumulated = self._accumulated + self._dF(self._candidates)
