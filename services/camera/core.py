@@ -16,6 +16,7 @@ only slower); e is clipped to the square [-1, 1]^2 after each step.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -118,12 +119,17 @@ class Schedule:
 
 @dataclass(frozen=True)
 class Snapshot:
-    """One rendered frame: grey image, its 8-bit copy, its pyramid, the state's t."""
+    """One rendered frame: grey image, its pyramid, the state's t; its 8-bit copy made
+    when first asked for (camera/frame publishes a few frames a second of the renders)."""
 
     grey: np.ndarray
-    image: np.ndarray
     pyramid: wavelets.HaarPyramid
     frame_t: float
+
+    @functools.cached_property
+    def image(self) -> np.ndarray:
+        """round(255 I), uint8 (the Frame message's image)."""
+        return grey_to_uint8(self.grey)
 
 
 # --- the core ---------------------------------------------------------------------------
@@ -216,7 +222,7 @@ class CameraCore:
             state.opponent,
         )
         grey = self.renderer.grey(self.data)
-        return Snapshot(grey, grey_to_uint8(grey), wavelets.pyramid(grey), float(state.t))
+        return Snapshot(grey, wavelets.pyramid(grey), float(state.t))
 
     def _fovea(self, snap: Snapshot, stamp: float) -> Fovea:
         e = self.eye.e
