@@ -63,6 +63,7 @@ whose bin is unpredictable), so G is taken over o_intero alone.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import math
 import os
@@ -173,6 +174,13 @@ class Bins:
         ix, _, ih = self.unravel(s)
         return (np.asarray(ix) == 0) & (np.cos(self.heading_angles()[ih]) < 0)
 
+    @functools.cached_property
+    def arriving(self) -> Array:
+        """(n,) bool: :meth:`arrives` of every state, computed once (read-only)."""
+        out = self.arrives(np.arange(self.n_states))
+        out.flags.writeable = False
+        return out
+
     def offsets(self) -> Array:
         """(nc, np): c - p + np - 1, the tied offset index of each crossing and paddle bin."""
         c, p = np.arange(self.n_crossing)[:, None], np.arange(self.n_paddle)[None, :]
@@ -216,7 +224,12 @@ class Bins:
     def reduced_priors(self) -> tuple[Array, Array]:
         """Each state's reduced prior N(rE_s, rC) over (bx, by, bvx, bvy): the bin's
         centre, the heading's velocity at the typical speed; rC the moments of a uniform
-        bin (w^2 / 12) and of the sector's arc (speed 2 pi / nh)^2 / 12 per velocity axis."""
+        bin (w^2 / 12) and of the sector's arc (speed 2 pi / nh)^2 / 12 per velocity axis.
+        Computed once per grid (read-only arrays)."""
+        return self._reduced_priors
+
+    @functools.cached_property
+    def _reduced_priors(self) -> tuple[Array, Array]:
         xc = 0.5 * (self.x_edges[:-1] + self.x_edges[1:])
         yc = 0.5 * (self.y_edges[:-1] + self.y_edges[1:])
         angles = self.heading_angles()
@@ -234,6 +247,7 @@ class Bins:
         wx, wy = np.diff(self.x_edges)[0], np.diff(self.y_edges)[0]
         arc = self.speed * 2.0 * math.pi / self.headings
         cov = np.diag([wx**2 / 12, wy**2 / 12, arc**2 / 12, arc**2 / 12])
+        means.flags.writeable = cov.flags.writeable = False
         return means, cov
 
 
@@ -405,7 +419,7 @@ def arrival_clock(bins: Bins, q_ball: Array, B_ball: Transitions, horizon: int) 
     z_(tau + 1) ~ q_tau (from z_0 of :func:`arrival_start`), so planning over (z, c, p)
     gives the same G as over (s_tau, c, p_(tau + 1)) at 2 (H + 1) states instead of nx ny nh.
     The last clock state stays where it is."""
-    arrive = bins.arrives(np.arange(bins.n_states))
+    arrive = bins.arriving
     q, marg = np.asarray(q_ball, float), []
     for _ in range(horizon):
         p = float(q[arrive].sum())
@@ -423,7 +437,7 @@ def arrival_clock(bins: Bins, q_ball: Array, B_ball: Transitions, horizon: int) 
 def arrival_start(bins: Bins, q_ball: Array, horizon: int) -> Array:
     """q(z_0): the clock at 0, a ~ q_0(a) (see :func:`arrival_clock`; the engine scores
     only the states after a transition, so z_0's split is never judged)."""
-    p = float(np.asarray(q_ball)[bins.arrives(np.arange(bins.n_states))].sum())
+    p = float(np.asarray(q_ball)[bins.arriving].sum())
     z = np.zeros(2 * (horizon + 1))
     z[:2] = 1.0 - p, p
     return z
@@ -447,9 +461,10 @@ class Transitions:
     counts: sparse.csc_matrix
     flat: float
 
-    @property
+    @functools.cached_property
     def scale(self) -> Array:
-        """1 / (sum_i b[i, j] + n c) per column j."""
+        """1 / (sum_i b[i, j] + n c) per column j (once per instance: learning makes new
+        counts, and so a new Transitions, never changes these in place)."""
         n = self.counts.shape[0]
         return 1.0 / (np.asarray(self.counts.sum(axis=0)).ravel() + n * self.flat)
 
