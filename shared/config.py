@@ -143,6 +143,7 @@ class SensoryConfig:
     prior_floor: float = rng(0.0, 0.5)
     eye_kappa: float = rng(0.1, 1e5)
     landing_aware: bool = rng()
+    place_information: bool = rng()
 
 
 @dataclass(frozen=True)

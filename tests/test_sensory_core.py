@@ -307,3 +307,52 @@ def test_the_eye_filter_s_cached_exponentials_move_the_eye_as_the_recomputed_one
     assert (phi.misses, phi.hits, phi.computed) == (8, 492, 4)
     assert np.abs(np.diff(cached[:, :2], axis=0)).max() > 0.01  # the eye did travel
     assert np.all(np.abs(cached - plain) <= 1e-9 * np.abs(plain).max(axis=0))
+
+
+def prediction(t: float, cov: np.ndarray) -> ProprioBelief:
+    """A level-3 belief at t predicting the ball at the centre with covariance cov at
+    every horizon (0.02-0.16 s ahead)."""
+    horizons = np.array([0.02, 0.08, 0.16])
+    return ProprioBelief(
+        t=t,
+        mean=np.zeros(8),
+        cov=np.eye(8),
+        y_star=0.0,
+        target_source="prediction",
+        free_energy=0.0,
+        action=0.0,
+        ball_seen=True,
+        evidence_age_s=0.0,
+        pred_t=t + horizons,
+        pred_mean=np.zeros((3, 2)),
+        pred_cov=np.repeat(np.asarray(cov, dtype=float)[None], 3, axis=0),
+    )
+
+
+def test_a_look_s_place_information_is_what_its_quadrant_tells(
+    cfg: Config, small_vision_model
+) -> None:
+    """I_h = sum over x, y of 1/2 ln(1 + var / s_h^2) against level 3's prediction: a
+    prediction as uncertain as a sample's own finding gives ln 2 per axis; finer looks
+    tell more; none without a fresh prediction or with place_information off; the sd of
+    an h = 5 sample's place is the quadrant's, 5.4 cm (about what the locator gives)."""
+    import dataclasses
+
+    from services.sensory.core import PLACE_VAR_M2
+
+    sensory = SensoryCore(cfg, small_vision_model[0])
+    assert sensory._place_information(1.0) is None  # no prediction yet
+    sd5 = math.sqrt(PLACE_VAR_M2[4])
+    assert 0.050 < sd5 < 0.058
+    var = PLACE_VAR_M2[2]
+    sensory.prediction = prediction(t=1.0, cov=np.diag([var, 4.0 * var]))
+    got = sensory._place_information(1.0)
+    assert got[2] == pytest.approx(0.5 * math.log(2.0) + 0.5 * math.log(5.0))
+    assert np.all(np.diff(got) < 0)  # finer looks place the ball better
+    assert sensory._place_information(1.0 + 10.0) is None  # the prediction went stale
+    off = dataclasses.replace(
+        cfg, sensory=dataclasses.replace(cfg.sensory, place_information=False)
+    )
+    quiet = SensoryCore(off, small_vision_model[0])
+    quiet.prediction = sensory.prediction
+    assert quiet._place_information(1.0) is None

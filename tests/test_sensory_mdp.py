@@ -114,6 +114,24 @@ def test_landing_scales_the_information_and_keeps_the_preference(seed: int) -> N
     assert np.abs(m.expected_free_energy(q, background, np.ones_like(p_land)) - plain).max() < 1e-12
 
 
+@pytest.mark.parametrize("seed", [0, 1])
+def test_the_place_information_is_a_second_epistemic_term(seed: int) -> None:
+    """With place (5,): G = the G without it - p_land m I_h, m the block's mass, to 1e-12;
+    place = 0 is the plain G."""
+    m, q, background, _ = random_problem(seed)
+    rng = np.random.default_rng(seed + 20)
+    p_land = rng.random((N_ACUITY, m.n_cells))
+    place = rng.random(N_ACUITY) * 3.0
+    masses = m.block_masses(q)
+    for land in (None, p_land):
+        plain = m.expected_free_energy(q, background, land)
+        got = m.expected_free_energy(q, background, land, place)
+        weight = masses if land is None else land * masses
+        assert np.abs(got - (plain - weight * place[:, None])).max() < 1e-12
+        zero = m.expected_free_energy(q, background, land, np.zeros(N_ACUITY))
+        assert np.abs(zero - plain).max() < 1e-12
+
+
 def test_a_flat_prior_is_searched_within_the_eye_s_reach() -> None:
     """A flat q(B), the eye near the table's lower right corner (0.9, -0.6): the plain G,
     the same for every block of an acuity, takes the grid's first block (the upper left

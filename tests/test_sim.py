@@ -531,10 +531,11 @@ def test_the_lockstep_hands_over_what_the_bus_would_carry(small_vision_model) ->
         assert_same_as_decoded(messages.received(msg), messages.decode(messages.encode(msg)))
 
 
-# A short run's figures, pinned before the lockstep's speed work (#23) so that a faster
-# lockstep is seen to compute the same match. Counts (ints) must match exactly; real
-# figures to PINNED_REL, which leaves room for reordered sums (round-off) and none for a
-# single changed decision (one saccade or paddle step moves them by far more).
+# A short run's figures, pinned so that a faster lockstep (#23) is seen to compute the same
+# match (re-pinned only with a change of what the agent does, said in its commit). Counts
+# (ints) must match exactly; real figures to PINNED_REL, which leaves room for reordered
+# sums (round-off) and none for a single changed decision (one saccade or paddle step
+# moves them by far more).
 PINNED_REL = 1e-6
 PINNED_FIELDS = (
     "hits",
@@ -560,12 +561,12 @@ PINNED: dict[str, dict[str, Any]] = {
         "steps": 1965,
         "messages": 3690,
         "fixations": 98,
-        "ball_rmse_m": 0.028152363654775168,
-        "ball_rmse_in_play_m": 0.02932983786449416,
-        "gaze_on_ball_rate": 0.9489795918367347,
+        "ball_rmse_m": 0.031293247930287704,
+        "ball_rmse_in_play_m": 0.03260208980332191,
+        "gaze_on_ball_rate": 0.9183673469387755,
         "crossings": 1,
-        "target_error_m_p50": 0.0402183975064315,
-        "l4_target_error_m_p50": 0.03339005694407987,
+        "target_error_m_p50": 0.003991767079819519,
+        "l4_target_error_m_p50": 0.02327912881936714,
     },
     "oracle": {
         "hits": 3,

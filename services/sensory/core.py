@@ -36,7 +36,15 @@ from shared import world
 from shared.config import Config
 from shared.messages import EyeCmd, Fovea, Message, ProprioBelief, SensoryBelief
 from shared.service import Output, Subscription
-from shared.vision.locate import BALL_RADIUS_PX, BallLocator, Located, PaddleFix, PaddleLine
+from shared.vision.locate import (
+    BALL_RADIUS_PX,
+    FLOOR_VAR_PX,
+    STEP_PX,
+    BallLocator,
+    Located,
+    PaddleFix,
+    PaddleLine,
+)
 from shared.vision.model import WeakModels
 
 from . import mdp
@@ -64,6 +72,12 @@ OPPONENT_SEEN_P = 0.9
 # Level 3's opponent y counts as known, and its blocks are foreseen to read "opponent",
 # within this standard deviation (m).
 OPPONENT_KNOWN_SD = 0.05
+# s_h^2 (m^2), h = 1..5: how well an acuity-h sample places a ball it holds (see
+# SensoryCore._place_information): a quadrant of its finest cell, plus the locator's lattice
+# and floor variances.
+PLACE_VAR_M2 = (
+    (2.0 ** np.arange(5)) ** 2 / 12 + STEP_PX**2 / 12 + FLOOR_VAR_PX
+) * geo.METRES_PER_PIXEL**2
 # Due times are k / rate; a tick a hair early still counts.
 TIME_EPS = 1e-9
 
@@ -236,7 +250,9 @@ class SensoryCore:
                 shared_ratio = 1.0 if self._paddle_reading() else ratio
             out.append((BELIEF_TOPIC, self._belief(t, what, sighting, shared_ratio, opponent)))
         prior = self._prior(t + self.period)
-        G = self.model.expected_free_energy(prior, background, self._landing())
+        G = self.model.expected_free_energy(
+            prior, background, self._landing(), self._place_information(t + self.period)
+        )
         alpha = self.cfg.alpha if self.cfg.selection == "sample" else None
         L, h = mdp.choose(G, alpha, self.rng)
         self.q, self.fixation, self.fixation_t = prior, (L, h), t
@@ -257,6 +273,31 @@ class SensoryCore:
             eye, self._targets, self._target_half, self._eye_speed, self.cfg.eye_kappa
         )
         return landing_probability(t_land, self.period, self._eye_tick)
+
+    def _place_information(self, when: float) -> Array | None:
+        """I_h (5,): what an acuity-h sample holding the ball tells of where it lies, in
+        nats, against level 3's prediction at ``when`` (None with place_information off or
+        no fresh prediction),
+
+            I_h = sum over x, y of 1/2 ln(1 + var_a / s_h^2),
+
+        the information of a Gaussian prior var_a by a finding of variance s_h^2, per axis.
+        s_h^2 = (2^(h-1) px)^2 / 12 + the locator's lattice and floor variances: a sample's
+        level-k triplet says in which half of its cell, across and along, the ball lies, so
+        its finest cell (level h, 2^h px) places a ball only within a quadrant of it
+        (uniform over 2^(h-1) px a side), an upper bound that holds for any table and
+        ball (the disk's coverage of the quadrant's edges can only tell more)."""
+        p = self.prediction
+        if (
+            not self.cfg.place_information
+            or p is None
+            or not len(p.pred_t)
+            or when - p.t > self.cfg.prediction_timeout_s + self.period
+        ):
+            return None
+        _, cov = predicted_at(p, when)
+        var = np.clip(np.diag(np.asarray(cov, dtype=float)), 0.0, None)
+        return 0.5 * np.log1p(var[None, :] / PLACE_VAR_M2[:, None]).sum(axis=1)
 
     def _prior(self, when: float) -> Array:
         """The prior over B for the next fixation (and o(B) advanced by the fixation).

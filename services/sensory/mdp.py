@@ -171,7 +171,11 @@ class SaccadeModel:
         return told * ball + (1.0 - told) * self.outside_rows(background)
 
     def expected_free_energy(
-        self, q: Array, background: Array | None = None, p_land: Array | None = None
+        self,
+        q: Array,
+        background: Array | None = None,
+        p_land: Array | None = None,
+        place: Array | None = None,
     ) -> Array:
         """G[h-1, L] = risk + ambiguity for every saccade (L, h), by block masses.
 
@@ -180,7 +184,11 @@ class SaccadeModel:
         in the block in time for a sample, the sample, and so the information, comes only
         then, the outcome's preference still counted: G = -p_land I - E_q(o)[ln C(o)]. A
         search of a flat prior then looks near the eye first; without it, a search sends
-        looks to blocks too far to reach within the fixation, which teach nothing."""
+        looks to blocks too far to reach within the fixation, which teach nothing.
+
+        With place (5,): I_h, the information (nats) an acuity-h sample that holds the ball
+        gives of where it is (the sensory core's :meth:`place_information`), a second
+        epistemic term: G -= p_land m I_h, the ball in the block with probability m."""
         m = self.block_masses(q)[..., None]  # (5, n, 1)
         inside = self.inside_rows(background)  # (5, n or 1, 4)
         outside = self.outside_rows(background)  # (5, n, 4)
@@ -189,9 +197,12 @@ class SaccadeModel:
         risk = -outcome_entropy - q_what @ self.ln_C
         ambiguity = m[..., 0] * entropy(inside) + (1.0 - m[..., 0]) * entropy(outside)
         G = risk + ambiguity
-        if p_land is None:
-            return G
-        return G + (1.0 - p_land) * (outcome_entropy - ambiguity)
+        if p_land is not None:
+            G = G + (1.0 - p_land) * (outcome_entropy - ambiguity)
+        if place is not None:
+            gain = m[..., 0] * np.asarray(place, dtype=float)[:, None]
+            G = G - (gain if p_land is None else p_land * gain)
+        return G
 
     def block_centres(self, centres: Array) -> Array:
         """(5, n, 2): the centre of block_h(L) for every acuity and fixation, from the
