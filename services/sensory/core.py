@@ -17,8 +17,10 @@ Every 1 / mdp_rate_hz of sim time (a fixation) the discrete level (:mod:`.mdp`):
    fixation's end integrated over the cells, times what this level alone has found since
    the ball was last seen (its negative findings, diffused over each fixation: the own
    transition), when that prediction is fresh; else q(B) diffused;
-4. picks the next saccade (L, h) by expected free energy and hands its block centre to the
-   oculomotor DEM as the attracting location.
+4. picks the next saccade (L, h) by expected free energy (what the look will show, and
+   how well it will place the ball against level 3's prediction:
+   :meth:`SensoryCore._place_information`) and hands its block centre to the oculomotor
+   DEM as the attracting location.
 
 At the eye rate (rate_hz) the DEM (:class:`.oculomotor.EyeBelief`) steps on the sensed eye
 position and its action goes out as ``camera/cmd/eye`` with the chosen acuity.
