@@ -289,13 +289,8 @@ class SensoryCore:
         its finest cell (level h, 2^h px) places a ball only within a quadrant of it
         (uniform over 2^(h-1) px a side), an upper bound that holds for any table and
         ball (the disk's coverage of the quadrant's edges can only tell more)."""
-        p = self.prediction
-        if (
-            not self.cfg.place_information
-            or p is None
-            or not len(p.pred_t)
-            or when - p.t > self.cfg.prediction_timeout_s + self.period
-        ):
+        p = self._fresh_prediction(when)
+        if not self.cfg.place_information or p is None:
             return None
         _, cov = predicted_at(p, when)
         var = np.clip(np.diag(np.asarray(cov, dtype=float)), 0.0, None)
@@ -316,13 +311,25 @@ class SensoryCore:
         over the fixations, and a lost ball's table-wide prediction (sd 0.84 x 0.42 m) would
         shrink into a search of the middle, never reaching the ends where the ball is.
         """
-        p, s = self.prediction, self.cfg
-        if p is None or not len(p.pred_t) or when - p.t > s.prediction_timeout_s + self.period:
+        p = self._fresh_prediction(when)
+        if p is None:
             self.own = self._diffused(self.q)  # all this level knows is its own
             return self.own
         self.own = self._diffused(self.own)
         prior = self.own * self._top_down(*predicted_at(p, when))
         return prior / prior.sum()
+
+    def _fresh_prediction(self, when: float) -> ProprioBelief | None:
+        """Level 3's newest belief if its prediction still holds at ``when``: at most
+        prediction_timeout_s (plus a fixation) old and with horizons; else None."""
+        p = self.prediction
+        if (
+            p is None
+            or not len(p.pred_t)
+            or when - p.t > self.cfg.prediction_timeout_s + self.period
+        ):
+            return None
+        return p
 
     def _top_down(self, mean: Array, cov: Array) -> Array:
         """Level 3's prediction N(mean, cov) integrated over the cells; a prediction no more
