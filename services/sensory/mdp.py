@@ -26,7 +26,9 @@ On the level-3 grid (16 x 32 cells of 8 x 8 px; DESIGN.md "Level 1+2 — sensory
 
   with q(what | L, h) = m I + (1 - m) R_h[c], m = q(B in block_h(L)), I the row for the
   ball in the block, and the ambiguity m H[I] + (1 - m) H[R_h[c]]: both need only the
-  block masses m, box sums of q(B) (never the dense 4 x 512 x 512 x 5 likelihood);
+  block masses m, box sums of q(B) (never the dense 4 x 512 x 512 x 5 likelihood); the
+  sensory core adds what a look would tell of where the ball lies (see
+  :meth:`SaccadeModel.expected_free_energy`);
 - after the fixation the soft outcome r (the recognised class distribution) updates q(B)
   exactly: q(B) ∝ q(B) p(r | B, L, h), p(r | B) = r . p(what | B, L, h) (SPM's ln(O A)):
   seeing the ball concentrates q(B) in the block, not seeing it empties the block
@@ -187,7 +189,7 @@ class SaccadeModel:
         looks to blocks too far to reach within the fixation, which teach nothing.
 
         With place (5,): I_h, the information (nats) an acuity-h sample that holds the ball
-        gives of where it is (the sensory core's :meth:`place_information`), a second
+        gives of where it is (``SensoryCore._place_information``), a second
         epistemic term: G -= p_land m I_h, the ball in the block with probability m."""
         m = self.block_masses(q)[..., None]  # (5, n, 1)
         inside = self.inside_rows(background)  # (5, n or 1, 4)
