@@ -28,7 +28,9 @@ patch, computed once.
 from __future__ import annotations
 
 import collections
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import TypeVar
 
 import numpy as np
 import pywt
@@ -39,6 +41,7 @@ from shared import world
 from .wavelets import MODE, WAVELET
 
 Array = np.ndarray
+T = TypeVar("T")
 
 BALL_RADIUS_PX = world.BALL_RADIUS / geo.METRES_PER_PIXEL
 STEP_PX = 0.5  # the lattice of candidate centres
@@ -243,7 +246,7 @@ class BallLocator:
 
         return self._cached(key, build)
 
-    def _cached(self, key: tuple, build):
+    def _cached(self, key: tuple, build: Callable[[], T]) -> T:
         """The cache's value for key, built (and the oldest key dropped) when absent."""
         cache = self._cache
         value = cache.get(key)
