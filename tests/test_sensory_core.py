@@ -82,23 +82,31 @@ def test_the_resting_ball_is_found_and_kept_in_view(rest_run) -> None:
     assert max(errors) < 0.2
 
 
-def test_level_three_prediction_is_read_between_its_horizons() -> None:
-    """predicted_at interpolates linearly between the bracketing horizons and holds the
-    nearest one outside them."""
-    p = ProprioBelief(
-        t=1.0,
+def prediction(
+    t: float, pred_t: np.ndarray, pred_mean: np.ndarray, pred_cov: np.ndarray
+) -> ProprioBelief:
+    """A level-3 belief at t whose ball predictions at the times pred_t are N(pred_mean,
+    pred_cov) (the rest of it at rest)."""
+    return ProprioBelief(
+        t=t,
         mean=np.zeros(8),
         cov=np.eye(8),
         y_star=0.0,
-        target_source="tracking",
+        target_source="prediction",
         free_energy=0.0,
         action=0.0,
         ball_seen=True,
         evidence_age_s=0.0,
-        pred_t=np.array([1.02, 1.04]),
-        pred_mean=np.array([[0.0, 0.0], [0.2, -0.1]]),
-        pred_cov=np.array([np.eye(2), 3 * np.eye(2)]),
+        pred_t=np.asarray(pred_t, dtype=float),
+        pred_mean=np.asarray(pred_mean, dtype=float),
+        pred_cov=np.asarray(pred_cov, dtype=float),
     )
+
+
+def test_level_three_prediction_is_read_between_its_horizons() -> None:
+    """predicted_at interpolates linearly between the bracketing horizons and holds the
+    nearest one outside them."""
+    p = prediction(1.0, [1.02, 1.04], [[0.0, 0.0], [0.2, -0.1]], [np.eye(2), 3 * np.eye(2)])
     mean, cov = predicted_at(p, 1.035)
     assert mean == pytest.approx([0.15, -0.075]) and cov == pytest.approx(2.5 * np.eye(2))
     assert predicted_at(p, 0.9)[0] == pytest.approx([0.0, 0.0])
@@ -309,26 +317,6 @@ def test_the_eye_filter_s_cached_exponentials_move_the_eye_as_the_recomputed_one
     assert np.all(np.abs(cached - plain) <= 1e-9 * np.abs(plain).max(axis=0))
 
 
-def prediction(t: float, cov: np.ndarray) -> ProprioBelief:
-    """A level-3 belief at t predicting the ball at the centre with covariance cov at
-    every horizon (0.02-0.16 s ahead)."""
-    horizons = np.array([0.02, 0.08, 0.16])
-    return ProprioBelief(
-        t=t,
-        mean=np.zeros(8),
-        cov=np.eye(8),
-        y_star=0.0,
-        target_source="prediction",
-        free_energy=0.0,
-        action=0.0,
-        ball_seen=True,
-        evidence_age_s=0.0,
-        pred_t=t + horizons,
-        pred_mean=np.zeros((3, 2)),
-        pred_cov=np.repeat(np.asarray(cov, dtype=float)[None], 3, axis=0),
-    )
-
-
 def test_a_look_s_place_information_is_what_its_quadrant_tells(
     cfg: Config, small_vision_model
 ) -> None:
@@ -345,7 +333,8 @@ def test_a_look_s_place_information_is_what_its_quadrant_tells(
     sd5 = math.sqrt(PLACE_VAR_M2[4])
     assert 0.050 < sd5 < 0.058
     var = PLACE_VAR_M2[2]
-    sensory.prediction = prediction(t=1.0, cov=np.diag([var, 4.0 * var]))
+    cov = np.diag([var, 4.0 * var])
+    sensory.prediction = prediction(1.0, [1.02, 1.08, 1.16], np.zeros((3, 2)), [cov] * 3)
     got = sensory._place_information(1.0)
     assert got[2] == pytest.approx(0.5 * math.log(2.0) + 0.5 * math.log(5.0))
     assert np.all(np.diff(got) < 0)  # finer looks place the ball better
