@@ -55,10 +55,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
+from functools import cached_property
 
 import numpy as np
 from scipy.special import ndtr
 
+from services.proprio import ballistics
 from shared import world
 from shared.config import PhysicsConfig
 
@@ -151,6 +153,15 @@ class Rules:
             deflected_sd=0.5 * (physics.serve_speed_min + physics.serve_speed_max) / math.sqrt(3),
         )
 
+    @cached_property
+    def vector(self) -> Array:
+        """The rules as the kernels take them (ballistics.RULE_FIELDS; flags 0 / 1,
+        player_returns -1 for "when the paddle covers the ball"), read-only."""
+        values = [getattr(self, name) for name in ballistics.RULE_FIELDS]
+        out = np.array([-1.0 if v is None else float(v) for v in values])
+        out.flags.writeable = False
+        return out
+
 
 def serve_moments(physics: PhysicsConfig, serve: int) -> tuple[Array, Array]:
     """Mean (2,) and covariance (2, 2) of the launch velocity (vx, vy) of serve number
@@ -177,59 +188,21 @@ def serve_moments(physics: PhysicsConfig, serve: int) -> tuple[Array, Array]:
 
 def flight(m: Array, P: Array, tau: float, q: float) -> tuple[Array, Array]:
     """m -> F m, P -> F P F' + Q(tau): tau seconds of straight flight (see module doc)."""
-    # Written out as literals: this runs several times per step (level 2's predictions at
-    # every horizon), and np.kron / np.eye cost more than the products themselves.
-    F = np.array(
-        [[1.0, 0.0, tau, 0.0], [0.0, 1.0, 0.0, tau], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]]
-    )
-    a, b, c = q * tau**3 / 3, q * tau**2 / 2, q * tau
-    Q = np.array([[a, 0.0, b, 0.0], [0.0, a, 0.0, b], [b, 0.0, c, 0.0], [0.0, b, 0.0, c]])
-    return F @ m, F @ P @ F.T + Q
+    return ballistics.flight(_vector(m), _matrix(P), float(tau), float(q))
 
 
 def _mirror(m: Array, P: Array, axis: int, line: float, damp: float) -> tuple[Array, Array]:
     """Reflect at the line x_axis = line: position mirrored, velocity -damp times itself."""
-    m = m.copy()
-    m[axis] = 2.0 * line - m[axis]
-    m[axis + 2] *= -damp
-    J = np.ones(4)
-    J[axis], J[axis + 2] = -1.0, -damp
-    return m, P * np.outer(J, J)
+    return ballistics.mirror(_vector(m), _matrix(P), axis, float(line), float(damp))
 
 
-def _next_turn(m: Array, rules: Rules, paddle_y: float, horizon: float):
-    """The first event within horizon: (time, axis, line, reflects, side), or None.
+def _vector(m: Array) -> Array:
+    """m as the kernels take it: float64, C-ordered (no copy when it is already)."""
+    return np.ascontiguousarray(m, dtype=np.float64)
 
-    Walls always reflect (side None). At the player's line the ball reflects when the
-    paddle covers its y there (or as ``rules.player_returns`` says), at the opponent's as
-    ``rules.opponent_returns`` says; a paddle line is an event either way (side "player" or
-    "opponent"), so the other outcome can be followed beside (see BallEmbedding).
-    """
-    x, y, vx, vy = m
-    best = None
-    h = rules.wall_h
-    if vy > 0 and y < h:
-        best = ((h - y) / vy, 1, h, True, None)
-    elif vy < 0 and y > -h:
-        best = ((-h - y) / vy, 1, -h, True, None)
-    elif abs(y) >= h and vy * y > 0:  # past the line moving out (compliant contact)
-        best = (0.0, 1, math.copysign(h, y), True, None)
-    if vx < 0 and x > rules.player_line:
-        t = (rules.player_line - x) / vx
-        covered = abs(y + vy * t - paddle_y) <= rules.reach
-        reflects = covered if rules.player_returns is None else rules.player_returns
-        if best is None or t < best[0]:
-            best = (t, 0, rules.player_line, reflects, "player")
-    elif vx > 0 and (
-        x < rules.opponent_line or (rules.opponent_returns and x < rules.opponent_line + CONTACT_M)
-    ):
-        # Just past the opponent's line moving on (a sighting at the contact): turned at once.
-        t = max((rules.opponent_line - x) / vx, 0.0)
-        if best is None or t < best[0]:
-            best = (t, 0, rules.opponent_line, rules.opponent_returns, "opponent")
-    if best is None or best[0] > horizon:
-        return None
-    return best
+
+def _matrix(P: Array) -> Array:
+    return np.ascontiguousarray(P, dtype=np.float64)
 
 
 def corner_probability(m: Array, P: Array, rules: Rules, paddle_y: float) -> float:
@@ -252,12 +225,7 @@ def end_share(mu: float, s: float, rules: Rules) -> float:
 
 def _share_beyond(mu: float, s: float, inner: float, reach: float) -> float:
     """p(|d| > inner | |d| <= reach) for d ~ N(mu, s^2)."""
-    s = max(s, 1e-6)
-    covered = float(ndtr((reach - mu) / s) - ndtr((-reach - mu) / s))
-    if covered < 1e-12:  # the mean alone said it covers; the edge is where it would meet
-        return 1.0
-    within = float(ndtr((inner - mu) / s) - ndtr((-inner - mu) / s))
-    return min(max(1.0 - within / covered, 0.0), 1.0)
+    return ballistics.share_beyond(float(mu), float(s), float(inner), float(reach))
 
 
 def propagate(
@@ -273,55 +241,25 @@ def propagate(
     """tau seconds of the ball under the rules: flight between events, each reflection
     exact at its time (walls specular; paddles with restitution e and hit_var added to the
     velocity's variance, at the player's paddle also p_corner corner_var, p_corner from
-    :func:`corner_probability`). Returns (m, P, reflections, paddle events (side,
-    reflected))."""
-    turns, events = 0, []
-    while turns + len(events) < MAX_REFLECTIONS:
-        nxt = _next_turn(m, rules, paddle_y, tau)
-        if nxt is None:
-            break
-        t_turn, axis, line, reflects, side = nxt
-        m, P = flight(m, P, t_turn, q)
-        tau -= t_turn
-        if side is not None:
-            events.append((side, reflects))
-        if not reflects:
-            continue
-        m, P = _turn(m, P, axis, line, side, rules, paddle_y, hit_var, corner_var)
-        turns += 1
-    m, P = flight(m, P, max(tau, 0.0), q)
-    return m, P, turns, events
+    :func:`corner_probability`; at the opponent's under ``rules.opponent_deflects`` the
+    ball deflected along its face, :func:`_deflected`). The events, first in time first:
+    a wall always reflects; at the player's line the ball reflects when the paddle covers
+    its y there (or as ``rules.player_returns`` says), at the opponent's as
+    ``rules.opponent_returns`` says; a paddle line is an event either way, so the other
+    outcome can be followed beside (see BallEmbedding). At most MAX_REFLECTIONS events.
+    Returns (m, P, reflections, paddle events (side, reflected)); the arithmetic is
+    :func:`services.proprio.ballistics.propagate`'s."""
+    m, P, turns, _, sides, reflected = ballistics.propagate(
+        _vector(m), _matrix(P), float(tau), float(q), rules.vector, float(paddle_y),
+        float(hit_var), float(corner_var), RESTITUTION, CONTACT_M, MAX_REFLECTIONS,
+    )  # fmt: skip
+    pairs = zip(sides.tolist(), reflected.tolist(), strict=True)
+    events = [(_SIDES[side], bool(r)) for side, r in pairs]
+    return m, P, int(turns), events
 
 
-def _turn(
-    m: Array,
-    P: Array,
-    axis: int,
-    line: float,
-    side: str | None,
-    rules: Rules,
-    paddle_y: float,
-    hit_var: float,
-    corner_var: float,
-) -> tuple[Array, Array]:
-    """One reflection under the rules at its time: a wall mirrors specularly; a paddle
-    returns with restitution e, adding hit_var (and, by its probability, corner_var) to each
-    velocity's variance, or, at the opponent's under ``rules.opponent_deflects``, deflects
-    the ball along its face (:func:`_deflected`)."""
-    if side == "opponent" and rules.opponent_deflects:
-        return _deflected(m, P, rules.deflected_sd)
-    added = 0.0  # velocity variance the reflection adds (none at a wall)
-    if axis == 0:
-        added = hit_var
-        if side == "player" and corner_var > 0.0:
-            added += corner_probability(m, P, rules, paddle_y) * corner_var
-        elif side == "opponent" and corner_var > 0.0:
-            # Not sensed, but it steers at the ball: d ~ N(0, aim_sd^2).
-            added += end_share(0.0, rules.opponent_aim_sd, rules) * corner_var
-    m, P = _mirror(m, P, axis, line, 1.0 if axis == 1 else RESTITUTION)
-    P[2, 2] += added
-    P[3, 3] += added
-    return m, P
+# ballistics' side codes -> the names propagate's events carry.
+_SIDES = {ballistics.PLAYER: "player", ballistics.OPPONENT: "opponent"}
 
 
 def crossing_horizon(physics: PhysicsConfig) -> float:
@@ -361,23 +299,11 @@ def crossing(
     var(y_c) = P_yy - 2 (vy / vx) P_xy + (vy / vx)^2 P_xx). None when the ball is not
     predicted there within ``horizon`` (s; :func:`crossing_horizon`), e.g. at rest,
     crawling along a face, or missed by the opponent."""
-    rules = replace(rules, player_returns=False, opponent_deflects=False)
-    elapsed = 0.0
-    for _ in range(MAX_CROSSING_TURNS):
-        nxt = _next_turn(m, rules, math.inf, horizon - elapsed)
-        if nxt is None:
-            return None
-        t_turn, axis, line, reflects, side = nxt
-        m, P = flight(m, P, t_turn, q)
-        elapsed += t_turn
-        if side == "player":
-            r = m[3] / m[2]
-            var = P[1, 1] - 2.0 * r * P[0, 1] + r * r * P[0, 0]
-            return Crossing(float(m[1]), max(float(var), 0.0), float(elapsed))
-        if not reflects:
-            return None
-        m, P = _turn(m, P, axis, line, side, rules, math.inf, hit_var, corner_var)
-    return None
+    found, y, var, dt = ballistics.crossing(
+        _vector(m), _matrix(P), float(q), rules.vector, float(hit_var), float(horizon),
+        float(corner_var), RESTITUTION, CONTACT_M, MAX_CROSSING_TURNS,
+    )  # fmt: skip
+    return Crossing(float(y), float(var), float(dt)) if found else None
 
 
 def _deflected(m: Array, P: Array, sd: float) -> tuple[Array, Array]:
@@ -389,26 +315,20 @@ def _deflected(m: Array, P: Array, sd: float) -> tuple[Array, Array]:
     component moves by up to s either way, taken as uniform over [-s, s] (sd s / sqrt(3)),
     s the serves' mean speed. A ball deflected at vx about 0 crawls along the face,
     zigzagging between the walls, for seconds."""
-    m, P = m.copy(), P.copy()
-    m[2] = 0.0
-    P[2, :] = P[:, 2] = 0.0
-    P[2, 2] = sd**2
-    P[3, 3] += sd**2
-    return m, P
+    return ballistics.deflected(_vector(m), _matrix(P), float(sd))
 
 
-def _kalman(m: Array, P: Array, z: Array, R: Array, H: Array) -> tuple[Array, Array]:
-    """K = P H' S^-1, S = H P H' + R; m + K (z - H m), (I - K H) P (I - K H)' + K R K'."""
-    K = P @ H.T @ np.linalg.inv(H @ P @ H.T + R)
-    IKH = np.eye(len(m)) - K @ H
-    return m + K @ (z - H @ m), IKH @ P @ IKH.T + K @ R @ K.T
+def _kalman(m: Array, P: Array, z: Array, R: Array) -> tuple[Array, Array]:
+    """The update by a position sighting z (covariance R), H = [I, 0]: K = P H' S^-1,
+    S = H P H' + R; m + K (z - H m), (I - K H) P (I - K H)' + K R K'
+    (:func:`services.proprio.ballistics.kalman`)."""
+    return ballistics.kalman(_vector(m), _matrix(P), _vector(z), _matrix(R))
 
 
-def _neg_log_lik(z: Array, R: Array, H: Array, m: Array, P: Array) -> float:
+def _neg_log_lik(z: Array, R: Array, m: Array, P: Array) -> float:
     """-ln N(z; H m, H P H' + R) up to a constant: 1/2 (nu' S^-1 nu + ln det S)."""
-    S = H @ P @ H.T + R
-    nu = z - H @ m
-    return 0.5 * float(nu @ np.linalg.solve(S, nu) + np.linalg.slogdet(S)[1])
+    d2, log_det = ballistics.innovation(_vector(m), _matrix(P), _vector(z), _matrix(R))
+    return 0.5 * (d2 + log_det)
 
 
 def box_moments(mu: Array, S: Array, lo: Array, hi: Array) -> tuple[float, Array, Array]:
@@ -592,7 +512,7 @@ class BallEmbedding:
                 self.m[2] *= -RESTITUTION
                 self.P[2, :] *= -RESTITUTION
                 self.P[:, 2] *= -RESTITUTION
-            self.m, self.P = _kalman(self.m, self.P, z, R, np.eye(2, 4))
+            self.m, self.P = _kalman(self.m, self.P, z, R)
             self._deflection_beside(p_end)
             return False
         vx, vy, vy_var = RESTITUTION * abs(self.m[2]), self.m[3], self.P[3, 3]
@@ -712,13 +632,13 @@ class BallEmbedding:
             return end_share(float(self.m[1]) - oy, s, self.rules)
         return end_share(0.0, aim_sd, self.rules)
 
-    def _weigh(self, z: Array, R: Array, H: Array) -> bool:
+    def _weigh(self, z: Array, R: Array) -> bool:
         """A sighting's evidence between the outcomes: log odds of the other one grow by
         ln N(z; alt) - ln N(z; belief); each is updated by it; beyond DECIDE_NATS either
         way the question is settled. Returns whether the other outcome took over."""
         am, aP, rules, age, log_odds = self.alt
-        log_odds += _neg_log_lik(z, R, H, self.m, self.P) - _neg_log_lik(z, R, H, am, aP)
-        am, aP = _kalman(am, aP, z, R, H)
+        log_odds += _neg_log_lik(z, R, self.m, self.P) - _neg_log_lik(z, R, am, aP)
+        am, aP = _kalman(am, aP, z, R)
         self.alt = (am, aP, rules, age, log_odds)
         if abs(log_odds) > DECIDE_NATS:
             self._settle(log_odds > 0.0)
@@ -887,13 +807,11 @@ class BallEmbedding:
         """The Kalman update of a sighting taken now (see update)."""
         if self.resting:  # where a resting ball is, the rules already say
             return False
-        H = np.hstack([np.eye(2), np.zeros((2, 2))])
-        if self.alt is not None and self._weigh(z, R, H):
+        if self.alt is not None and self._weigh(z, R):
             self.sightings += 1  # settled for the other outcome, which took it already
             return False
-        nu = z - H @ self.m
-        S = H @ self.P @ H.T + R
-        surprise = float(nu @ np.linalg.solve(S, nu)) > self.gate
+        d2, _ = ballistics.innovation(self.m, self.P, _vector(z), _matrix(R))
+        surprise = d2 > self.gate
         if surprise:
             self.surprises += 1
             self.strikes += 1
@@ -902,12 +820,12 @@ class BallEmbedding:
             # A second in a row: the ball did do something unforeseen (a change point).
             # Its position is as much in doubt as the sighting's miss says (nu nu').
             P = np.zeros((4, 4))
+            nu = z - self.m[:2]
             P[:2, :2] = self.P[:2, :2] + R + np.outer(nu, nu)
             P[2:, 2:] = np.eye(2) * self.change_var
             self.P = P
-            S = H @ self.P @ H.T + R
         self.strikes = 0
-        self.m, self.P = _kalman(self.m, self.P, z, R, H)
+        self.m, self.P = _kalman(self.m, self.P, z, R)
         self.sightings += 1
         self.seen_t = max(self.seen_t, self.t)
         return surprise
@@ -922,12 +840,10 @@ class BallEmbedding:
         )
 
     def ahead(self, horizons: Array, paddle_y: float) -> tuple[Array, Array]:
-        """Ball position moments tau ahead for each horizon: (k, 2) means, (k, 2, 2) covs."""
-        means, covs = np.empty((len(horizons), 2)), np.empty((len(horizons), 2, 2))
+        """Ball position moments tau ahead for each horizon, each :func:`propagate` from the
+        estimate: (k, 2) means, (k, 2, 2) covs."""
         y = paddle_y if math.isfinite(paddle_y) else math.inf
-        for i, tau in enumerate(horizons):
-            m, P, _, _ = propagate(
-                self.m, self.P, float(tau), self.q, self.rules, y, self.hit_var, self.corner_var
-            )
-            means[i], covs[i] = m[:2], P[:2, :2]
-        return means, covs
+        return ballistics.ahead(
+            self.m, self.P, _vector(horizons), self.q, self.rules.vector, y, self.hit_var,
+            self.corner_var, RESTITUTION, CONTACT_M, MAX_REFLECTIONS,
+        )  # fmt: skip
