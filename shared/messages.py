@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
@@ -491,18 +492,37 @@ class Info(Message):
 def _pack_default(obj: Any) -> Any:
     if isinstance(obj, np.ndarray):
         arr = np.ascontiguousarray(obj)
-        body = msgpack.packb([arr.dtype.str, list(arr.shape), arr.tobytes()])
+        body = _packers()[1].pack([arr.dtype.str, list(arr.shape), arr.tobytes()])
         return msgpack.ExtType(ARRAY_EXT, body)
     if isinstance(obj, np.generic):
         return obj.item()
     raise TypeError(f"cannot encode {type(obj).__name__}")
 
 
+_PACKERS = threading.local()
+
+
+def _packers() -> tuple[msgpack.Packer, msgpack.Packer]:
+    """This thread's (message, array body) packers, the same bytes as ``msgpack.packb``.
+
+    Made once per thread: making a Packer costs more than packing a small message (its
+    buffer), and one must not be shared between threads (a queryable answers on Zenoh's).
+    A pack that raises leaves its packer empty, ready for the next.
+    """
+    found = getattr(_PACKERS, "pair", None)
+    if found is None:
+        found = _PACKERS.pair = (
+            msgpack.Packer(default=_pack_default, use_bin_type=True),
+            msgpack.Packer(use_bin_type=True),
+        )
+    return found
+
+
 def encode(msg: Message) -> bytes:
     """msgpack bytes of a message: envelope + fields, arrays as extension 1."""
     validate(msg)
     body = {"schema": msg.SCHEMA, "v": msg.VERSION, **msg.fields()}
-    return msgpack.packb(body, default=_pack_default, use_bin_type=True)
+    return _packers()[0].pack(body)
 
 
 def _unpack_array(code: int, data: bytes) -> np.ndarray:
@@ -512,15 +532,21 @@ def _unpack_array(code: int, data: bytes) -> np.ndarray:
         dtype, shape, raw = msgpack.unpackb(data, raw=False)
     except (ValueError, TypeError, msgpack.UnpackException) as exc:
         raise MessageError(f"malformed array: {exc}") from None
-    if dtype not in _ALLOWED_DTYPES:
+    itemsize = _ITEMSIZES.get(dtype) if type(dtype) is str else None
+    if itemsize is None:
         raise MessageError(f"array dtype {dtype!r} not allowed")
     if not isinstance(shape, list) or not all(isinstance(n, int) and n >= 0 for n in shape):
         raise MessageError("array shape must be a list of non-negative ints")
-    if len(shape) > 4 or math.prod(shape) > MAX_ARRAY_ELEMENTS:
+    size = math.prod(shape)
+    if len(shape) > 4 or size > MAX_ARRAY_ELEMENTS:
         raise MessageError(f"array shape {shape} too large")
-    if not isinstance(raw, bytes) or len(raw) != math.prod(shape) * np.dtype(dtype).itemsize:
+    if not isinstance(raw, bytes) or len(raw) != size * itemsize:
         raise MessageError("array byte count does not match dtype and shape")
     return np.frombuffer(raw, dtype=dtype).reshape(shape)
+
+
+# Bytes per element of each allowed dtype.
+_ITEMSIZES = {name: np.dtype(name).itemsize for name in _ALLOWED_DTYPES}
 
 
 def decode(payload: bytes, expected: type[Message] | None = None) -> Message:
@@ -641,18 +667,37 @@ def _received_array(value: np.ndarray) -> np.ndarray:
 
 def validate(msg: Message) -> None:
     """Check every field of msg against its spec; raise MessageError naming the field."""
-    for name, kind in layout(type(msg)).specs:
+    cls = type(msg)
+    plan = _VALIDATION_PLANS.get(cls)
+    if plan is None:
+        plan = _VALIDATION_PLANS[cls] = _validation_plan(cls)
+    for name, check, kind in plan:
         value = getattr(msg, name)
-        if type(kind) is Json:  # nested: it names the path inside the value itself
+        if check is None:  # Json, nested: it names the path inside the value itself
             _check_json(f"{msg.SCHEMA}.{name}", value, [kind.max_items], depth=0)
             continue
-        check = _CHECKS.get(type(kind))
-        if check is None:  # pragma: no cover - a programming error in a schema
-            raise TypeError(f"{msg.SCHEMA}.{name}: unknown spec {kind!r}")
         problem = check(kind, value)
         if problem is not None:
             raise MessageError(f"{msg.SCHEMA}.{name}: {problem}")
     msg.check_together()
+
+
+def _validation_plan(cls: type[Message]) -> tuple[tuple[str, Any, Any], ...]:
+    """(field name, its check (None for Json), its spec) of each field, in order."""
+    plan = []
+    for name, kind in layout(cls).specs:
+        if type(kind) is Json:
+            plan.append((name, None, kind))
+            continue
+        check = _CHECKS.get(type(kind))
+        if check is None:  # pragma: no cover - a programming error in a schema
+            raise TypeError(f"{cls.SCHEMA}.{name}: unknown spec {kind!r}")
+        plan.append((name, check, kind))
+    return tuple(plan)
+
+
+# Per schema: its validation plan (the checks run on every message on every hot path).
+_VALIDATION_PLANS: dict[type, tuple[tuple[str, Any, Any], ...]] = {}
 
 
 # Each check returns None for a good value, else what is wrong with it (validate prefixes
@@ -660,7 +705,10 @@ def validate(msg: Message) -> None:
 
 
 def _check_num(kind: Num, value: Any) -> str | None:
-    if isinstance(value, bool) or not isinstance(value, int | float | np.floating):
+    if type(value) is float:  # the common case, decided without the isinstance chain
+        if kind.lo <= value <= kind.hi and value - value == 0.0:  # x - x is 0 iff finite
+            return None
+    elif isinstance(value, bool) or not isinstance(value, int | float | np.floating):
         return f"expected a number, got {type(value).__name__}"
     if not math.isfinite(value) or not kind.lo <= value <= kind.hi:
         return f"{value!r} not finite in [{kind.lo}, {kind.hi}]"
@@ -668,7 +716,9 @@ def _check_num(kind: Num, value: Any) -> str | None:
 
 
 def _check_int(kind: Int, value: Any) -> str | None:
-    if isinstance(value, bool) or not isinstance(value, int | np.integer):
+    if type(value) is int:  # the common case (a bool is not one: its type is bool)
+        pass
+    elif isinstance(value, bool) or not isinstance(value, int | np.integer):
         return f"expected an integer, got {type(value).__name__}"
     if not kind.lo <= value <= kind.hi:
         return f"{value} outside [{kind.lo}, {kind.hi}]"
@@ -676,7 +726,7 @@ def _check_int(kind: Int, value: Any) -> str | None:
 
 
 def _check_bool(kind: Bool, value: Any) -> str | None:
-    if not isinstance(value, bool | np.bool_):
+    if type(value) is not bool and not isinstance(value, np.bool_):
         return f"expected a boolean, got {type(value).__name__}"
     return None
 
@@ -699,14 +749,15 @@ def _check_array(kind: Array, value: Any) -> str | None:
     if want is None:
         want = _DTYPES[kind.dtype] = np.dtype(kind.dtype)
     got = value.dtype
-    if got.kind != want.kind or got.itemsize != want.itemsize:
+    if got is not want and (got.kind != want.kind or got.itemsize != want.itemsize):
         return f"dtype {got} != {want}"
     shape = value.shape
-    if len(shape) != len(kind.shape):
-        return f"shape {shape} does not match {kind.shape}"
-    for have, need in zip(shape, kind.shape, strict=True):
-        if need is not None and have != need:
+    if shape != kind.shape:  # equal: a fixed pattern met; else a free length, or wrong
+        if len(shape) != len(kind.shape):
             return f"shape {shape} does not match {kind.shape}"
+        for have, need in zip(shape, kind.shape, strict=True):
+            if need is not None and have != need:
+                return f"shape {shape} does not match {kind.shape}"
     if value.size > kind.max_elements:
         return f"{value.size} elements exceed {kind.max_elements}"
     if value.size <= _SHORT_ARRAY and (kind.finite or got.kind != "f"):
