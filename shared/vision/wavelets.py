@@ -18,6 +18,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 import pywt
 
@@ -37,20 +38,21 @@ class HaarPyramid:
     """A_5 (4 x 8) and details[k - 1] = stack(H_k, V_k, D_k), shape (3, rows_k, cols_k).
 
     ``cellwise[k - 1]`` holds the same coefficients as float32 of shape (rows_k, cols_k, 3),
-    so that one cell's triplet is a single contiguous read when the fovea samples it.
-    Treated as immutable: the camera swaps whole pyramids, so a reader in another thread
-    always sees one consistent frame.
+    so that one cell's triplet is a single contiguous read when the fovea samples it
+    (made from ``details`` when not given). Treated as immutable: the camera swaps whole
+    pyramids, so a reader in another thread always sees one consistent frame.
     """
 
     approx: np.ndarray
     details: tuple[np.ndarray, ...]
-    cellwise: tuple[np.ndarray, ...] = field(init=False, repr=False, compare=False)
+    cellwise: tuple[np.ndarray, ...] = field(default=(), repr=False, compare=False)
 
     def __post_init__(self) -> None:
-        cellwise = tuple(
-            np.ascontiguousarray(np.moveaxis(d, 0, -1), dtype=np.float32) for d in self.details
-        )
-        object.__setattr__(self, "cellwise", cellwise)
+        if not self.cellwise:
+            cellwise = tuple(
+                np.ascontiguousarray(np.moveaxis(d, 0, -1), dtype=np.float32) for d in self.details
+            )
+            object.__setattr__(self, "cellwise", cellwise)
 
     def detail(self, k: int) -> np.ndarray:
         """Level k's (H_k, V_k, D_k) as one (3, rows_k, cols_k) array."""
@@ -66,11 +68,12 @@ def pyramid(img: np.ndarray) -> HaarPyramid:
     img = np.asarray(img, dtype=np.float64)
     if img.shape != IMAGE_SHAPE:
         raise ValueError(f"image must have shape {IMAGE_SHAPE}, got {img.shape}")
-    approx, details = img, []
+    approx, details, cellwise = np.ascontiguousarray(img), [], []
     for _ in range(geo.N_LEVELS):
-        approx, triplet = haar_level(approx)
+        approx, triplet, cells = _haar_level(approx, _HAAR_TAP)
         details.append(triplet)
-    return HaarPyramid(approx=approx, details=tuple(details))
+        cellwise.append(cells)
+    return HaarPyramid(approx=approx, details=tuple(details), cellwise=tuple(cellwise))
 
 
 # The orthonormal Haar filter's tap c = 1/sqrt(2), as pywt holds it.
@@ -86,19 +89,37 @@ def haar_level(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     triplet (H, V, D) = (da, ad, dd) of shape (3, r, c). Each output is the sum of the
     same two rounded products as pywt's two-tap convolution, so the bits agree.
     """
+    x = np.ascontiguousarray(x, dtype=np.float64)
     rows, cols = x.shape
-    scaled = (_HAAR_TAP * x).reshape(rows // 2, 2, cols)
-    low = scaled[:, 0] + scaled[:, 1]
-    high = scaled[:, 0] - scaled[:, 1]
-    low *= _HAAR_TAP
-    high *= _HAAR_TAP
-    low = low.reshape(rows // 2, cols // 2, 2)
-    high = high.reshape(rows // 2, cols // 2, 2)
-    triplet = np.empty((3, rows // 2, cols // 2))
-    np.add(high[..., 0], high[..., 1], out=triplet[0])
-    np.subtract(low[..., 0], low[..., 1], out=triplet[1])
-    np.subtract(high[..., 0], high[..., 1], out=triplet[2])
-    return low[..., 0] + low[..., 1], triplet
+    if rows % 2 or cols % 2:
+        raise ValueError(f"a Haar level needs even sides, got {x.shape}")
+    approx, triplet, _ = _haar_level(x, _HAAR_TAP)
+    return approx, triplet
+
+
+@numba.njit(cache=True, nogil=True)
+def _haar_level(x: np.ndarray, c: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """haar_level's (A, (H, V, D)) and the triplets cell by cell as float32 (r, c, 3).
+
+    Per 2 x 2 block [[p, q], [r, s]], in the order numpy and pywt round: down the rows
+    a_0 = (c p + c r) c, d_0 = (c p - c r) c (and a_1, d_1 of q, s), then along the row
+    A = a_0 + a_1, H = d_0 + d_1, V = a_0 - a_1, D = d_0 - d_1.
+    """
+    rows, cols = x.shape[0] // 2, x.shape[1] // 2
+    approx = np.empty((rows, cols))
+    triplet = np.empty((3, rows, cols))
+    cells = np.empty((rows, cols, 3), dtype=np.float32)
+    for i in range(rows):
+        for j in range(cols):
+            p, q = c * x[2 * i, 2 * j], c * x[2 * i, 2 * j + 1]
+            r, s = c * x[2 * i + 1, 2 * j], c * x[2 * i + 1, 2 * j + 1]
+            a0, d0 = (p + r) * c, (p - r) * c
+            a1, d1 = (q + s) * c, (q - s) * c
+            approx[i, j] = a0 + a1
+            h, v, d = d0 + d1, a0 - a1, d0 - d1
+            triplet[0, i, j], triplet[1, i, j], triplet[2, i, j] = h, v, d
+            cells[i, j, 0], cells[i, j, 1], cells[i, j, 2] = h, v, d
+    return approx, triplet, cells
 
 
 def reconstruct(
