@@ -55,6 +55,7 @@ RUN pip install --no-build-isolation --no-deps -e .
 ENV NUMBA_CACHE_DIR=/opt/numba-cache
 RUN python3 -m compileall -q aifpong shared services \
     && python3 -m services.proprio.ballistics \
+    && python3 -m shared.vision.wavelets \
     && chmod -R a+rwX /opt/numba-cache
 
 # Services run as an unprivileged user; nothing in /app needs to be written at run time.

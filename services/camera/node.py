@@ -10,10 +10,14 @@ from __future__ import annotations
 from services.camera.core import CameraCore
 from shared.bus import run_service
 from shared.config import Config
+from shared.vision import wavelets
 
 
 def main(cfg: Config, connect: list[str] | None = None, duration_s: float | None = None) -> None:
-    """Run the camera until stopped (or for duration_s), then free the renderer."""
+    """Run the camera until stopped (or for duration_s), then free the renderer. The
+    pyramid's kernel is compiled (or loaded from numba's cache) before it joins the bus,
+    not at the first frame."""
+    wavelets.warm()
     core = CameraCore(cfg)
     try:
         run_service(

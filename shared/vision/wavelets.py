@@ -175,3 +175,15 @@ def from_message(msg: Pyramid) -> HaarPyramid:
         approx=np.asarray(msg.approx, dtype=np.float64),
         details=tuple(np.asarray(d, dtype=np.float64) for d in levels),
     )
+
+
+def warm() -> None:
+    """Compile the pyramid's kernel (or load it from numba's cache): the camera does it
+    before it joins the bus, the docker image at build time
+    (``python -m shared.vision.wavelets``)."""
+    pyramid(np.zeros(IMAGE_SHAPE))
+
+
+if __name__ == "__main__":
+    warm()
+    print("wavelets: the Haar level's kernel compiled")
