@@ -186,11 +186,6 @@ def serve_moments(physics: PhysicsConfig, serve: int) -> tuple[Array, Array]:
     return mean, dv.T @ dv / len(v)
 
 
-def flight(m: Array, P: Array, tau: float, q: float) -> tuple[Array, Array]:
-    """m -> F m, P -> F P F' + Q(tau): tau seconds of straight flight (see module doc)."""
-    return ballistics.flight(_vector(m), _matrix(P), float(tau), float(q))
-
-
 def _mirror(m: Array, P: Array, axis: int, line: float, damp: float) -> tuple[Array, Array]:
     """Reflect at the line x_axis = line: position mirrored, velocity -damp times itself."""
     return ballistics.mirror(_vector(m), _matrix(P), axis, float(line), float(damp))

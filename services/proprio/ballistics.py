@@ -3,15 +3,16 @@ the crossing of :mod:`services.proprio.ball`, as numba kernels over (m, P).
 
 These are the inner loops of level 3 (each step flies the belief once per horizon of level
 2's predictions, once for the predicted crossing, and again for the outcome followed
-beside it), a few dozen flops on 4 x 4 matrices each, where numpy's per-call cost was most
-of the time. The arithmetic is the one ``ball`` documents, written element by element:
+beside it), a few dozen flops on 4 x 4 matrices each, less than numpy's cost of a call.
+The arithmetic is the one ``ball`` documents, written element by element:
 
 - flight over tau: m' = F m, P' = F P F' + Q(tau), F = [[I, tau I], [0, I]],
   Q = q [[tau^3/3 I, tau^2/2 I], [tau^2/2 I, tau I]] (F P F' expanded: F only adds tau
   times the velocity rows and columns to the position ones);
 - a reflection at x_axis = line: m_axis -> 2 line - m_axis, v_axis -> -d v_axis, P -> P o
   J J' (J = 1 but -1 at the position's axis and -d at its velocity's);
-- the rules' events (walls, the two paddle lines) as :func:`next_turn` finds them.
+- the rules' events (walls, the two paddle lines) as :func:`next_turn` finds them, and
+  the Kalman update by a position sighting (:func:`kalman`, :func:`innovation`).
 
 The rules travel as a float vector (:data:`RULE_FIELDS`, ``ball.Rules.vector``); the
 paddle sides as ints (:data:`NO_SIDE`, :data:`PLAYER`, :data:`OPPONENT`). Compiled on first
@@ -137,8 +138,14 @@ def share_beyond(mu: float, s: float, inner: float, reach: float) -> float:
 def next_turn(
     m: Array, r: Array, paddle_y: float, horizon: float, contact_m: float
 ) -> tuple[bool, float, int, float, bool, int]:
-    """The first event within horizon: (found, time, axis, line, reflects, side) (see
-    ``ball._next_turn``)."""
+    """The first event within horizon: (found, time, axis, line, reflects, side).
+
+    Walls always reflect (side NO_SIDE; a ball already past a wall moving out, as the
+    compliant contact allows, turns at once). At the player's line the ball reflects when
+    the paddle at paddle_y covers its y there (or as the player_returns rule says), at
+    the opponent's as opponent_returns says (a ball seen just past it, within contact_m,
+    is still at the contact); a paddle line is an event either way, so the other outcome
+    can be followed beside."""
     x, y, vx, vy = m[0], m[1], m[2], m[3]
     found, t, axis, line, reflects, side = False, 0.0, 0, 0.0, False, NO_SIDE
     h = r[WALL_H]
