@@ -25,6 +25,7 @@ from shared.vision.locate import (
     PADDLE_STEP_PX,
     BallLocator,
     PaddleLine,
+    correlate_full,
     coverage,
     detail_kernels,
 )
@@ -32,6 +33,21 @@ from shared.vision.render import FrameRenderer
 from shared.vision.wavelets import MODE, WAVELET
 
 CFG = load_config()
+
+
+@pytest.mark.parametrize(("size", "patch"), [(2, 9), (8, 9), (32, 9), (4, 3), (1, 1)])
+def test_correlate_full_is_scipys(size: int, patch: int) -> None:
+    """The locator's tables' correlation against scipy.signal.correlate2d's 'full' one."""
+    from scipy.signal import correlate2d
+
+    rng = np.random.default_rng(size * patch)
+    K, a = rng.normal(size=(size, size)), rng.random((patch, patch + 1))
+    want = correlate2d(K, a, mode="full")
+    got = correlate_full(K, a)
+    assert got.shape == want.shape
+    np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-13)
+
+
 PLAYER_X = CFG.physics.player_x
 OPPONENT_X = CFG.physics.opponent_x
 PADDLE_HALF = (world.PADDLE_HALF_THICKNESS, world.PADDLE_HALF_LENGTH)

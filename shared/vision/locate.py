@@ -141,6 +141,21 @@ def coverage(phase: tuple[float, float], radius: float = BALL_RADIUS_PX) -> Arra
     return inside.reshape(n, SUPERSAMPLE, n, SUPERSAMPLE).mean(axis=(1, 3))
 
 
+def correlate_full(K: Array, a: Array) -> Array:
+    """The full 2-D cross-correlation C[m, n] = sum_(i, j) K[i, j] a[i - m + r - 1, j - n
+    + c - 1] (a of shape (r, c), zero outside it), shape K + a - 1 per axis: K's copies
+    shifted to every place of the flipped patch a, each weighed by its pixel (the same
+    numbers as ``scipy.signal.correlate2d(K, a, "full")`` to rounding; scipy.signal
+    itself takes about a second to import)."""
+    (kr, kc), (ar, ac) = K.shape, a.shape
+    out = np.zeros((kr + ar - 1, kc + ac - 1))
+    flipped = a[::-1, ::-1]
+    for p in range(ar):
+        for q in range(ac):
+            out[p : p + kr, q : q + kc] += flipped[p, q] * K
+    return out
+
+
 def _filled(lo: Array, hi: Array) -> tuple[Array, Array]:
     """The pixels [first, stop) a span [lo, hi) (continuous pixel coordinates) fills as the
     renderer does, by pixel centres (no multisampling): centre i + 1/2 lies in [lo, hi)
@@ -180,10 +195,6 @@ class BallLocator:
 
     @classmethod
     def build(cls, contrast: float = CONTRAST, noise_sd: float = NOISE_SD) -> BallLocator:
-        # Imported here: scipy.signal takes about a second to import, and only the tables
-        # built once per locator need it.
-        from scipy.signal import correlate2d
-
         phases = (0.0, STEP_PX)
         tables, kernels = [], []
         for k in range(1, geo.N_LEVELS + 1):
@@ -193,9 +204,7 @@ class BallLocator:
             for py in phases:
                 for px in phases:
                     a = coverage((py, px))
-                    per_phase.append(
-                        np.stack([correlate2d(K[i], a, mode="full") for i in range(3)])
-                    )
+                    per_phase.append(np.stack([correlate_full(K[i], a) for i in range(3)]))
             tables.append(np.stack(per_phase))
         return cls(
             tables=tuple(tables), kernels=tuple(kernels), contrast=contrast, noise_sd=noise_sd
