@@ -129,3 +129,17 @@ def test_warm_compiles_every_kernel() -> None:
     kernels = [v for v in vars(ballistics).values() if isinstance(v, ballistics.Dispatcher)]
     assert ballistics.warm() == len(kernels) >= 9
     assert all(kernel.signatures for kernel in kernels)
+
+
+def test_a_match_meets_only_the_warmed_signatures(cfg: Config) -> None:
+    """After warm, a short lockstep match from vision (sightings out of read-only
+    message arrays, findings, touches) calls every kernel with the types warm compiled:
+    nothing is compiled mid-match, where a compilation stalls level 3 for seconds."""
+    from aifpong.bench.lockstep import realtime_factor
+
+    ballistics.warm()
+    kernels = {n: k for n, k in vars(ballistics).items() if isinstance(k, ballistics.Dispatcher)}
+    before = {name: list(kernel.signatures) for name, kernel in kernels.items()}
+    assert realtime_factor(cfg, "fovea", 3.0) > 0
+    after = {name: list(kernel.signatures) for name, kernel in kernels.items()}
+    assert after == before

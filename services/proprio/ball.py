@@ -192,12 +192,15 @@ def _mirror(m: Array, P: Array, axis: int, line: float, damp: float) -> tuple[Ar
 
 
 def _vector(m: Array) -> Array:
-    """m as the kernels take it: float64, C-ordered (no copy when it is already)."""
-    return np.ascontiguousarray(m, dtype=np.float64)
+    """m as the kernels take it: a writable float64 C-ordered copy, whatever it was (a
+    read-only message array, a view, integers), so that every call meets the one
+    compiled signature ballistics.warm made, never a new compilation mid-match."""
+    return np.array(m, dtype=np.float64, order="C")
 
 
 def _matrix(P: Array) -> Array:
-    return np.ascontiguousarray(P, dtype=np.float64)
+    """P as the kernels take it (as _vector)."""
+    return np.array(P, dtype=np.float64, order="C")
 
 
 def corner_probability(m: Array, P: Array, rules: Rules, paddle_y: float) -> float:
@@ -805,7 +808,7 @@ class BallEmbedding:
         if self.alt is not None and self._weigh(z, R):
             self.sightings += 1  # settled for the other outcome, which took it already
             return False
-        d2, _ = ballistics.innovation(self.m, self.P, _vector(z), _matrix(R))
+        d2, _ = ballistics.innovation(_vector(self.m), _matrix(self.P), _vector(z), _matrix(R))
         surprise = d2 > self.gate
         if surprise:
             self.surprises += 1
@@ -837,8 +840,10 @@ class BallEmbedding:
     def ahead(self, horizons: Array, paddle_y: float) -> tuple[Array, Array]:
         """Ball position moments tau ahead for each horizon, each :func:`propagate` from the
         estimate: (k, 2) means, (k, 2, 2) covs."""
-        y = paddle_y if math.isfinite(paddle_y) else math.inf
+        y = float(paddle_y) if math.isfinite(paddle_y) else math.inf
+        # As floats, whatever the config gave: one compiled signature, the warmed one.
+        q, hit_var, corner_var = float(self.q), float(self.hit_var), float(self.corner_var)
         return ballistics.ahead(
-            self.m, self.P, _vector(horizons), self.q, self.rules.vector, y, self.hit_var,
-            self.corner_var, RESTITUTION, CONTACT_M, MAX_REFLECTIONS,
+            _vector(self.m), _matrix(self.P), _vector(horizons), q, self.rules.vector, y,
+            hit_var, corner_var, RESTITUTION, CONTACT_M, MAX_REFLECTIONS,
         )  # fmt: skip

@@ -388,6 +388,7 @@ def warm() -> int:
     (``python -m services.proprio.ballistics``), so no service compiles at its start."""
     m, P, z, R = np.zeros(4), np.eye(4), np.zeros(2), np.eye(2)
     rules = np.array([0.5, -1.0, 1.0, 0.1, 0.08, 1.0, -1.0, 1.0, 0.0, 0.0])
+    rules.flags.writeable = False  # as Rules.vector hands it over: a type of its own
     propagate(m, P, 0.1, 1.0, rules, 0.0, 0.0, 0.0, 0.9, 0.03, 8)
     ahead(m, P, np.array([0.1]), 1.0, rules, 0.0, 0.0, 0.0, 0.9, 0.03, 8)
     crossing(m, P, 1.0, rules, 0.0, 1.0, 0.0, 0.9, 0.03, 8)
