@@ -540,7 +540,12 @@ class Node:
 
     ``own_clock`` is for the world core, whose tick(t) is driven by wall time elapsed since
     start (so the simulation keeps real time); every other core follows the sim time of its
-    newest input.
+    newest input, and is not ticked before its first input. A core that ticked before
+    would stamp its outputs with a clock that never started (t = 0): a peer whose first
+    input was such a stamp would set its own clock by it, and from then on drop the world's
+    every message as "future" while the world drops its answers as stale, two clocks seconds
+    apart for good. Not ticking until an input arrives makes every stamp on the bus descend
+    from the world's clock.
     """
 
     def __init__(
@@ -572,7 +577,8 @@ class Node:
         bus.declare_queryable(f"{core.name}/stats/now", self.stats_message)
 
     def step(self) -> None:
-        """One loop iteration: deliver inputs, tick, publish outputs, maybe stats."""
+        """One loop iteration: deliver inputs, tick (once the clock runs) and publish the
+        outputs, maybe stats."""
         for inbox in self._inboxes:
             for msg, recv_wall in self.bus.receive(inbox):
                 if not self._timely(msg.t, recv_wall):
@@ -581,16 +587,20 @@ class Node:
                 self._note_loop_latency(msg.t, recv_wall)
                 self.clock.observe(msg.t, recv_wall)
                 self.core.handle(inbox.topic, msg)
-        t = time.time() - self.started if self.own_clock else self.clock.now()
-        for topic, msg in self.core.tick(t):
-            self._remember_sent(msg.t)  # before the put: the loop time includes it
-            self.bus.publish(topic, msg)
+        if self.own_clock or self.clock.started:
+            self._tick(time.time() - self.started if self.own_clock else self.clock.now())
         if self.after_step is not None:
             self.after_step()  # the service's own side effects (files), off the core
         now = time.monotonic()
         if now - self._last_stats >= self.stats_period_s:
             self._last_stats = now
             self.bus.publish(f"{self.core.name}/stats", self.stats_message())
+
+    def _tick(self, t: float) -> None:
+        """Tick the core at sim time t and publish what it returns."""
+        for topic, msg in self.core.tick(t):
+            self._remember_sent(msg.t)  # before the put: the loop time includes it
+            self.bus.publish(topic, msg)
 
     def _timely(self, t: float, recv_wall: float) -> bool:
         """Whether a message's sim time lies within [now - STALE_S, now + FUTURE_S] of this

@@ -277,6 +277,37 @@ def test_a_node_drops_stale_and_future_stamps_and_counts_them(buses: tuple[Bus, 
     assert node.clock.now() < 110.0
 
 
+class _Talkative(_Clocked):
+    """A core that publishes a command at every tick, input or not."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.ticks: list[float] = []
+
+    def tick(self, t: float) -> list:
+        self.ticks.append(t)
+        return [("talkative/out", PaddleCmd(t=t, vy=0.0))]
+
+
+def test_a_node_that_follows_its_inputs_is_silent_until_one_arrives(
+    buses: tuple[Bus, Bus],
+) -> None:
+    """Before its first input a node neither ticks nor publishes (its clock has not
+    started: it would stamp t = 0, and a peer hearing that first would keep a clock
+    seconds behind the world's); its first tick reads the input's time."""
+    alpha, beta = buses
+    core = _Talkative()
+    node = Node(core, beta)
+    for _ in range(5):
+        node.step()
+    assert core.ticks == [] and "talkative/out" not in beta.out_stats
+    alpha.publish("physics/cmd/paddle", PaddleCmd(t=50.0, vy=0.0))
+    assert wait_for(lambda: node._inboxes[0].arrivals > 0)
+    node.step()
+    assert len(core.ticks) == 1 and 50.0 <= core.ticks[0] < 51.0
+    assert beta.out_stats["talkative/out"].count == 1
+
+
 def test_an_invalid_output_is_dropped_and_counted_not_raised(buses: tuple[Bus, Bus]) -> None:
     """A core whose belief diverged (a NaN in a command) must not take its service down."""
     alpha, beta = buses
