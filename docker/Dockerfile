@@ -50,12 +50,14 @@ COPY configs ./configs
 RUN pip install --no-build-isolation --no-deps -e .
 # Byte-code made now: /app is read-only to the services, so no run would cache it, and
 # every start (each health check's `aifpong alive` too) would compile the sources again.
-# Likewise level 3's numba kernels, compiled into a cache of their own that the services
-# may read (numba takes a cache directory only where it could also write).
+# Likewise the numba kernels (level 3's ball, the generalised filter's step, the retina's
+# pyramid), compiled into a cache of their own that the services may read (numba takes a
+# cache directory only where it could also write).
 ENV NUMBA_CACHE_DIR=/opt/numba-cache
 RUN python3 -m compileall -q aifpong shared services \
     && python3 -m services.proprio.ballistics \
     && python3 -m shared.vision.wavelets \
+    && python3 -m shared.aif.gf_kernels \
     && chmod -R a+rwX /opt/numba-cache
 
 # Services run as an unprivileged user; nothing in /app needs to be written at run time.

@@ -133,12 +133,25 @@ def test_warm_compiles_every_kernel() -> None:
 
 def test_a_match_meets_only_the_warmed_signatures(cfg: Config) -> None:
     """After warm, a short lockstep match from vision (sightings out of read-only
-    message arrays, findings, touches) calls every kernel with the types warm compiled:
-    nothing is compiled mid-match, where a compilation stalls level 3 for seconds."""
+    message arrays, findings, touches, the eye's and level 3's filters) calls every
+    kernel (the ball's, the filter's, the pyramid's) with the types warm compiled:
+    nothing is compiled mid-match, where a compilation stalls a level for seconds."""
     from aifpong.bench.lockstep import realtime_factor
+    from shared.aif import gf_kernels
+    from shared.vision import wavelets
 
-    ballistics.warm()
-    kernels = {n: k for n, k in vars(ballistics).items() if isinstance(k, ballistics.Dispatcher)}
+    modules = (ballistics, gf_kernels, wavelets)
+    for module in modules:
+        module.warm()
+    kernels = {
+        f"{module.__name__}.{name}": kernel
+        for module in modules
+        for name, kernel in vars(module).items()
+        if isinstance(kernel, ballistics.Dispatcher)
+    }
+    assert {"shared.aif.gf_kernels.cached_step", "shared.vision.wavelets._haar_level"} <= set(
+        kernels
+    )
     before = {name: list(kernel.signatures) for name, kernel in kernels.items()}
     assert realtime_factor(cfg, "fovea", 3.0) > 0
     after = {name: list(kernel.signatures) for name, kernel in kernels.items()}

@@ -7,6 +7,7 @@ which trains and caches it when missing).
 
 from __future__ import annotations
 
+from shared.aif import gf_kernels
 from shared.bus import run_service
 from shared.config import Config, repo_path
 from shared.vision.model import WeakModels, config_hash
@@ -36,6 +37,8 @@ def load_model(cfg: Config) -> WeakModels:
 
 
 def main(cfg: Config, connect: list[str] | None = None, duration_s: float | None = None) -> None:
-    """Run levels 1+2 (sensory) on the bus until stopped."""
+    """Run levels 1+2 (sensory) on the bus until stopped; the eye filter's kernels are
+    compiled (or loaded from numba's cache) before it joins, not at its first step."""
+    gf_kernels.warm()
     core = SensoryCore(cfg, load_model(cfg))
     run_service(core, cfg, connect=connect, own_clock=False, duration_s=duration_s)

@@ -78,6 +78,8 @@ from math import factorial
 import numpy as np
 from scipy.linalg.lapack import dgesv as _dgesv
 
+from shared.aif import gf_kernels
+
 Array = np.ndarray
 Flow = Callable[[Array, Array], Array]
 Jac = Callable[[Array, Array], Array] | None
@@ -223,6 +225,11 @@ class PhiCache:
             self._store.popitem(last=False)
         return M
 
+    def matrices(self, J: Array, dt: float, k: int) -> Array | None:
+        """phi_matrices(J, dt, k) if (J, dt, k) was seen before (computed now at its second
+        sight), else None: the caller integrates with forced_increment, as increment does."""
+        return self._lookup(J, dt, k, compute=False)
+
     def get(self, J: Array, dt: float, k: int) -> Array:
         """phi_matrices(J, dt, k), computed only if (J, dt, k) is not among the last few."""
         M = self._lookup(J, dt, k, compute=True)
@@ -236,7 +243,7 @@ class PhiCache:
         comes a second time, and a J that changes every step costs only forced_increment
         and the comparison.
         """
-        M = self._lookup(J, dt, forcing.shape[1], compute=False)
+        M = self.matrices(J, dt, forcing.shape[1])
         if M is None:
             return forced_increment(J, forcing, dt)
         return M @ forcing.ravel(order="F")
@@ -425,9 +432,9 @@ class GeneralizedFilter:
             full = np.zeros((self.n * self.ny, dy_da.shape[1]))
             full[: self.ny] = dy_da
             dy_da = full
-        self.dy_da = dy_da
+        self.dy_da = np.ascontiguousarray(dy_da)
         self.a = np.zeros(dy_da.shape[1])
-        self.Pi_a = _as_precision(Pa, dy_da.shape[1])
+        self.Pi_a = np.ascontiguousarray(_as_precision(Pa, dy_da.shape[1]))
 
     def set_sensory_precision(self, Pz: float | Array, orders: Array | None = None) -> None:
         """Pi_y = M kron(R, Pi_z) M: change the sensory precision between steps (e.g. a
@@ -536,11 +543,12 @@ class GeneralizedFilter:
         gt[0] = self.g(x[0], v[0])
         return (y - gt).ravel()
 
-    def _errors(self, y: Array) -> tuple[Array, Array, Array, Array, Array, Array, Array, Array]:
-        """Generalised errors eps_y, eps_x, eps_v, their Jacobians wrt u = [x~, v~], and the
-        states' top-order motion f~_(n-1) with f_x, f_v (for the closed flow)."""
+    def _errors(
+        self, y: Array, fx: Array, fv: Array, gx: Array, gv: Array
+    ) -> tuple[Array, Array, Array, Array]:
+        """Generalised errors eps_y, eps_x, eps_v at the Jacobians f_x, f_v, g_x, g_v, and
+        the states' top-order motion f~_(n-1) (for the closed flow)."""
         x, v, nd = self.x, self.v, self._nd
-        fx, fv, gx, gv = self._jacobians(x[0], v[0])
         eps_y = self._sensory_error(y, gx, gv)
         # Higher orders linearised at order 0: f~_i = f_x x^(i) + f_v v^(i).
         ft = x @ fx.T
@@ -552,8 +560,7 @@ class GeneralizedFilter:
             Dx[-1] = ft[-1]  # (D~ x~)_(n-1) = f~_(n-1): eps_x^(n-1) = 0
         eps_x = (Dx - ft).ravel()
         eps_v = (v - self.eta).ravel()
-        Ey, Ex = self._error_jacobians(fx, fv, gx, gv)
-        return eps_y, eps_x, eps_v, Ey, Ex, ft[-1], fx, fv
+        return eps_y, eps_x, eps_v, ft[-1]
 
     def _error_jacobians(self, fx: Array, fv: Array, gx: Array, gv: Array) -> tuple[Array, Array]:
         """d eps_y / du = -[I (x) g_x, I (x) g_v], d eps_x / du = [D - I (x) f_x, -I (x) f_v]
@@ -653,8 +660,59 @@ class GeneralizedFilter:
             self.y[known] = given[known]
         # Start at t - dt: the sensations' polynomial there; the posterior from last step.
         y0 = self._back @ self.y
-        eps_y, eps_x, eps_v, Ey, Ex, f_top, fx, fv = self._errors(y0)
+        fx, fv, gx, gv = self._jacobians(self.x[0], self.v[0])
+        Ey, Ex = self._error_jacobians(fx, fv, gx, gv)
         lin = self._linearise(Ey, Ex, fx, fv)
+        # J constant (a linear model, fixed precisions): one set of phi-matrices for all
+        # the steps, and the rest of the step one compiled kernel.
+        M = self.phi_cache.matrices(lin.J, self.dt, n) if self.cache else None
+        if M is not None:
+            u, eps_y, F = self._compiled_step(y0, fx, fv, gx, gv, lin, M)
+        else:
+            u, eps_y, F = self._numpy_step(y0, fx, fv, gx, gv, lin)
+        self.x = u[: n * nx].reshape(n, nx)
+        self.v = u[n * nx :].reshape(self.d, self.nv)
+        self._H = lin.H
+        self._lin_now = lin if self.cache else None
+        self._cov = None
+        self.eps_y = eps_y
+        self.F = F
+        return self.x[0].copy()
+
+    def _compiled_step(
+        self, y0: Array, fx: Array, fv: Array, gx: Array, gv: Array, lin: _Linearisation, M: Array
+    ) -> tuple[Array, Array, float]:
+        """(u + du, eps_y, F) by :func:`gf_kernels.cached_step`, the arithmetic of
+        :meth:`_numpy_step` with du = M @ forcing from the cached phi-matrices M."""
+        x0, v0 = self.x[0], self.v[0]
+        return gf_kernels.cached_step(
+            _c64(self.x),
+            _c64(self.v),
+            self.eta,
+            y0,
+            _c64(fx),
+            _c64(fv),
+            _c64(gx),
+            _c64(gv),
+            _c64(np.asarray(self.f(x0, v0), dtype=float).reshape(self.nx)),
+            _c64(np.asarray(self.g(x0, v0), dtype=float).reshape(self.ny)),
+            lin.EyPy,
+            lin.ExPx,
+            _c64(self.Pi_y),
+            self.Pi_x,
+            self.Pi_v,
+            self.Du,
+            M,
+            self.closed_motion,
+        )
+
+    def _numpy_step(
+        self, y0: Array, fx: Array, fv: Array, gx: Array, gv: Array, lin: _Linearisation
+    ) -> tuple[Array, Array, float]:
+        """(u + du, eps_y, F): the errors at the start u, the flow dF/du, the forcing and
+        du = forced_increment(J, forcing, dt) (see :meth:`step`)."""
+        n, nx = self.n, self.nx
+        eps_y, eps_x, eps_v, f_top = self._errors(y0, fx, fv, gx, gv)
         EyPy, ExPx = lin.EyPy, lin.ExPx
         Pv_ev = self.Pi_v @ eps_v
         dF = -(EyPy @ eps_y + ExPx @ eps_x)
@@ -673,19 +731,9 @@ class GeneralizedFilter:
             for k in range(1, n):
                 shifted[: n - k, :, k - 1] = y0[k:]
             forcing[:, 1:] = -EyPy @ shifted.reshape(-1, n - 1)
-        if self.cache:
-            # J constant (a linear model, fixed precisions): one expm for all the steps.
-            u = u + self.phi_cache.increment(lin.J, forcing, self.dt)
-        else:
-            u = u + forced_increment(lin.J, forcing, self.dt)
-        self.x = u[: n * nx].reshape(n, nx)
-        self.v = u[n * nx :].reshape(self.d, self.nv)
-        self._H = lin.H
-        self._lin_now = lin if self.cache else None
-        self._cov = None
-        self.eps_y = eps_y
-        self.F = -0.5 * float(eps_y @ self.Pi_y @ eps_y + eps_x @ self.Pi_x @ eps_x + eps_v @ Pv_ev)
-        return self.x[0].copy()
+        u = u + forced_increment(lin.J, forcing, self.dt)
+        F = -0.5 * float(eps_y @ self.Pi_y @ eps_y + eps_x @ self.Pi_x @ eps_x + eps_v @ Pv_ev)
+        return u, eps_y, F
 
     def action(self) -> Array:
         """Update and return the action a by da/dt = -dy~/da' Pi_y eps_y - Pi_a a.
@@ -700,16 +748,31 @@ class GeneralizedFilter:
         dg_dx, dg_dv = self._jac[2:]
         gx = dg_dx(x, v) if dg_dx else numerical_jacobian(self.g, x, v, 0)
         gv = dg_dv(x, v) if dg_dv else numerical_jacobian(self.g, x, v, 1)
-        eps_y = self._sensory_error(
-            self.y, np.reshape(gx, (self.ny, self.nx)), np.reshape(gv, (self.ny, self.nv))
-        )
+        gx = np.asarray(gx, dtype=float).reshape(self.ny, self.nx)
+        gv = np.asarray(gv, dtype=float).reshape(self.ny, self.nv)
         G = self.dy_da
-        GP = G.T @ self.Pi_y
-        flow = -GP @ eps_y - self.Pi_a @ self.a
-        J = -(GP @ G) - self.Pi_a
+        if self.cache:
+            g0 = np.asarray(self.g(x, v), dtype=float).reshape(self.ny)
+            flow, J = gf_kernels.action_flow(
+                _c64(self.x), _c64(self.v), self.y, _c64(gx), _c64(gv), _c64(g0), G,
+                _c64(self.Pi_y), self.Pi_a, _c64(self.a),
+            )  # fmt: skip
+        else:
+            eps_y = self._sensory_error(self.y, gx, gv)
+            GP = G.T @ self.Pi_y
+            flow = -GP @ eps_y - self.Pi_a @ self.a
+            J = -(GP @ G) - self.Pi_a
         if self.cache and J.size > 1:
             # da = action_dt phi_1(action_dt J) flow, the phi-matrix cached like the step's.
             self.a = self.a + self.phi_cache.increment(J, flow[:, None], self.action_dt)
         else:
             self.a = self.a + local_linear_step(flow, J, self.action_dt)
         return self.a.copy()
+
+
+def _c64(a: Array) -> Array:
+    """a as a writable, C-contiguous float64 array (itself when it is one already): the
+    one argument type the compiled kernels are built for."""
+    if a.dtype == np.float64 and a.flags.c_contiguous and a.flags.writeable:
+        return a
+    return np.array(a, dtype=np.float64, order="C")
