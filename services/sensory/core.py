@@ -28,6 +28,7 @@ position and its action goes out as ``camera/cmd/eye`` with the chosen acuity.
 
 from __future__ import annotations
 
+import collections
 import math
 from typing import Any
 
@@ -167,6 +168,13 @@ class SensoryCore:
         self.landed: Array | None = None  # q(what) of the newest landed sample
         self.landed_t = 0.0  # the sim time of its frame
         self.landed_sample: tuple[Array, Array] | None = None  # its (cells, coeffs)
+        # The fixation's samples at its acuity inside its block, oldest first, recognised
+        # only when the fixation ends (_land): only the newest recognisable one is used.
+        # A fixation holds about rate_hz / mdp_rate_hz of them; the bound (a second's
+        # worth) only caps a decision come late.
+        self._in_block: collections.deque[Fovea] = collections.deque(
+            maxlen=max(1, math.ceil(s.rate_hz))
+        )
         self.locator = BallLocator.build()
         # The opponent's paddle: its x and size known, its y not (no level senses it), so
         # the locator fits it beside the ball wherever a sample may hold it.
@@ -206,7 +214,7 @@ class SensoryCore:
 
     # -- one fixation ---------------------------------------------------------------------
     def _score_sample(self, sample: Fovea) -> None:
-        """Keep q(what | sample) of a sample taken at the chosen acuity inside the block."""
+        """Keep a sample taken at the chosen acuity inside the block for :meth:`_land`."""
         if self.fixation is None or len(sample.cells) == 0:
             return
         L, h = self.fixation
@@ -215,14 +223,25 @@ class SensoryCore:
             int(row) * self.model.cols + int(col), L, h
         ):
             return
-        q_what, _ = self.vision.recognise(sample.cells, sample.coeffs)
-        if np.isfinite(q_what).all():
-            self.landed = np.asarray(q_what, dtype=float)
-            self.landed_t = float(sample.frame_t)
-            self.landed_sample = (np.asarray(sample.cells), np.asarray(sample.coeffs))
+        self._in_block.append(sample)
+
+    def _land(self) -> None:
+        """q(what | sample) of the fixation's newest in-block sample that the weak models
+        can score (finite), as landed (none: the eye never landed). Only that one is ever
+        used, so the older ones are never recognised."""
+        while self._in_block:
+            sample = self._in_block.pop()
+            q_what, _ = self.vision.recognise(sample.cells, sample.coeffs)
+            if np.isfinite(q_what).all():
+                self.landed = np.asarray(q_what, dtype=float)
+                self.landed_t = float(sample.frame_t)
+                self.landed_sample = (np.asarray(sample.cells), np.asarray(sample.coeffs))
+                break
+        self._in_block.clear()
 
     def _decide(self, t: float) -> list[Output]:
         out: list[Output] = []
+        self._land()
         background = self._paddle_classes()
         if self.fixation is not None:
             L, h = self.fixation
