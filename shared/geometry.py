@@ -113,6 +113,13 @@ def pixel_cov_to_world(cov_rc: np.ndarray) -> np.ndarray:
 
 def world_to_pixel_index(x, y):
     """Integer pixel (row, col) containing world point (x, y), clipped into the image."""
+    if isinstance(x, float) and isinstance(y, float) and math.isfinite(x) and math.isfinite(y):
+        # One point (the eye's, at every sample): the same floats by Python's arithmetic,
+        # without numpy's dispatch on 0-d arrays, which costs ten times the sums.
+        col = (x + FIELD_HALF_X) / METRES_PER_PIXEL
+        row = (FIELD_HALF_Y - y) / METRES_PER_PIXEL
+        r = min(max(math.floor(row), 0), IMAGE_HEIGHT - 1)
+        return r, min(max(math.floor(col), 0), IMAGE_WIDTH - 1)
     row, col = world_to_pixel(x, y)
     r = np.clip(np.floor(row).astype(int), 0, IMAGE_HEIGHT - 1)
     c = np.clip(np.floor(col).astype(int), 0, IMAGE_WIDTH - 1)
@@ -130,6 +137,8 @@ def pixel_centre_world(r, c):
 def pixel_to_cell(r, c, k: int):
     """Cell (row, col) at level k under integer pixel (r, c): (r >> k, c >> k)."""
     _check_level(k)
+    if type(r) is int and type(c) is int:  # one pixel (Python ints): ints back
+        return r >> k, c >> k
     return np.asarray(r) >> k, np.asarray(c) >> k
 
 
@@ -170,7 +179,10 @@ def world_to_cell(x, y, k: int):
 
 def norm_to_cell(nx, ny, k: int):
     """Cell (row, col) at level k under normalised point (nx, ny) (the eye's position e)."""
-    x, y = norm_to_world(nx, ny)
+    if isinstance(nx, float) and isinstance(ny, float):  # one point: no array dispatch
+        x, y = nx * FIELD_HALF_X, ny * FIELD_HALF_Y
+    else:
+        x, y = norm_to_world(nx, ny)
     return world_to_cell(x, y, k)
 
 

@@ -132,3 +132,26 @@ def test_pixel_box_world_gives_the_corners_in_world_order() -> None:
     x0, y_top = geo.pixel_to_world(8, 24)
     x1, y_bottom = geo.pixel_to_world(16, 32)
     assert lo == pytest.approx([x0, y_bottom]) and hi == pytest.approx([x1, y_top])
+
+
+@given(
+    st.floats(-3.0, 3.0, allow_nan=False) | st.sampled_from([1.0, -1.0, 0.0, 1e6, -1e6]),
+    st.floats(-3.0, 3.0, allow_nan=False) | st.sampled_from([1.0, -1.0, 0.0, 1e6, -1e6]),
+    st.integers(1, geo.N_LEVELS),
+)
+def test_one_point_finds_the_cell_an_array_of_it_finds(nx: float, ny: float, k: int) -> None:
+    """The scalar path (Python floats in, ints out: the eye at every sample) gives the cell
+    the array path gives for the same point, at the borders and outside (clipped)."""
+    row, col = geo.norm_to_cell(nx, ny, k)
+    rows, cols = geo.norm_to_cell(np.array([nx]), np.array([ny]), k)
+    assert (type(row), type(col)) == (int, int)
+    assert (row, col) == (int(rows[0]), int(cols[0]))
+    r, c = geo.world_to_pixel_index(nx * geo.FIELD_HALF_X, ny * geo.FIELD_HALF_Y)
+    assert (r >> k, c >> k) == (row, col)
+
+
+def test_one_point_far_outside_clips_to_the_corner_cell() -> None:
+    """Beyond where numpy's float-to-int cast is defined, the scalar path still clips."""
+    rows, cols = geo.level_shape(2)
+    assert geo.norm_to_cell(-1e300, 1e300, 2) == (0, 0)
+    assert geo.norm_to_cell(1e300, -1e300, 2) == (rows - 1, cols - 1)
