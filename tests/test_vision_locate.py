@@ -414,7 +414,11 @@ def test_what_the_locator_keeps_changes_no_answer(scene: Scene, locator: BallLoc
         got, want = kept.locate_with_evidence(*args), fresh.locate_with_evidence(*args)
         assert np.array_equal(got.mean, want.mean) and np.array_equal(got.cov, want.cov)
         assert got.log_bf == want.log_bf and got.paddle == want.paddle
-    assert len(kept._cache) == 2  # one lattice and one set of paddle places, met four times
-    R = next(iter(kept._cache.values()))[0]
+    # One lattice, one set of paddle hypotheses and the line's places, met four times.
+    assert sorted(key[0] for key in kept._cache) == ["lattice", "paddle", "paddle places"]
+    R = next(v for key, v in kept._cache.items() if key[0] == "lattice")[0]
     with pytest.raises(ValueError):
         R[0] = 0.0
+    for a in kept._cache[("paddle places", OPPONENT_LINE)]:
+        with pytest.raises(ValueError):
+            a[0] = 0.0

@@ -267,23 +267,38 @@ class BallLocator:
             cache.move_to_end(key)
         return value
 
+    def _paddle_places(self, line: PaddleLine) -> tuple[Array, Array, Array, Array]:
+        """The line's distinct places, kept per line (they do not depend on the sample):
+        a y standing for each, how many lattice places it stands for, their mean and
+        spread (y_var = (n step)^2 / 12).
+
+        The lattice runs PADDLE_STEP_PX apart over the travel; places that fill the same
+        pixel rows (the renderer fills by pixel centres) leave the same triplets in any
+        sample, so they make one hypothesis, their shares of the prior summed. Such places
+        run together along y."""
+
+        def build() -> tuple[Array, Array, Array, Array]:
+            step = PADDLE_STEP_PX * geo.METRES_PER_PIXEL
+            ys = np.arange(-line.travel, line.travel + 1e-12, step)
+            rows = np.stack(_filled_rows(ys, line.half[1]), axis=1)
+            _, first, inverse, counts = np.unique(
+                rows, axis=0, return_index=True, return_inverse=True, return_counts=True
+            )
+            y_mean = np.bincount(inverse.ravel(), weights=ys) / counts
+            places = (ys[first], counts, y_mean, (counts * step) ** 2 / 12.0)
+            for a in places:
+                a.flags.writeable = False
+            return places
+
+        return self._cached(("paddle places", line), build)
+
     def _paddle_hypotheses(self, cells: Array, line: PaddleLine) -> PaddleHypotheses:
         """line's paddle at each y on a PADDLE_STEP_PX lattice over its travel that touches
         the sample, and one hypothesis of none (the paddle elsewhere, R = 0) carrying the
         rest of the flat prior; no hypotheses at all when no place on the travel touches
         the sample."""
-        step = PADDLE_STEP_PX * geo.METRES_PER_PIXEL
-        ys = np.arange(-line.travel, line.travel + 1e-12, step)
-        # The pixel rows a place fills (the renderer fills by pixel centres): places that
-        # fill the same rows leave the same triplets, so one hypothesis each, their shares
-        # of the prior summed. Such places run together along y.
-        rows = np.stack(_filled_rows(ys, line.half[1]), axis=1)
-        _, first, inverse, counts = np.unique(
-            rows, axis=0, return_index=True, return_inverse=True, return_counts=True
-        )
-        y_mean = np.bincount(inverse.ravel(), weights=ys) / counts
-        y_var = (counts * step) ** 2 / 12.0
-        R = self.rectangles(cells, line.x, ys[first], line.half, line.contrast)
+        ys, counts, y_mean, y_var = self._paddle_places(line)
+        R = self.rectangles(cells, line.x, ys, line.half, line.contrast)
         touches = np.abs(R).sum(axis=(1, 2)) > 0
         if not touches.any():
             return PaddleHypotheses.none(len(cells))
