@@ -7,8 +7,10 @@
   proprio with oracle evidence, intero).
 
 Each plays ``sim_seconds`` of a match from seed 0 (serve after serve, whatever happens);
-the cores are built before the clock starts (the vision model's loading or training is
-not timed), and the scheduler's first tick is.
+the cores are built and the numba kernels loaded (or compiled) before the clock starts, as
+every node does before it joins the bus (neither the vision model's loading or training
+nor the kernels' one-off load, under a second from numba's cache, is timed), and the
+scheduler's first tick is.
 """
 
 from __future__ import annotations
@@ -34,6 +36,7 @@ def realtime_factor(cfg: Config, evidence: str, sim_seconds: float) -> float:
         PhysicsCore(cfg),
         *match.agent_cores(cfg, match.AIF_AGENT, match.parse_levels(None, evidence)),
     ]
+    _warm_kernels()
     sched = Lockstep(cores)
     start = time.perf_counter()
     played = sched.run(lambda: False, sim_seconds)
@@ -43,6 +46,17 @@ def realtime_factor(cfg: Config, evidence: str, sim_seconds: float) -> float:
         if close is not None:
             close()
     return played / wall
+
+
+def _warm_kernels() -> None:
+    """Load (or compile) every numba kernel a match calls: level 3's ball, the generalised
+    filter's step, the retina's pyramid."""
+    from services.proprio import ballistics
+    from shared.aif import gf_kernels
+    from shared.vision import wavelets
+
+    for module in (ballistics, gf_kernels, wavelets):
+        module.warm()
 
 
 def bench_lockstep(cfg: Config, quick: bool) -> dict[str, Any]:
