@@ -57,6 +57,12 @@ LATEST_KEEP = 4
 # peers' time (services/physics/node.py), so real inputs stay within the window.
 STALE_S = 2.0
 FUTURE_S = 1.0
+# A node whose every input has been stale or future for this long (wall s) while inputs
+# keep coming trusts them over its own clock and restarts it at the newest one. Its clock
+# is then the odd one out (started by a stamp nobody else keeps, or left behind by a world
+# that restarted from 0): in play a timely input arrives every period of the slowest
+# input, far below this, and a forged stamp among live traffic never gets the whole span.
+RESYNC_S = STALE_S
 
 
 def true_state_read(name: str, topics: Iterable[str]) -> list[str]:
@@ -526,6 +532,10 @@ class SimClock:
         if self._t is None or t >= self._t:
             self._t, self._wall = t, wall
 
+    def restart(self, t: float, wall: float) -> None:
+        """Set the clock to t at wall time ``wall``, backwards too (a resynchronisation)."""
+        self._t, self._wall = t, wall
+
     def now(self, wall: float | None = None) -> float:
         if self._t is None:
             return 0.0
@@ -562,6 +572,8 @@ class Node:
         self.stats_period_s = stats_period_s
         self.own_clock = own_clock
         self.clock = SimClock()
+        self.resyncs = 0  # clock restarts after RESYNC_S of untimely inputs only
+        self._untimely_since: float | None = None  # wall time of the first of them
         self.loop = RateLoop(core.rate_hz)
         self.stop_event = threading.Event()
         # An own clock reads start_t now (a restarted world resumes its peers' sim time).
@@ -583,7 +595,9 @@ class Node:
             for msg, recv_wall in self.bus.receive(inbox):
                 if not self._timely(msg.t, recv_wall):
                     inbox.stats.untimely += 1
+                    self._note_untimely(msg.t, recv_wall)
                     continue
+                self._untimely_since = None
                 self._note_loop_latency(msg.t, recv_wall)
                 self.clock.observe(msg.t, recv_wall)
                 self.core.handle(inbox.topic, msg)
@@ -613,6 +627,27 @@ class Node:
             return True
         return now - STALE_S <= t <= now + FUTURE_S
 
+    def _note_untimely(self, t: float, recv_wall: float) -> None:
+        """Count toward a resynchronisation: once every input for RESYNC_S has been
+        untimely, the clock restarts at this one (the newest), and the core's next tick
+        reads it (its own handling of a jump in time, such as a restarted world's, then
+        applies)."""
+        if self.own_clock:
+            return  # the world is the time source: its clock follows nobody
+        if self._untimely_since is None:
+            self._untimely_since = recv_wall
+        elif recv_wall - self._untimely_since >= RESYNC_S:
+            log.warning(
+                "%s: every input untimely for %.1f s; clock restarted from %.3f to %.3f",
+                self.bus.service,
+                recv_wall - self._untimely_since,
+                self.clock.now(recv_wall),
+                t,
+            )
+            self.clock.restart(t, recv_wall)
+            self.resyncs += 1
+            self._untimely_since = None
+
     def _remember_sent(self, t: float) -> None:
         if t not in self._sent_at:
             self._sent_at[t] = time.time()
@@ -639,6 +674,7 @@ class Node:
             "loop_latency_ms_p50": loop["p50"],
             "loop_latency_ms_p99": loop["p99"],
             "overruns": self.loop.overruns,
+            "clock_resyncs": self.resyncs,
             "pid": os.getpid(),
             **self.core.extra_stats(),
         }

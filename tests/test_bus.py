@@ -308,6 +308,40 @@ def test_a_node_that_follows_its_inputs_is_silent_until_one_arrives(
     assert beta.out_stats["talkative/out"].count == 1
 
 
+def test_a_clock_that_no_input_agrees_with_restarts_at_theirs(buses: tuple[Bus, Bus]) -> None:
+    """A node whose clock ran ahead (started by a stamp of 500 s that nobody else keeps)
+    drops the live inputs at about 10 s as stale, until every input has been stale for
+    RESYNC_S: then its clock restarts at theirs, it takes them again, and counts the
+    resync once. A stale stamp among timely ones restarts nothing."""
+    from shared.bus import RESYNC_S
+
+    alpha, beta = buses
+    core = _Clocked()
+    node = Node(core, beta)
+    topic = "physics/cmd/paddle"
+    time.sleep(0.2)
+
+    def send(t: float) -> None:
+        arrived = node._inboxes[0].arrivals
+        alpha.publish(topic, PaddleCmd(t=t, vy=0.0))
+        assert wait_for(lambda: node._inboxes[0].arrivals > arrived)
+        node.step()
+
+    send(500.0)
+    start = time.time()
+    while time.time() - start < RESYNC_S + 0.5 and node.resyncs == 0:
+        send(10.0 + (time.time() - start))
+        time.sleep(0.05)
+    assert node.resyncs == 1 and core.seen == [500.0]
+    send(10.0 + (time.time() - start))
+    assert len(core.seen) == 2 and abs(node.clock.now() - core.seen[-1]) < 0.5
+    for _ in range(5):
+        send(1.0)  # stale now; the live ones keep arriving in between
+        send(10.0 + (time.time() - start))
+    assert node.resyncs == 1 and len(core.seen) == 7
+    assert node.stats_message().extra["clock_resyncs"] == 1
+
+
 def test_an_invalid_output_is_dropped_and_counted_not_raised(buses: tuple[Bus, Bus]) -> None:
     """A core whose belief diverged (a NaN in a command) must not take its service down."""
     alpha, beta = buses
