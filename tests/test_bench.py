@@ -54,6 +54,14 @@ def test_bench_quick_json_reports_every_figure() -> None:
     assert result["bus_loop_latency_ms_p50"] <= result["bus_loop_latency_ms_p99"]
     # Levels 3+4 alone do a fraction of the whole hierarchy's work.
     assert result["sim_realtime_factor_oracle"] > result["sim_realtime_factor"]
+    # Where the lockstep's CPU went: every core of each run, and the scheduler's rest.
+    whole = {"physics", "camera", "sensory", "proprio", "intero", "lockstep"}
+    assert set(result["sim_cpu_ms_per_sim_s"]) == whole
+    assert set(result["sim_cpu_ms_per_sim_s_oracle"]) == whole - {"camera", "sensory"}
+    for key in ("sim_cpu_ms_per_sim_s", "sim_cpu_ms_per_sim_s_oracle"):
+        assert all(ms > 0 for ms in result[key].values()), result[key]
+    # The camera renders (and so costs) in the vision run only, more than physics does.
+    assert result["sim_cpu_ms_per_sim_s"]["camera"] > result["sim_cpu_ms_per_sim_s"]["physics"]
 
 
 def test_the_hierarchy_latency_pairs_messages_by_their_stamps() -> None:

@@ -19,7 +19,7 @@
   loop);
 - ``sim_realtime_factor`` and ``sim_realtime_factor_oracle``: sim seconds per wall second
   of the whole hierarchy in one process (``lockstep``: from vision, and levels 3+4 on the
-  true ball).
+  true ball); ``sim_cpu_ms_per_sim_s`` and ``..._oracle`` where their CPU went, by core.
 """
 
 from __future__ import annotations
@@ -207,7 +207,21 @@ def run_bench(cfg: Config, quick: bool, config_args: list[str], progress: bool) 
 
 
 def _round(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {key: _round(item) for key, item in value.items()}
     return round(value, 4) if isinstance(value, float) else value
+
+
+def _rows(result: dict[str, Any]) -> list[tuple[str, Any]]:
+    """The table's (figure, value) rows: a dict of figures (one per core) as key.name rows;
+    lists (the discrete sizes) have a table of their own."""
+    rows = []
+    for key, value in result.items():
+        if isinstance(value, dict):
+            rows += [(f"{key}.{name}", item) for name, item in value.items()]
+        elif not isinstance(value, list):
+            rows.append((key, value))
+    return rows
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -231,7 +245,7 @@ def run(args: argparse.Namespace) -> int:
         table = Table(title="aifpong bench")
         table.add_column("figure")
         table.add_column("value", justify="right")
-        for key, value in ((k, v) for k, v in result.items() if not isinstance(v, list)):
+        for key, value in _rows(result):
             table.add_row(key, f"{value:,.4g}" if isinstance(value, float) else str(value))
         Console().print(
             table, importlib.import_module("aifpong.bench.discrete").sizes_table(result)
