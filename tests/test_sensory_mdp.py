@@ -15,6 +15,7 @@ from services.sensory.mdp import (
     N_ACUITY,
     N_CLASSES,
     OPPONENT,
+    OUTCOME_ROWS_KEPT,
     PLAYER,
     SaccadeModel,
     acuity_confusion,
@@ -93,6 +94,26 @@ def test_expected_free_energy_by_blocks_equals_dense_brute_force(seed: int) -> N
             want[h, L] = risk + ambiguity
     assert got.shape == (N_ACUITY, m.n_cells)
     assert np.abs(got - want).max() < 1e-12
+
+
+def test_the_kept_outcome_rows_change_no_g() -> None:
+    """G from a model that keeps each background's outcome rows equals a fresh model's,
+    over more backgrounds than it keeps, met again after eviction and with None (no
+    paddles); what it keeps cannot be written, and a replaced model keeps its own."""
+    import dataclasses
+
+    kept = model(rows=4, cols=8)
+    problems = [random_problem(seed) for seed in range(OUTCOME_ROWS_KEPT + 2)]
+    for _, q, background, _ in [*problems, *problems[:3]]:
+        for bg in (background, None):
+            fresh = model(rows=4, cols=8)
+            got, want = kept.expected_free_energy(q, bg), fresh.expected_free_energy(q, bg)
+            assert np.array_equal(got, want)
+    assert len(kept._outcomes) == OUTCOME_ROWS_KEPT
+    inside, *_ = next(iter(kept._outcomes.values()))
+    with pytest.raises(ValueError):
+        inside[0, 0, 0] = 0.5
+    assert dataclasses.replace(kept, ln_C=kept.ln_C.copy())._outcomes == {}
 
 
 @pytest.mark.parametrize("seed", [0, 1])

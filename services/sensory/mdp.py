@@ -42,8 +42,9 @@ elsewhere.
 
 from __future__ import annotations
 
+import collections
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.special import ndtr
@@ -55,6 +56,8 @@ N_CLASSES = 4
 N_ACUITY = 5
 # Cells of the level-3 grid per block side at acuity h = 1..5.
 BLOCK_CELLS = (1, 1, 1, 2, 4)
+# Backgrounds whose outcome rows a model keeps (speed only: the rows are the same either way).
+OUTCOME_ROWS_KEPT = 8
 # Floor mixed into every confusion row: a recognition the held-out frames never showed is
 # unlikely, not impossible (a zero would let one sample veto the ball's cell for good).
 CONFUSION_FLOOR = 1e-3
@@ -118,6 +121,12 @@ class SaccadeModel:
     ln_C: Array
     rows: int = 16
     cols: int = 32
+    # What the block shows with and without the ball, and their entropies, per background
+    # (the paddles' blocks move only when a paddle crosses a cell): kept for a few, least
+    # recent out. Read-only by contract; never copied by dataclasses.replace.
+    _outcomes: collections.OrderedDict = field(
+        default_factory=collections.OrderedDict, init=False, compare=False, repr=False
+    )
 
     @staticmethod
     def preferring_ball(R: Array, ball_nats: float, **grid: int) -> SaccadeModel:
@@ -192,12 +201,11 @@ class SaccadeModel:
         gives of where it is (``SensoryCore._place_information``), a second
         epistemic term: G -= p_land m I_h, the ball in the block with probability m."""
         m = self.block_masses(q)[..., None]  # (5, n, 1)
-        inside = self.inside_rows(background)  # (5, n or 1, 4)
-        outside = self.outside_rows(background)  # (5, n, 4)
+        inside, outside, h_inside, h_outside = self._outcome_rows(background)
         q_what = m * inside + (1.0 - m) * outside
         outcome_entropy = entropy(q_what)
         risk = -outcome_entropy - q_what @ self.ln_C
-        ambiguity = m[..., 0] * entropy(inside) + (1.0 - m[..., 0]) * entropy(outside)
+        ambiguity = m[..., 0] * h_inside + (1.0 - m[..., 0]) * h_outside
         G = risk + ambiguity
         if p_land is not None:
             G = G + (1.0 - p_land) * (outcome_entropy - ambiguity)
@@ -205,6 +213,26 @@ class SaccadeModel:
             gain = m[..., 0] * np.asarray(place, dtype=float)[:, None]
             G = G - (gain if p_land is None else p_land * gain)
         return G
+
+    def _outcome_rows(self, background: Array | None) -> tuple[Array, Array, Array, Array]:
+        """(inside_rows, outside_rows, H[inside], H[outside]) for this background, kept
+        for the last OUTCOME_ROWS_KEPT backgrounds."""
+        if background is not None:
+            background = np.asarray(background)
+        key = None if background is None else (background.shape, background.tobytes())
+        cache = self._outcomes
+        rows = cache.get(key)
+        if rows is None:
+            inside, outside = self.inside_rows(background), self.outside_rows(background)
+            rows = (inside, outside, entropy(inside), entropy(outside))
+            for a in rows:
+                a.flags.writeable = False
+            cache[key] = rows
+            if len(cache) > OUTCOME_ROWS_KEPT:
+                cache.popitem(last=False)
+        else:
+            cache.move_to_end(key)
+        return rows
 
     def block_centres(self, centres: Array) -> Array:
         """(5, n, 2): the centre of block_h(L) for every acuity and fixation, from the
