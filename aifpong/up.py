@@ -9,7 +9,8 @@ the maximum). Stopping sends SIGTERM to every group, then SIGKILL after a grace 
 
 The run ends on SIGINT/SIGTERM or after --duration seconds counted from the moment every
 service is alive; a JSON summary (score, hit rate, per-service rate/restarts/liveliness,
-CPU use in cores) then goes to stdout, which carries nothing else without the monitor.
+CPU use in cores: in all since start, and per process in the steady state since every
+service was alive) then goes to stdout, which carries nothing else without the monitor.
 
 With --secure the router starts from configs/zenoh/router-secure.json5 (user/password
 authentication, access control) and each child signs in as its own service: its name goes
@@ -297,6 +298,31 @@ def _cpu_seconds() -> float:
     return t.user + t.system + t.children_user + t.children_system
 
 
+def _own_cpu_seconds(pid: int | None = None) -> float | None:
+    """User + system CPU seconds of one process (this one by default) without its
+    children; None when it is gone."""
+    try:
+        t = psutil.Process(pid).cpu_times()
+    except psutil.Error:
+        return None
+    return t.user + t.system
+
+
+def steady_cpu_cores(
+    before: dict[str, tuple[int, float | None, float]],
+    after: dict[str, tuple[int, float | None, float]],
+) -> dict[str, float | None]:
+    """name -> CPU cores of the process between two samples (pid, CPU s, monotonic s):
+    (cpu_after - cpu_before) / (t_after - t_before); None for a process that changed (a
+    restart), vanished, or was not sampled twice."""
+    cores: dict[str, float | None] = {}
+    for name, (pid, cpu, t) in after.items():
+        pid0, cpu0, t0 = before.get(name, (None, None, t))
+        same = pid == pid0 and cpu is not None and cpu0 is not None and t > t0
+        cores[name] = (cpu - cpu0) / (t - t0) if same else None
+    return cores
+
+
 class Run:
     """One `up` run: the router, the supervisor, the watcher and the optional display."""
 
@@ -327,6 +353,7 @@ class Run:
         self._next_refresh = 0.0
         # When every service was first alive (monotonic): the start --duration counts from.
         self.alive_since: float | None = None
+        self.cpu_at_alive: dict[str, tuple[int, float | None, float]] = {}
 
     def _log_dir(self) -> Path | None:
         if self.args.log_dir:
@@ -461,6 +488,7 @@ class Run:
             log.error(error)
             return {"ok": False, "error": error, "duration_s": 0.0}
         log.info("all services alive")
+        self.cpu_at_alive = self._cpu_sample()
         run_start = self.alive_since = time.monotonic()
         end = None if self.args.duration is None else run_start + self.args.duration
         while not self.stop.is_set() and (end is None or time.monotonic() < end):
@@ -481,9 +509,21 @@ class Run:
             finally:
                 self.live = None
 
+    def _cpu_sample(self) -> dict[str, tuple[int, float | None, float]]:
+        """(pid, CPU s, monotonic s) of each running child and of `up` itself (with the
+        router it hosts, and the watcher)."""
+        now = time.monotonic()
+        sample = {"up": (os.getpid(), _own_cpu_seconds(), now)}
+        for child in self.supervisor.children:
+            if child.running:
+                sample[child.name] = (child.proc.pid, _own_cpu_seconds(child.proc.pid), now)
+        return sample
+
     def _services(self, watcher: Watcher) -> dict[str, Any]:
         snapshot = watcher.state.snapshot()
         game = snapshot["game"]
+        # CPU from "all alive" to now: the steady state, without the start-up's imports.
+        cores = steady_cpu_cores(self.cpu_at_alive, self._cpu_sample())
         services = {}
         for child in self.supervisor.children:
             view = snapshot["services"].get(child.name, {})
@@ -495,8 +535,12 @@ class Run:
                 "restarts": child.restarts,
                 "exit_codes": list(child.exit_codes),
                 "pid": child.proc.pid if child.proc is not None else None,
+                "cpu_cores": cores.get(child.name),
             }
+        steady = [c for c in cores.values() if c is not None]
         return {
+            "steady_cpu_cores": sum(steady) if len(steady) == len(cores) > 1 else None,
+            "up_cpu_cores": cores.get("up"),
             "score": game.get("score"),
             "hit_rate": game.get("hit_rate"),
             "physics_realtime_ratio": realtime_ratio(snapshot["services"].get("physics", {})),

@@ -20,7 +20,7 @@ from conftest import Children, free_port, run_aifpong  # tests/ is on sys.path (
 
 from aifpong import cli
 from aifpong.monitor import GameTally, MonitorState, game_from_stats
-from aifpong.up import Child, Supervisor
+from aifpong.up import Child, Supervisor, steady_cpu_cores
 from shared.bus import Bus, connected_bus, open_session
 from shared.config import Config, load_config
 from shared.messages import Info, PhysicsEvent, Stats
@@ -480,3 +480,17 @@ def test_router_carries_messages_and_stops_cleanly_on_sigterm(
     proc.send_signal(signal.SIGTERM)
     assert proc.wait(timeout=10) == 0
     assert "router closed" in proc.stderr.read()
+
+
+def test_steady_cpu_cores_is_per_process_and_none_across_a_restart() -> None:
+    """Cores between two samples of the same process; None where the pid changed (a
+    restart: its CPU clock began again), the process was gone, or it was not sampled."""
+    before = {"physics": (10, 1.0, 100.0), "camera": (11, 2.0, 100.0), "up": (9, 0.5, 100.0)}
+    after = {
+        "physics": (10, 1.5, 110.0),
+        "camera": (12, 0.2, 110.0),  # restarted
+        "up": (9, None, 110.0),  # gone
+        "intero": (13, 3.0, 110.0),  # not sampled before
+    }
+    cores = steady_cpu_cores(before, after)
+    assert cores == {"physics": pytest.approx(0.05), "camera": None, "up": None, "intero": None}

@@ -218,6 +218,13 @@ def test_up_runs_for_its_duration_and_prints_a_summary(
     assert summary["cpu_seconds"] == pytest.approx(
         summary["cpu_cores"] * summary["wall_s"], rel=1e-6
     )
+    # Per process in the steady state: each service its share; they and `up` sum up.
+    steady = {name: service["cpu_cores"] for name, service in summary["services"].items()}
+    assert all(0.0 < cores <= psutil.cpu_count() for cores in steady.values()), steady
+    assert steady["camera"] > steady["physics"]  # it renders; physics only steps
+    assert summary["steady_cpu_cores"] == pytest.approx(
+        sum(steady.values()) + summary["up_cpu_cores"], rel=1e-9
+    )
     _assert_no_leftovers(port)
     assert leftovers("aifpong.cli run") == []
 
