@@ -11,8 +11,7 @@
 Each plays ``sim_seconds`` of a match from seed 0 (serve after serve, whatever happens);
 the cores are built and the numba kernels loaded (or compiled) before the clock starts, as
 every node does before it joins the bus (neither the vision model's loading or training
-nor the kernels' one-off load, under a second from numba's cache, is timed), and the
-scheduler's first tick is.
+nor the kernels' one-off load is timed), and the scheduler's first tick is.
 """
 
 from __future__ import annotations

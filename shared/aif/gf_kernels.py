@@ -26,26 +26,33 @@ _jit = numba.njit(cache=True, nogil=True, fastmath=False)
 
 
 @_jit
-def sensory_error(x: Array, v: Array, y: Array, gx: Array, gv: Array, g0: Array) -> Array:
-    """eps_y = (y~ - g~).ravel(), g~_0 = g(x, v), g~_i = g_x x^(i) + g_v v^(i) (i < nd),
-    g~_i = g_x x^(i) beyond the causes' orders."""
+def generalised_motion(x: Array, v: Array, jx: Array, jv: Array, first: Array) -> Array:
+    """h~ (n, m) of a map h linearised at order 0: h~_0 = first (h(x, v) itself),
+    h~_i = h_x x^(i) + h_v v^(i) for 0 < i < nd, h~_i = h_x x^(i) beyond the causes'
+    orders (h = g gives g~, h = f gives f~)."""
     n, nx = x.shape
     d, nv = v.shape
-    ny = y.shape[1]
+    m = first.shape[0]
     nd = min(n, d)
-    eps = np.empty(n * ny)
-    for c in range(ny):
-        eps[c] = y[0, c] - g0[c]
+    out = np.empty((n, m))
+    for r in range(m):
+        out[0, r] = first[r]
     for i in range(1, n):
-        for c in range(ny):
+        for r in range(m):
             acc = 0.0
             for j in range(nx):
-                acc += x[i, j] * gx[c, j]
+                acc += x[i, j] * jx[r, j]
             if i < nd:
                 for j in range(nv):
-                    acc += v[i, j] * gv[c, j]
-            eps[i * ny + c] = y[i, c] - acc
-    return eps
+                    acc += v[i, j] * jv[r, j]
+            out[i, r] = acc
+    return out
+
+
+@_jit
+def sensory_error(x: Array, v: Array, y: Array, gx: Array, gv: Array, g0: Array) -> Array:
+    """eps_y = (y~ - g~).ravel(), g~ by :func:`generalised_motion` with g~_0 = g(x, v)."""
+    return (y - generalised_motion(x, v, gx, gv, g0)).ravel()
 
 
 @_jit
@@ -107,22 +114,9 @@ def cached_step(
     n, nx = x.shape
     d, nv = v.shape
     ny = y0.shape[1]
-    nd = min(n, d)
     nu = n * nx + d * nv
     eps_y = sensory_error(x, v, y0, gx, gv, g0)
-    # f~ (n, nx): order 0 the flow itself, higher orders linearised at order 0.
-    ft = np.empty((n, nx))
-    for r in range(nx):
-        ft[0, r] = f0[r]
-    for i in range(1, n):
-        for r in range(nx):
-            acc = 0.0
-            for j in range(nx):
-                acc += x[i, j] * fx[r, j]
-            if i < nd:
-                for j in range(nv):
-                    acc += v[i, j] * fv[r, j]
-            ft[i, r] = acc
+    ft = generalised_motion(x, v, fx, fv, f0)  # f~ (n, nx)
     eps_x = np.empty(n * nx)
     for i in range(n):
         for r in range(nx):
