@@ -437,6 +437,9 @@ def test_the_page_follows_the_match(match: Match, browser: Any) -> None:
       belief: window.aifView.last.proprio.ball, frames: window.aifView.frames,
       snapshots: window.aifView.snapshots, f3: window.aifView.last.plots.f3.length })"""
     with opened(browser, match.url) as page:
+        # The window starts once the page has settled: what arrives as it connects (a
+        # burst of queued frames) is not the rate.
+        page.wait_for_timeout(1000)
         first = page.evaluate(read)
         page.wait_for_timeout(3000)
         last = page.evaluate(read)
